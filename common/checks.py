@@ -1,0 +1,36 @@
+"""Input validation at the public boundary: one helper, clear messages."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def check_shape(name: str, array, expected: tuple, *, allow_batch: bool = False) -> np.ndarray:
+    """Return ``array`` as a float ndarray after checking its trailing shape.
+
+    ``expected`` lists the trailing dimensions; ``None`` matches any size. With
+    ``allow_batch`` any number of leading (batch) dimensions may precede them.
+    Raises ``ValueError`` naming the expected and the actual shape.
+    """
+    arr = np.asarray(array, dtype=float)
+    n = len(expected)
+    ok = arr.ndim >= n if allow_batch else arr.ndim == n
+    if ok and n:
+        ok = all(e is None or e == s for e, s in zip(expected, arr.shape[arr.ndim - n:]))
+    if not ok:
+        want = "(" + ", ".join("N" if e is None else str(e) for e in expected) + ")"
+        if allow_batch:
+            want = "(..., " + want[1:]
+        raise ValueError(f"{name}: expected shape {want}, got {tuple(arr.shape)}")
+    return arr
+
+
+def check_in_front(name: str, points: np.ndarray) -> None:
+    """Raise ``ValueError`` unless every point (..., 3+) has depth z > 0 (camera frame)."""
+    depth = points[..., 2]
+    if not np.all(depth > 0):
+        bad = np.asarray(depth).ravel()
+        worst = bad[np.argmin(bad)]
+        raise ValueError(
+            f"{name}: expected every point in front of the camera (z > 0), got z = {worst:.4g}"
+        )

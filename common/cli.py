@@ -1,0 +1,128 @@
+"""The ``pset4`` command: one entry point for data, training, figures, benchmarks and the report.
+
+Each problem is a *stage* module that may define any of
+``generate_data(force: bool, fast: bool) -> None`` (``pset4 data``),
+``train(force: bool, fast: bool) -> dict`` (``pset4 train``; returns metrics) and
+``make_figures(fast: bool) -> dict`` (``pset4 figures``; returns metrics).
+Metrics go to ``outputs/metrics.json`` under the stage's name. Benchmarks are
+modules of ``benchmarks/`` with ``run(fast: bool) -> (table: str, numbers: dict)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import time
+
+#: Stage name -> module, in the handout's order.
+STAGES = {
+    "p2": "p2",
+}
+#: Benchmark modules run by ``pset4 bench``.
+BENCHMARKS = [
+    "benchmarks.bench_filter",
+]
+
+
+def _stage_functions(function: str):
+    for name, module_name in STAGES.items():
+        module = importlib.import_module(module_name)
+        if hasattr(module, function):
+            yield name, getattr(module, function)
+
+
+def _say(message: str) -> None:
+    print(f"[pset4] {message}", flush=True)
+
+
+def cmd_data(args) -> None:
+    for name, generate in _stage_functions("generate_data"):
+        _say(f"data: {name}")
+        generate(force=args.force, fast=args.fast)
+
+
+def cmd_train(args) -> None:
+    from common.io import update_metrics
+
+    for name, train in _stage_functions("train"):
+        _say(f"train: {name}")
+        update_metrics(name, train(force=args.force, fast=args.fast))
+
+
+def cmd_figures(args) -> None:
+    from common.io import update_metrics
+    from common.paths import FIGURE_DIR, METRICS_PATH
+
+    for name, make in _stage_functions("make_figures"):
+        _say(f"figures and metrics: {name}")
+        update_metrics(name, make(fast=args.fast))
+    _say(f"figures in {FIGURE_DIR}, metrics in {METRICS_PATH}")
+
+
+def cmd_bench(args) -> None:
+    from common.io import update_metrics
+
+    for module_name in BENCHMARKS:
+        _say(f"benchmark: {module_name}")
+        table, numbers = importlib.import_module(module_name).run(fast=args.fast)
+        print(table, flush=True)
+        update_metrics("bench", {module_name.rsplit(".", 1)[-1]: numbers})
+
+
+#: Extra commands (name -> (function, help)); the report and the zip register here.
+EXTRA_COMMANDS: dict = {}
+
+#: The steps of ``pset4 all``, in order.
+ALL_STEPS = ["data", "train", "figures", "bench"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="pset4", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    commands = {
+        "data": (cmd_data, "generate every data set (never overwrites without --force)"),
+        "train": (cmd_train, "train the learned models and write their predictions"),
+        "figures": (cmd_figures, "run the filters, draw every figure, write outputs/metrics.json"),
+        "bench": (cmd_bench, "run the benchmarks and print their tables"),
+        **EXTRA_COMMANDS,
+        "all": (cmd_all, "every step in order: " + ", ".join(ALL_STEPS)),
+    }
+    for name, (function, help_text) in commands.items():
+        p = sub.add_parser(name, help=help_text)
+        p.add_argument("--fast", action="store_true",
+                       help="small configuration (as PSET4_FAST=1), for CI and quick checks")
+        p.add_argument("--force", action="store_true",
+                       help="regenerate or retrain even where results exist")
+        p.set_defaults(function=function)
+    return parser
+
+
+def cmd_all(args) -> None:
+    commands = {"data": cmd_data, "train": cmd_train, "figures": cmd_figures, "bench": cmd_bench}
+    commands.update({name: function for name, (function, _) in EXTRA_COMMANDS.items()})
+    for step in ALL_STEPS:
+        start = time.perf_counter()
+        _say(f"== {step} ==")
+        commands[step](args)
+        _say(f"{step} done in {time.perf_counter() - start:.1f} s")
+
+
+def main(argv=None) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from common.paths import fast_mode
+
+    args = build_parser().parse_args(argv)
+    args.fast = args.fast or fast_mode()
+    try:
+        args.function(args)
+    except FileExistsError as error:
+        _say(f"error: {error}")
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,84 @@
+"""Safe file output: atomic writes that never overwrite a user's file without ``force``."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from common.paths import METRICS_PATH
+
+
+class ExistsError(FileExistsError):
+    """Raised when a file exists and ``force`` was not given."""
+
+
+def refuse_overwrite(path: Path, force: bool) -> None:
+    """Raise ``ExistsError`` if ``path`` exists and ``force`` is False."""
+    if Path(path).exists() and not force:
+        raise ExistsError(f"{path} exists; not overwriting it (pass --force to regenerate)")
+
+
+@contextmanager
+def atomic_path(path: Path, force: bool = True):
+    """Yield a temporary path beside ``path``; on success rename it onto ``path``.
+
+    A crash leaves either the old file or none, never a half-written one.
+    """
+    path = Path(path)
+    refuse_overwrite(path, force)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def save_npy(path: Path, array: np.ndarray, force: bool = False) -> Path:
+    """Write ``array`` to ``path`` (.npy) atomically; refuse to overwrite unless ``force``."""
+    with atomic_path(path, force) as tmp, open(tmp, "wb") as fh:
+        np.save(fh, np.asarray(array))
+    return Path(path)
+
+
+def load_metrics(path: Path = METRICS_PATH) -> dict:
+    """The metrics written so far (an empty dict when there are none)."""
+    path = Path(path)
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def update_metrics(section: str, values: dict, path: Path = METRICS_PATH) -> dict:
+    """Merge ``values`` into ``metrics[section]`` and rewrite the file atomically."""
+    metrics = load_metrics(path)
+    metrics.setdefault(section, {}).update(_jsonable(values))
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    return metrics
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def keep_existing(path: Path, force: bool) -> bool:
+    """True, after saying so, when ``path`` exists and ``force`` is False: the caller keeps it."""
+    if Path(path).exists() and not force:
+        print(f"  {path} exists; kept (pass --force to regenerate)", flush=True)
+        return True
+    return False

@@ -1,0 +1,123 @@
+"""The one Kalman filter loop of problems 2, 3 and 4, generic in the model.
+
+A *model* is any object with the methods of the autograder's classes:
+``system_matrix()`` (n, n), ``process_noise_covariance()`` (n, n),
+``observation_noise_covariance()`` (m, m), ``observation(x)`` (..., n) -> (..., m)
+and ``observation_state_jacobian(x)`` (..., n) -> (..., m, n). A linear model
+(problem 4) is the special case of a constant Jacobian, and then the loop is the
+ordinary Kalman filter; otherwise it is the extended Kalman filter.
+
+Everything is batched by numpy broadcasting: observations of shape (N, m) or
+(B, N, m) go through the same code. A row of NaN is a missing measurement: that
+step only predicts. Updates use the Joseph form and linear solves, never an
+inverse.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import chi2
+
+from common.checks import check_shape
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """Per-step output of :func:`run_filter`; leading dims (...,) are the batch.
+
+    means (..., N, n) and covs (..., N, n, n): posterior after step t = 1..N.
+    predicted_obs_means (..., N, m), predicted_obs_covs (..., N, m, m): h(x̂⁻) and
+    S = H P⁻ Hᵀ + R before the update. nis (..., N): rᵀ S⁻¹ r of the innovation r
+    (NaN where the measurement is missing). accepted (..., N): whether the step
+    used its measurement.
+    """
+
+    means: np.ndarray
+    covs: np.ndarray
+    predicted_obs_means: np.ndarray
+    predicted_obs_covs: np.ndarray
+    nis: np.ndarray
+    accepted: np.ndarray
+
+
+def gate_threshold(dim: int, probability: float) -> float:
+    """Chi-square quantile: a correct measurement's NIS stays below it with ``probability``."""
+    return float(chi2.ppf(probability, dim))
+
+
+def check_observations(observations, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Validate (N, dim) or (B, N, dim) observations; return them and the missing mask.
+
+    A row that is entirely NaN is missing. Any other non-finite value (inf, a
+    partly-NaN row) raises ``ValueError``.
+    """
+    z = np.asarray(observations, dtype=float)
+    if z.ndim not in (2, 3) or z.shape[-1] != dim:
+        raise ValueError(f"observations: expected shape (N, {dim}) or (B, N, {dim}), got {z.shape}")
+    nan = np.isnan(z)
+    missing = nan.all(axis=-1)
+    bad = ~np.isfinite(z) & ~missing[..., None]
+    if bad.any():
+        index = tuple(int(i) for i in np.argwhere(bad)[0][:-1])
+        raise ValueError(
+            f"observations: expected finite values or a whole row of NaN (missing), "
+            f"got {z[index]} at index {index}"
+        )
+    return z, missing
+
+
+def run_filter(model, observations, mean0, cov0, gate_probability: float | None = None):
+    """Filter ``observations`` (N, m) or (B, N, m) from the prior N(mean0, cov0).
+
+    ``mean0`` (n,) or (B, n) and ``cov0`` (n, n) or (B, n, n) describe the state at
+    t = 0; the observations are those of t = 1..N. With ``gate_probability`` (for
+    example 0.999) a measurement whose NIS exceeds the chi-square quantile of that
+    probability is rejected and the step keeps the prediction. Returns a
+    :class:`FilterResult`.
+    """
+    A = np.asarray(model.system_matrix(), dtype=float)
+    Q = np.asarray(model.process_noise_covariance(), dtype=float)
+    R = np.asarray(model.observation_noise_covariance(), dtype=float)
+    n, m = A.shape[0], R.shape[0]
+    z, missing = check_observations(observations, m)
+    batch = z.shape[:-2]
+    steps = z.shape[-2]
+    mean = np.broadcast_to(check_shape("mean0", mean0, (n,), allow_batch=True), batch + (n,))
+    cov = np.broadcast_to(check_shape("cov0", cov0, (n, n), allow_batch=True), batch + (n, n))
+    threshold = np.inf if gate_probability is None else gate_threshold(m, gate_probability)
+    identity = np.eye(n)
+
+    means = np.empty(batch + (steps, n))
+    covs = np.empty(batch + (steps, n, n))
+    obs_means = np.empty(batch + (steps, m))
+    obs_covs = np.empty(batch + (steps, m, m))
+    nis = np.empty(batch + (steps,))
+    accepted = np.empty(batch + (steps,), dtype=bool)
+    AT = A.T
+    for t in range(steps):
+        mean = mean @ AT
+        cov = A @ cov @ AT + Q
+        z_hat = model.observation(mean)
+        H = model.observation_state_jacobian(mean)
+        PHt = cov @ np.swapaxes(H, -1, -2)
+        S = H @ PHt + R
+        S = 0.5 * (S + np.swapaxes(S, -1, -2))
+        residual = np.where(missing[..., t, None], 0.0, z[..., t, :] - z_hat)
+        # K = P Hᵀ S⁻¹ = (S⁻¹ H P)ᵀ since S and P are symmetric.
+        gain = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, -1, -2)), -1, -2)
+        step_nis = np.einsum("...i,...i->...", residual, np.linalg.solve(S, residual[..., None])[..., 0])
+        use = ~missing[..., t] & (step_nis <= threshold)
+        I_KH = identity - gain @ H
+        cov_post = I_KH @ cov @ np.swapaxes(I_KH, -1, -2) + gain @ R @ np.swapaxes(gain, -1, -2)
+        mean = np.where(use[..., None], mean + (gain @ residual[..., None])[..., 0], mean)
+        cov = np.where(use[..., None, None], cov_post, cov)
+
+        means[..., t, :] = mean
+        covs[..., t, :, :] = cov
+        obs_means[..., t, :] = z_hat
+        obs_covs[..., t, :, :] = S
+        nis[..., t] = np.where(missing[..., t], np.nan, step_nis)
+        accepted[..., t] = use
+    return FilterResult(means, covs, obs_means, obs_covs, nis, accepted)

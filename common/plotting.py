@@ -1,0 +1,143 @@
+"""Plot helpers shared by the problems. Each takes an ``ax``, returns what it drew, never shows."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Ellipse
+from scipy.stats import chi2
+
+from common.camera import HEIGHT, WIDTH
+from common.paths import FIGURE_DIR
+
+#: Probability mass inside the drawn error ellipses and ellipsoids.
+CONFIDENCE = 0.95
+AXIS_NAMES = ("x", "y", "z")
+
+
+def confidence_scale(dim: int, probability: float = CONFIDENCE) -> float:
+    """Mahalanobis radius enclosing ``probability`` of a ``dim``-D Gaussian: sqrt(chi2.ppf)."""
+    return float(np.sqrt(chi2.ppf(probability, dim)))
+
+
+def ellipse_axes(covariance: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Semi-axis lengths (dim,) and directions (columns, (dim, dim)) of the 95 % region."""
+    cov = np.asarray(covariance, dtype=float)[:dim, :dim]
+    values, vectors = np.linalg.eigh(0.5 * (cov + cov.T))
+    return confidence_scale(dim) * np.sqrt(np.clip(values, 0.0, None)), vectors
+
+
+def draw_2d(ax, covariance, mean, **style):
+    """Draw the 95 % error ellipse of N(mean (2,), covariance (2, 2)) on ``ax``; return the patch."""
+    radii, vectors = ellipse_axes(covariance, 2)
+    angle = np.degrees(np.arctan2(vectors[1, 1], vectors[0, 1]))
+    style = {"fill": False, "edgecolor": "tab:red", "linewidth": 0.8, "alpha": 0.7} | style
+    patch = Ellipse(np.asarray(mean, dtype=float)[:2], 2 * radii[1], 2 * radii[0], angle=angle,
+                    **style)
+    ax.add_patch(patch)
+    return patch
+
+
+def draw_3d(ax, covariance, mean, resolution: int = 16, **style):
+    """Draw the 95 % error ellipsoid of N(mean (3,), covariance (3, 3)) as a wireframe on a 3D ax."""
+    radii, vectors = ellipse_axes(covariance, 3)
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, resolution), np.linspace(0, np.pi, resolution // 2))
+    sphere = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)], axis=-1)
+    points = (sphere * radii) @ vectors.T + np.asarray(mean, dtype=float)[:3]
+    style = {"color": "tab:red", "linewidth": 0.4, "alpha": 0.35} | style
+    return ax.plot_wireframe(points[..., 0], points[..., 1], points[..., 2], **style)
+
+
+def new_3d_axes(fig, position=111):
+    """A 3D axes in the camera frame, labelled in metres."""
+    ax = fig.add_subplot(position, projection="3d")
+    ax.set_xlabel("x (m, right)")
+    ax.set_ylabel("y (m, down)")
+    ax.set_zlabel("z (m, forward)")
+    return ax
+
+
+def plot_trajectory_3d(ax, positions, label="true trajectory", **style):
+    """Plot positions (N, 3) in metres as a line on a 3D ax, marking the start; return the line."""
+    p = np.asarray(positions)
+    (line,) = ax.plot(p[:, 0], p[:, 1], p[:, 2], label=label, **style)
+    ax.scatter(*p[0], color=line.get_color(), marker="o", s=30)
+    return line
+
+
+def set_equal_3d(ax, *point_sets):
+    """Give a 3D ax equal metres on every axis, spanning all the given (N, 3) point sets."""
+    points = np.concatenate([np.asarray(p).reshape(-1, 3) for p in point_sets])
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    centre, half = (lo + hi) / 2, max((hi - lo).max() / 2, 1e-3) * 1.05
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_zlim(centre[2] - half, centre[2] + half)
+    ax.set_box_aspect((1, 1, 1))
+    return ax
+
+
+def setup_image_axes(ax, title=None, width=WIDTH, height=HEIGHT):
+    """Make ``ax`` the 640 x 480 image plane: u to the right, v (the row) pointing down."""
+    ax.set_xlim(0, width - 1)
+    ax.set_ylim(height - 1, 0)
+    ax.set_aspect("equal")
+    ax.set_xlabel("u (px, column)")
+    ax.set_ylabel("v (px, row)")
+    if title:
+        ax.set_title(title)
+    return ax
+
+
+def plot_image_measurements(ax, pixels, label="measurements", **style):
+    """Scatter pixel measurements (N, 2) = (u, v) on an image-plane ax; return the collection."""
+    p = np.asarray(pixels)
+    style = {"s": 8, "color": "tab:blue"} | style
+    return ax.scatter(p[:, 0], p[:, 1], label=label, **style)
+
+
+def plot_axis_estimates(axes, times, truth, means, stds, names=AXIS_NAMES, unit="m"):
+    """Per-axis estimate with a ±2σ band against the truth over time.
+
+    ``axes``: one ax per column of truth/means/stds (N, k). Returns the list of lines drawn.
+    """
+    drawn = []
+    for k, ax in enumerate(axes):
+        drawn.append(ax.plot(times, truth[:, k], color="black", lw=1.2, label="truth")[0])
+        drawn.append(ax.plot(times, means[:, k], color="tab:blue", lw=1.0, label="estimate")[0])
+        drawn.append(ax.fill_between(times, means[:, k] - 2 * stds[:, k],
+                                     means[:, k] + 2 * stds[:, k], color="tab:blue", alpha=0.2,
+                                     label="±2σ"))
+        ax.set_ylabel(f"{names[k]} ({unit})")
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("time (s)")
+    axes[0].legend(loc="best", fontsize="small")
+    return drawn
+
+
+def plot_consistency(ax, summary: dict, name: str, times=None):
+    """Per-step average NEES or NIS (from ``consistency_summary``) with its 95 % band."""
+    per_step = summary["per_step"]
+    times = np.arange(1, len(per_step) + 1) if times is None else times
+    lo, hi = summary["band"]
+    line = ax.plot(times, per_step, lw=1.0, label=f"average {name} over {summary['runs']} runs")[0]
+    band = ax.axhspan(lo, hi, color="tab:green", alpha=0.2, label="95 % band")
+    ax.axhline(summary["dim"], color="black", lw=0.8, ls="--", label=f"expected ({summary['dim']})")
+    ax.set_title(f"{name}: mean {summary['mean']:.2f}, {100 * summary['fraction_in_band']:.0f} % "
+                 "of steps in band")
+    ax.set_ylabel(name)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize="small")
+    return line, band
+
+
+def save_figure(fig, name: str, directory: Path = FIGURE_DIR) -> Path:
+    """Save ``fig`` as ``directory/name.png`` (150 dpi), close it, and return the path."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"{name}.png"
+    fig.savefig(path, dpi=150, bbox_inches="tight")
+    plt.close(fig)
+    return path
