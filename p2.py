@@ -57,7 +57,10 @@ class Q2_solution:
         return H
 
     def simulation(self, T: int = 100) -> tuple[np.ndarray, np.ndarray]:
-        """Simulate T steps from rest at p0: ``(states (T, 6), observations (T, m))``, t = 0..T-1."""
+        """Simulate T steps from rest at p0: ``(states (T, 6), observations (T, m))``, t = 0..T-1.
+
+        Uses ``self.rng``, seeded by the constructor.
+        """
         return process.simulate(self, self.rng, T, process.INITIAL_MEAN)
 
     def EKF(self, observations):
@@ -72,5 +75,200 @@ class Q2_solution:
         return result.means, result.covs, result.predicted_obs_means, result.predicted_obs_covs
 
 
+# --- The stage of the ``pset4`` command: data, figures and the numbers of 2f -------------
+
+#: Seed of the simulation behind data/Q2E_*.npy (and of figure 2c, the same trajectory).
+DATA_SEED = 2
+#: Seed and size of the Monte Carlo consistency study.
+MONTE_CARLO_SEED = 20
+MONTE_CARLO_RUNS = 200
+STATE_NAMES = ("x", "y", "z", "vx", "vy", "vz")
+
+
+def data_paths():
+    """(state path, measurement path) of problem 2e: (99, 6) and (99, 2) float64, rows t = 1..99."""
+    from common.paths import DATA_DIR
+
+    return DATA_DIR / "Q2E_state.npy", DATA_DIR / "Q2E_measurement.npy"
+
+
+def generate_data(force: bool = False, fast: bool = False) -> None:
+    """Write data/Q2E_state.npy and data/Q2E_measurement.npy from a seeded simulation.
+
+    Rows are t = 1..99 (t = 0 is the known start). Re-running gives identical bytes;
+    existing files are kept unless ``force``.
+    """
+    from common.io import keep_existing, save_npy
+
+    state_path, measurement_path = data_paths()
+    if keep_existing(state_path, force) and keep_existing(measurement_path, force):
+        return
+    states, observations = Q2_solution(DATA_SEED).simulation(100)
+    save_npy(state_path, states[1:], force=True)
+    save_npy(measurement_path, observations[1:], force=True)
+    print(f"  wrote {state_path} and {measurement_path}")
+
+
+def load_data(state_path=None, measurement_path=None):
+    """The problem-2e data: ``(states (N, 6), measurements (N, m))``; a clear error if absent."""
+    from common.checks import check_shape
+
+    default_states, default_measurements = data_paths()
+    state_path = state_path or default_states
+    measurement_path = measurement_path or default_measurements
+    for path in (state_path, measurement_path):
+        if not path.exists():
+            raise FileNotFoundError(f"{path} is missing: run `pset4 data` to generate it")
+    states = check_shape(str(state_path), np.load(state_path), (None, 6))
+    measurements = np.load(measurement_path)
+    if measurements.shape[0] != states.shape[0]:
+        raise ValueError(f"{measurement_path}: expected {states.shape[0]} rows like the states, "
+                         f"got shape {measurements.shape}")
+    return states, measurements
+
+
+def per_axis_errors(states, means, covs) -> dict:
+    """Position/velocity RMSE and mean posterior std per state axis over all leading dims."""
+    errors = means - states
+    rmse = np.sqrt(np.mean(errors**2, axis=tuple(range(errors.ndim - 1))))
+    stds = np.sqrt(np.diagonal(covs, axis1=-2, axis2=-1))
+    mean_std = stds.reshape(-1, stds.shape[-1]).mean(axis=0)
+    return {"rmse": dict(zip(STATE_NAMES, rmse)), "mean_std": dict(zip(STATE_NAMES, mean_std))}
+
+
+def monte_carlo(model, runs: int, steps: int = 100, seed: int = MONTE_CARLO_SEED):
+    """Simulate ``runs`` trajectories (x0 ~ N(p0, P0)) and filter them in one batched call.
+
+    Returns ``(states (runs, steps-1, 6), result)`` with the FilterResult of t = 1..steps-1.
+    """
+    from common.kalman import run_filter
+
+    rng = np.random.default_rng(seed)
+    x0 = process.sample_initial_states(rng, runs)
+    states, observations = process.simulate(model, rng, steps, x0, batch=(runs,))
+    result = run_filter(model, observations[:, 1:], process.INITIAL_MEAN, process.INITIAL_COV)
+    return states[:, 1:], result
+
+
+def consistency(states, result) -> tuple[dict, dict]:
+    """NEES (6-D state) and NIS (m-D measurement) summaries of a :func:`monte_carlo` study."""
+    from common.consistency import consistency_summary, normalized_squared
+
+    nees = normalized_squared(states - result.means, result.covs)
+    return (consistency_summary(nees, states.shape[-1]),
+            consistency_summary(result.nis, result.predicted_obs_means.shape[-1]))
+
+
+def plot_simulation(states, observations):
+    """Figure 2c: the simulated trajectory in 3D and its measurements in the image."""
+    import matplotlib.pyplot as plt
+
+    from common import plotting
+
+    fig = plt.figure(figsize=(12, 5))
+    ax3 = plotting.new_3d_axes(fig, 121)
+    plotting.plot_trajectory_3d(ax3, states[:, :3], color="black")
+    plotting.set_equal_3d(ax3, states[:, :3])
+    ax3.set_title(f"2c: simulated fly trajectory, {len(states)} steps of {process.DT} s")
+    ax3.legend(loc="upper left")
+    ax = fig.add_subplot(122)
+    plotting.setup_image_axes(ax, "2c: its measurements in the 640 x 480 image")
+    plotting.plot_image_measurements(ax, observations, label="noisy measurement z_t")
+    ax.plot(*project(states[:, :3]).T, color="black", lw=0.8, label="noise-free projection h(x_t)")
+    ax.legend(loc="upper right", fontsize="small")
+    return fig
+
+
+def plot_predicted_measurements(ax, measurements, obs_means, obs_covs, every: int = 1):
+    """Predicted measurements with 95 % ellipses over the measurements, on an image-plane ax."""
+    from common import plotting
+
+    plotting.plot_image_measurements(ax, measurements, label="measurement", color="black", s=6)
+    ax.plot(obs_means[:, 0], obs_means[:, 1], color="tab:red", lw=0.8,
+            label="predicted measurement")
+    for t in range(0, len(obs_means), every):
+        plotting.draw_2d(ax, obs_covs[t], obs_means[t])
+    ax.plot([], [], color="tab:red", lw=0.8, alpha=0.7, label="95 % ellipse")
+    ax.legend(loc="upper right", fontsize="small")
+    return ax
+
+
+def plot_estimated_positions(fig, position, states, means, covs, title, every: int = 10):
+    """Estimated positions with 95 % ellipsoids (every ``every`` steps) over the true trajectory."""
+    from common import plotting
+
+    ax = plotting.new_3d_axes(fig, position)
+    plotting.plot_trajectory_3d(ax, states[:, :3], color="black")
+    ax.plot(*means[:, :3].T, color="tab:blue", lw=1.0, label="EKF estimate")
+    shown = np.arange(0, len(means), every)
+    for t in shown:
+        plotting.draw_3d(ax, covs[t, :3, :3], means[t, :3])
+    ax.plot([], [], color="tab:red", lw=0.6, label=f"95 % ellipsoid (every {every} steps)")
+    reach = plotting.confidence_scale(3) * np.sqrt(np.diagonal(covs[shown, :3, :3], 0, -2, -1))
+    plotting.set_equal_3d(ax, states[:, :3], means[shown, :3] + reach, means[shown, :3] - reach)
+    ax.set_title(title)
+    ax.legend(loc="upper left", fontsize="small")
+    return ax
+
+
+def make_figures(fast: bool = False) -> dict:
+    """Draw 2c, 2e and the consistency figure; return the numbers of 2f."""
+    import matplotlib.pyplot as plt
+
+    from common import plotting
+
+    states_sim, observations_sim = Q2_solution(DATA_SEED).simulation(100)
+    plotting.save_figure(plot_simulation(states_sim, observations_sim), "2c_simulation")
+
+    states, measurements = load_data()
+    means, covs, obs_means, obs_covs = Q2_solution().EKF(measurements)
+    fig, ax = plt.subplots(figsize=(8, 6))
+    plotting.setup_image_axes(ax, "2e: predicted measurements (95 % ellipses) over measurements")
+    plot_predicted_measurements(ax, measurements, obs_means, obs_covs)
+    plotting.save_figure(fig, "2e_predicted_measurements")
+
+    fig = plt.figure(figsize=(8, 7))
+    plot_estimated_positions(fig, 111, states, means, covs,
+                             "2e: EKF position estimates over the true trajectory (mono)")
+    plotting.save_figure(fig, "2e_estimated_positions")
+
+    times = process.DT * np.arange(1, len(states) + 1)
+    stds = np.sqrt(np.diagonal(covs, axis1=-2, axis2=-1))
+    fig, axes = plt.subplots(6, 1, figsize=(8, 11), sharex=True)
+    plotting.plot_axis_estimates(axes, times, states, means, stds, names=STATE_NAMES,
+                                 units=("m",) * 3 + ("m/s",) * 3)
+    axes[0].set_title("2e: mono EKF estimate ±2σ against the truth, per state axis")
+    plotting.save_figure(fig, "2e_per_axis")
+
+    runs = 100 if fast else MONTE_CARLO_RUNS
+    mc_states, mc_result = monte_carlo(Q2_solution, runs)
+    nees, nis = consistency(mc_states, mc_result)
+    fig, (ax_nees, ax_nis) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
+    plotting.plot_consistency(ax_nees, nees, "NEES")
+    plotting.plot_consistency(ax_nis, nis, "NIS")
+    ax_nis.set_xlabel("time step t")
+    fig.suptitle(f"Mono EKF consistency over {runs} Monte Carlo runs")
+    plotting.save_figure(fig, "2_consistency")
+
+    return {
+        "data_run": per_axis_errors(states, means, covs),
+        "monte_carlo": per_axis_errors(mc_states, mc_result.means, mc_result.covs) | {"runs": runs},
+        "nees": {k: v for k, v in nees.items() if k != "per_step"},
+        "nis": {k: v for k, v in nis.items() if k != "per_step"},
+    }
+
+
+def main() -> None:
+    """``python p2.py``: make the data if missing, then the figures and the numbers of 2f."""
+    import json
+
+    generate_data()
+    metrics = make_figures()
+    from common.paths import FIGURE_DIR
+
+    print(json.dumps(metrics["data_run"], indent=2))
+    print(f"figures in {FIGURE_DIR}")
+
+
 if __name__ == "__main__":
-    print("figures for problem 2 follow")
+    main()

@@ -21,6 +21,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from common.checks import check_shape
+from common.consistency import normalized_squared
 
 
 @dataclass(frozen=True)
@@ -107,7 +108,7 @@ def run_filter(model, observations, mean0, cov0, gate_probability: float | None 
         residual = np.where(missing[..., t, None], 0.0, z[..., t, :] - z_hat)
         # K = P Hᵀ S⁻¹ = (S⁻¹ H P)ᵀ since S and P are symmetric.
         gain = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, -1, -2)), -1, -2)
-        step_nis = np.einsum("...i,...i->...", residual, np.linalg.solve(S, residual[..., None])[..., 0])
+        step_nis = normalized_squared(residual, S)
         use = ~missing[..., t] & (step_nis <= threshold)
         I_KH = identity - gain @ H
         cov_post = I_KH @ cov @ np.swapaxes(I_KH, -1, -2) + gain @ R @ np.swapaxes(gain, -1, -2)

@@ -30,7 +30,7 @@ def ellipse_axes(covariance: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarr
 
 
 def draw_2d(ax, covariance, mean, **style):
-    """Draw the 95 % error ellipse of N(mean (2,), covariance (2, 2)) on ``ax``; return the patch."""
+    """Draw the 95 % error ellipse of N(mean (2,), covariance (2, 2)) on ``ax``; return it."""
     radii, vectors = ellipse_axes(covariance, 2)
     angle = np.degrees(np.arctan2(vectors[1, 1], vectors[0, 1]))
     style = {"fill": False, "edgecolor": "tab:red", "linewidth": 0.8, "alpha": 0.7} | style
@@ -41,9 +41,10 @@ def draw_2d(ax, covariance, mean, **style):
 
 
 def draw_3d(ax, covariance, mean, resolution: int = 16, **style):
-    """Draw the 95 % error ellipsoid of N(mean (3,), covariance (3, 3)) as a wireframe on a 3D ax."""
+    """Draw the 95 % error ellipsoid of N(mean (3,), covariance (3, 3)) as a 3D wireframe."""
     radii, vectors = ellipse_axes(covariance, 3)
-    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, resolution), np.linspace(0, np.pi, resolution // 2))
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, resolution),
+                       np.linspace(0, np.pi, resolution // 2))
     sphere = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)], axis=-1)
     points = (sphere * radii) @ vectors.T + np.asarray(mean, dtype=float)[:3]
     style = {"color": "tab:red", "linewidth": 0.4, "alpha": 0.35} | style
@@ -98,11 +99,13 @@ def plot_image_measurements(ax, pixels, label="measurements", **style):
     return ax.scatter(p[:, 0], p[:, 1], label=label, **style)
 
 
-def plot_axis_estimates(axes, times, truth, means, stds, names=AXIS_NAMES, unit="m"):
+def plot_axis_estimates(axes, times, truth, means, stds, names=AXIS_NAMES, units="m"):
     """Per-axis estimate with a ±2σ band against the truth over time.
 
-    ``axes``: one ax per column of truth/means/stds (N, k). Returns the list of lines drawn.
+    ``axes``: one ax per column of truth/means/stds (N, k); ``units`` one string or one per
+    axis. Returns the list of artists drawn.
     """
+    units = [units] * len(axes) if isinstance(units, str) else units
     drawn = []
     for k, ax in enumerate(axes):
         drawn.append(ax.plot(times, truth[:, k], color="black", lw=1.2, label="truth")[0])
@@ -110,7 +113,7 @@ def plot_axis_estimates(axes, times, truth, means, stds, names=AXIS_NAMES, unit=
         drawn.append(ax.fill_between(times, means[:, k] - 2 * stds[:, k],
                                      means[:, k] + 2 * stds[:, k], color="tab:blue", alpha=0.2,
                                      label="±2σ"))
-        ax.set_ylabel(f"{names[k]} ({unit})")
+        ax.set_ylabel(f"{names[k]} ({units[k]})")
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("time (s)")
     axes[0].legend(loc="best", fontsize="small")

@@ -29,7 +29,7 @@ def process_noise_covariance(variance: float = VELOCITY_NOISE) -> np.ndarray:
 
 
 def gaussian_sqrt(cov: np.ndarray) -> np.ndarray:
-    """A matrix L with L Lᵀ = cov for a symmetric positive semi-definite ``cov`` (singular allowed)."""
+    """A matrix L with L Lᵀ = cov for a symmetric positive semi-definite (maybe singular) cov."""
     values, vectors = np.linalg.eigh(cov)
     return vectors * np.sqrt(np.clip(values, 0.0, None))
 

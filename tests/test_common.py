@@ -1,0 +1,108 @@
+"""Shared helpers: ellipses, input checks, safe I/O, the p2 data files."""
+
+import hashlib
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+import common.paths  # noqa: E402
+import p2  # noqa: E402
+from common import draw_2d, draw_3d, io  # noqa: E402
+from common.checks import check_shape  # noqa: E402
+from common.plotting import new_3d_axes  # noqa: E402
+
+
+def covariance(rng, dim):
+    m = rng.normal(size=(dim, dim))
+    return m @ m.T + 0.1 * np.eye(dim)
+
+
+def test_draw_2d_encloses_95_percent():
+    rng = np.random.default_rng(0)
+    cov, mean = covariance(rng, 2), np.array([3.0, -1.0])
+    fig, ax = plt.subplots()
+    patch = draw_2d(ax, cov, mean)
+    samples = rng.multivariate_normal(mean, cov, 20000)
+    # The patch is the unit circle mapped into data coordinates by its patch transform.
+    inside = patch.get_path().contains_points(samples, transform=patch.get_patch_transform())
+    # Binomial sampling error of the fraction: sqrt(.95·.05/20000) ≈ 0.0015; allow 4σ.
+    assert abs(inside.mean() - 0.95) < 0.006
+    plt.close(fig)
+
+
+def test_draw_3d_ellipsoid_surface_is_at_the_95_percent_level():
+    rng = np.random.default_rng(1)
+    cov, mean = covariance(rng, 3), np.array([1.0, 2.0, 3.0])
+    fig = plt.figure()
+    ax = new_3d_axes(fig)
+    wire = draw_3d(ax, cov, mean)
+    points = np.concatenate([seg for seg in wire._segments3d])
+    d2 = np.einsum("ni,ni->n", points - mean, np.linalg.solve(cov, (points - mean).T).T)
+    from scipy.stats import chi2
+
+    np.testing.assert_allclose(d2, chi2.ppf(0.95, 3), rtol=1e-9)
+    plt.close(fig)
+
+
+def test_check_shape_names_expected_and_actual():
+    with pytest.raises(ValueError, match=r"img: expected shape \(N, 3\), got \(4, 2\)"):
+        check_shape("img", np.zeros((4, 2)), (None, 3))
+    assert check_shape("x", np.zeros((2, 5, 6)), (6,), allow_batch=True).shape == (2, 5, 6)
+
+
+def test_save_npy_refuses_to_overwrite(tmp_path):
+    path = tmp_path / "a.npy"
+    io.save_npy(path, np.arange(3))
+    with pytest.raises(FileExistsError, match="--force"):
+        io.save_npy(path, np.arange(4))
+    np.testing.assert_array_equal(np.load(path), np.arange(3))
+    io.save_npy(path, np.arange(4), force=True)
+    np.testing.assert_array_equal(np.load(path), np.arange(4))
+    assert [p.name for p in tmp_path.iterdir()] == ["a.npy"]  # no temporary left behind
+
+
+def test_failed_write_leaves_the_old_file(tmp_path):
+    path = tmp_path / "m.json"
+    path.write_text("old")
+    with pytest.raises(RuntimeError), io.atomic_path(path) as tmp:
+        tmp.write_text("half")
+        raise RuntimeError("crash")
+    assert path.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["m.json"]
+
+
+def test_update_metrics_merges(tmp_path):
+    path = tmp_path / "metrics.json"
+    io.update_metrics("p2", {"a": np.float64(1.5), "b": np.arange(2)}, path)
+    io.update_metrics("p2", {"c": 3}, path)
+    assert io.load_metrics(path) == {"p2": {"a": 1.5, "b": [0, 1], "c": 3}}
+
+
+def digest(paths):
+    return [hashlib.sha256(p.read_bytes()).hexdigest() for p in paths]
+
+
+def test_p2_data_is_byte_identical_and_kept(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(common.paths, "DATA_DIR", tmp_path)
+    p2.generate_data()
+    paths = p2.data_paths()
+    first = digest(paths)
+    states, measurements = p2.load_data()
+    assert states.shape == (99, 6) and measurements.shape == (99, 2)
+    assert states.dtype == measurements.dtype == np.float64
+    paths[1].write_bytes(b"user data")
+    p2.generate_data()
+    assert "kept" in capsys.readouterr().out
+    assert paths[1].read_bytes() == b"user data"
+    p2.generate_data(force=True)
+    assert digest(paths) == first
+
+
+def test_missing_data_names_the_command(tmp_path, monkeypatch):
+    monkeypatch.setattr(common.paths, "DATA_DIR", tmp_path)
+    with pytest.raises(FileNotFoundError, match="pset4 data"):
+        p2.load_data()

@@ -1,0 +1,200 @@
+"""Problem 2: the mono model and EKF against independent references."""
+
+import numpy as np
+import pytest
+import torch
+from filterpy.kalman import ExtendedKalmanFilter
+from scipy.stats import chi2
+
+import p2
+from common import process
+from common.kalman import run_filter
+
+Q2 = p2.Q2_solution
+
+
+def random_states(rng, n):
+    """States in front of the camera: |x|, |y| < 2 m, 1 m < z < 10 m, any velocity."""
+    x = rng.uniform(-2, 2, (n, 6))
+    x[:, 2] = rng.uniform(1, 10, n)
+    return x
+
+
+def test_model_matrices_exact():
+    dt = 0.1
+    A = np.eye(6)
+    A[0, 3] = A[1, 4] = A[2, 5] = dt
+    A[3, 3] = A[4, 4] = A[5, 5] = 0.8
+    np.testing.assert_array_equal(Q2.system_matrix(), A)
+    np.testing.assert_array_equal(Q2.process_noise_covariance(), np.diag([0, 0, 0, .05, .05, .05]))
+    np.testing.assert_array_equal(Q2.observation_noise_covariance(), np.diag([5.0, 5.0]))
+
+
+def test_observation_is_the_pinhole_projection():
+    x = np.array([0.5, -0.2, 5.0, 1, 2, 3])
+    np.testing.assert_allclose(Q2.observation(x), [320 + 500 * 0.1, 240 - 500 * 0.04])
+
+
+def test_jacobian_matches_central_differences():
+    rng = np.random.default_rng(0)
+    for x in random_states(rng, 20):
+        step = 1e-6
+        h = Q2.observation
+        numeric = np.stack([(h(x + step * e) - h(x - step * e)) / (2 * step) for e in np.eye(6)],
+                           axis=1)
+        # Central differences are exact to O(step²·h''') ~ 1e-6 px per metre here.
+        np.testing.assert_allclose(Q2.observation_state_jacobian(x), numeric, rtol=1e-6, atol=1e-5)
+
+
+def test_jacobian_matches_autograd():
+    rng = np.random.default_rng(1)
+    K = torch.tensor([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]], dtype=torch.float64)
+
+    def h(x):
+        p = K @ x[:3]
+        return p[:2] / p[2]
+
+    for x in random_states(rng, 20):
+        expected = torch.func.jacrev(h)(torch.tensor(x)).numpy()
+        np.testing.assert_allclose(Q2.observation_state_jacobian(x), expected, rtol=1e-12)
+
+
+def test_model_functions_accept_a_batch():
+    x = random_states(np.random.default_rng(2), 12).reshape(3, 4, 6)
+    assert Q2.observation(x).shape == (3, 4, 2)
+    H = Q2.observation_state_jacobian(x)
+    assert H.shape == (3, 4, 2, 6)
+    np.testing.assert_array_equal(H[1, 2], Q2.observation_state_jacobian(x[1, 2]))
+
+
+def test_simulation_statistics():
+    states, observations = Q2(np.random.default_rng(3)).simulation(2000)
+    assert states.shape == (2000, 6) and observations.shape == (2000, 2)
+    np.testing.assert_array_equal(states[0], [0.5, 0, 5, 0, 0, 0])
+    # Position increments are dt·velocity (rounding only: no noise enters the position).
+    np.testing.assert_allclose(np.diff(states[:, :3], axis=0), 0.1 * states[:-1, 3:], rtol=0,
+                               atol=1e-12)
+    # Velocity noise w_t = v_{t+1} - 0.8 v_t: sum of wᵀ(0.05 I)⁻¹w is chi²(3·1999).
+    w = states[1:, 3:] - 0.8 * states[:-1, 3:]
+    statistic, dof = np.sum(w**2) / 0.05, w.size
+    assert chi2.ppf(0.001, dof) < statistic < chi2.ppf(0.999, dof)
+    v = observations - Q2.observation(states)
+    statistic, dof = np.sum(v**2) / 5.0, v.size
+    assert chi2.ppf(0.001, dof) < statistic < chi2.ppf(0.999, dof)
+    assert abs(np.mean(v[:, 0] * v[:, 1])) < 4 * 5.0 / np.sqrt(len(v))  # uncorrelated
+
+
+def test_simulation_is_seeded():
+    a = Q2(7).simulation(50)
+    b = Q2(np.random.default_rng(7)).simulation(50)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    assert not np.array_equal(a[1], Q2(8).simulation(50)[1])
+
+
+def filterpy_ekf(observations, model=Q2):
+    ekf = ExtendedKalmanFilter(dim_x=6, dim_z=model.observation_noise_covariance().shape[0])
+    ekf.x = process.INITIAL_MEAN.copy()
+    ekf.P = process.INITIAL_COV.copy()
+    ekf.F = model.system_matrix()
+    ekf.Q = model.process_noise_covariance()
+    ekf.R = model.observation_noise_covariance()
+    out = {"means": [], "covs": []}
+    for z in observations:
+        ekf.predict()
+        ekf.update(z, model.observation_state_jacobian, model.observation)
+        out["means"].append(ekf.x.copy())
+        out["covs"].append(ekf.P.copy())
+    return np.array(out["means"]), np.array(out["covs"])
+
+
+def test_ekf_equals_filterpy_step_by_step():
+    _, observations = Q2(11).simulation(100)
+    means, covs, obs_means, obs_covs = Q2().EKF(observations[1:])
+    ref_means, ref_covs = filterpy_ekf(observations[1:])
+    assert means.shape == (99, 6) and covs.shape == (99, 6, 6)
+    assert obs_means.shape == (99, 2) and obs_covs.shape == (99, 2, 2)
+    # Same algebra in a different order (solve vs inverse): agreement to ~1e-12 relative.
+    np.testing.assert_allclose(means, ref_means, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(covs, ref_covs, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(covs, np.swapaxes(covs, -1, -2), atol=0)
+
+
+def test_batched_filter_equals_loop():
+    rng = np.random.default_rng(12)
+    x0 = process.sample_initial_states(rng, 5)
+    _, observations = process.simulate(Q2, rng, 40, x0, batch=(5,))
+    batched = Q2().EKF(observations[:, 1:])
+    for b in range(5):
+        single = Q2().EKF(observations[b, 1:])
+        for got, expected in zip(batched, single):
+            np.testing.assert_allclose(got[b], expected, rtol=1e-12, atol=1e-14)
+
+
+def test_consistency_over_monte_carlo_runs():
+    states, result = p2.monte_carlo(Q2, runs=150, seed=5)
+    nees, nis = p2.consistency(states, result)
+    # A correct filter: NIS mean 2 within sampling error and the linearisation (measured ~2.04).
+    assert abs(nis["mean"] - 2) < 0.2
+    assert nis["fraction_in_band"] >= 0.85
+    # Depth is weakly observable, so NEES runs above 6 (measured ~7); a wrong Q or R gives > 9.
+    assert nees["mean"] < 1.5 * 6
+
+
+def test_consistency_test_detects_a_wrong_noise_model():
+    class Overconfident(Q2):
+        @staticmethod
+        def observation_noise_covariance():
+            return 0.5 * np.eye(2)
+
+    rng = np.random.default_rng(6)
+    x0 = process.sample_initial_states(rng, 150)
+    states, observations = process.simulate(Q2, rng, 100, x0, batch=(150,))
+    result = run_filter(Overconfident, observations[:, 1:], process.INITIAL_MEAN,
+                        process.INITIAL_COV)
+    _, nis = p2.consistency(states[:, 1:], result)
+    assert nis["mean"] > 1.5 * 2
+
+
+def test_missing_measurement_only_predicts():
+    _, observations = Q2(13).simulation(10)
+    z = observations[1:].copy()
+    z[4] = np.nan
+    means, covs, _, _ = Q2().EKF(z)
+    A, Q = Q2.system_matrix(), Q2.process_noise_covariance()
+    np.testing.assert_allclose(means[4], A @ means[3])
+    np.testing.assert_allclose(covs[4], A @ covs[3] @ A.T + Q)
+    assert np.all(np.isfinite(means))
+
+
+def test_state_behind_the_camera_raises():
+    with pytest.raises(ValueError, match="z > 0"):
+        Q2.observation(np.array([0, 0, -1.0, 0, 0, 0]))
+    with pytest.raises(ValueError, match="z > 0"):
+        Q2.observation_state_jacobian(np.zeros(6))
+
+
+@pytest.mark.parametrize("shape", [(10,), (10, 3), (2, 3, 10, 2), (10, 2, 1)])
+def test_observations_of_the_wrong_shape_raise(shape):
+    with pytest.raises(ValueError, match=r"expected shape \(N, 2\)"):
+        Q2().EKF(np.ones(shape))
+
+
+def test_model_rejects_wrong_state_shape():
+    with pytest.raises(ValueError, match=r"expected shape \(\.\.\., 6\), got \(3,\)"):
+        Q2.observation(np.ones(3))
+
+
+@pytest.mark.parametrize("bad", [np.inf, -np.inf])
+def test_non_finite_measurement_raises(bad):
+    z = Q2(1).simulation(5)[1][1:].copy()
+    z[2, 0] = bad
+    with pytest.raises(ValueError, match="finite"):
+        Q2().EKF(z)
+
+
+def test_partly_missing_row_raises():
+    z = Q2(1).simulation(5)[1][1:].copy()
+    z[2, 1] = np.nan
+    with pytest.raises(ValueError, match="whole row of NaN"):
+        Q2().EKF(z)
