@@ -1,0 +1,121 @@
+"""A real rectified stereo pair with ground-truth disparity for problem 1: ``p1/data.npz``.
+
+The course's KITTI samples are not available, so the figures use the Middlebury 2014
+"Motorcycle" pair shipped with scikit-image (``skimage.data.stereo_motorcycle``, no
+download). scikit-image already ships it down-sampled by 4 (block means) from the
+benchmark's 2964 x 2000 to 741 x 500 pixels, its disparity scaled to match; we keep that
+size (data.npz is about 4 MB compressed). A disparity as a fraction of the width W is
+invariant to such a down-sampling only because both axes, the disparity (in pixels) and W
+are scaled by the same factor: d / W = (d / 4) / (W / 4).
+
+File format (``shared/CONVENTIONS.md``): ``left_image``, ``right_image`` (1, 3, H, W)
+float32 in [0, 1]; ``disparities`` (1, 2, H, W) float32, channel 0 the left disparity,
+channel 1 the right one, as fractions of W (d = x_left - x_right >= 0), NaN where unknown.
+"""
+
+from __future__ import annotations
+
+import io
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from common.checks import check_shape
+from common.io import atomic_path, keep_existing
+
+#: Where ``pset4 data`` writes the pair.
+DATA_PATH = Path(__file__).resolve().parent / "data.npz"
+#: The fixed timestamp of every member of the .npz archive (byte-identical reruns).
+_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+
+
+def load_motorcycle() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The Middlebury Motorcycle pair from scikit-image.
+
+    Returns ``(left (H, W, 3), right (H, W, 3))`` float32 in [0, 1] and the left
+    disparity (H, W) float32 in pixels (NaN where Middlebury has no ground truth), with
+    H, W = 500, 741: left pixel (y, x) sees right pixel (y, x - d).
+    """
+    from skimage import data
+
+    left, right, disparity = data.stereo_motorcycle()
+    return (left.astype(np.float32) / 255.0, right.astype(np.float32) / 255.0,
+            disparity.astype(np.float32))
+
+
+def forward_warp_disparity(disp_left: np.ndarray) -> np.ndarray:
+    """The right view's disparity (H, W) from the left one (H, W), both in pixels, NaN unknown.
+
+    Each left pixel (y, x) with known d lands at the right column x - d; its disparity is
+    splatted onto the two right pixel centres bracketing x - d (floor and ceil, so that a
+    slanted surface leaves no rounding holes). Where several left pixels land on one
+    right pixel, the largest disparity wins: occlusions resolve toward the nearer surface.
+
+    Unknown (NaN) in the result: right pixels that no left pixel with ground truth reaches
+    within one pixel, i.e. the regions seen by the right camera only (the strip at the
+    right border of the right image, of width about the disparity there, and the
+    background beside each foreground object that the object hides from the left camera)
+    and the right pixels whose left partners have no Middlebury ground truth. The values
+    carry up to one pixel times the local disparity gradient of error from the splat.
+    """
+    disp_left = check_shape("disp_left", disp_left, (None, None))
+    height, width = disp_left.shape
+    rows, columns = np.nonzero(np.isfinite(disp_left))
+    values = disp_left[rows, columns]
+    target = columns - values
+    best = np.full(height * width, -np.inf)
+    for column in (np.floor(target), np.ceil(target)):
+        inside = (column >= 0) & (column <= width - 1)
+        flat = rows[inside] * width + column[inside].astype(np.int64)
+        np.maximum.at(best, flat, values[inside])
+    best[~np.isfinite(best)] = np.nan
+    return best.reshape(height, width).astype(np.float32)
+
+
+def build_pair() -> dict[str, np.ndarray]:
+    """The arrays of ``p1/data.npz`` (format in the module docstring), built in memory."""
+    left, right, disp_left = load_motorcycle()
+    width = left.shape[1]
+    disp_right = forward_warp_disparity(disp_left)
+    disparities = np.stack([disp_left, disp_right])[None] / np.float32(width)
+    return {
+        "left_image": np.ascontiguousarray(left.transpose(2, 0, 1)[None]),
+        "right_image": np.ascontiguousarray(right.transpose(2, 0, 1)[None]),
+        "disparities": disparities.astype(np.float32),
+    }
+
+
+def save_npz(path: Path, arrays: dict[str, np.ndarray], force: bool = False) -> Path:
+    """Write ``arrays`` as a compressed .npz, atomically and byte-identically on reruns.
+
+    ``np.savez_compressed`` stamps each member with the current time; this writes the same
+    format with a fixed timestamp. Refuses to overwrite an existing file unless ``force``.
+    """
+    with atomic_path(path, force) as tmp, zipfile.ZipFile(tmp, "w") as archive:
+        for name, array in arrays.items():
+            buffer = io.BytesIO()
+            np.lib.format.write_array(buffer, np.asarray(array), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            archive.writestr(info, buffer.getvalue())
+    return Path(path)
+
+
+def write_data(force: bool = False, path: Path = DATA_PATH) -> Path:
+    """Build the pair and write it to ``path`` (kept if it exists, unless ``force``)."""
+    if keep_existing(path, force):
+        return Path(path)
+    print(f"  building the Middlebury Motorcycle pair (scikit-image) -> {path}", flush=True)
+    return save_npz(path, build_pair(), force=True)
+
+
+def load_pair(path: Path = DATA_PATH) -> dict[str, np.ndarray]:
+    """The arrays of ``path`` if it exists, else built in memory (nothing written)."""
+    path = Path(path)
+    if not path.exists():
+        print(f"  {path} missing (run `pset4 data`); building the pair in memory", flush=True)
+        return build_pair()
+    with np.load(path) as archive:
+        return {name: archive[name] for name in archive.files}
