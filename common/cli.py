@@ -17,6 +17,7 @@ import time
 
 #: Stage name -> module, in the handout's order.
 STAGES = {
+    "p1": "p1.pipeline",
     "p2": "p2",
 }
 #: Benchmark modules run by ``pset4 bench``.

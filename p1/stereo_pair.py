@@ -40,8 +40,9 @@ def load_motorcycle() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     from skimage import data
 
     left, right, disparity = data.stereo_motorcycle()
-    return (left.astype(np.float32) / 255.0, right.astype(np.float32) / 255.0,
-            disparity.astype(np.float32))
+    disparity = disparity.astype(np.float32)
+    disparity[~np.isfinite(disparity)] = np.nan  # scikit-image marks them inf
+    return left.astype(np.float32) / 255.0, right.astype(np.float32) / 255.0, disparity
 
 
 def forward_warp_disparity(disp_left: np.ndarray) -> np.ndarray:
