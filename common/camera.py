@@ -15,18 +15,18 @@ BASELINE = 0.2
 
 def project(points: np.ndarray) -> np.ndarray:
     """Pixel coordinates (..., 2) = (u column, v row) of camera-frame points (..., 3) in metres."""
-    z = points[..., 2]
-    return np.stack([FOCAL * points[..., 0] / z + CX, FOCAL * points[..., 1] / z + CY], axis=-1)
+    pixels = np.empty(points.shape[:-1] + (2,))
+    inverse_depth = 1.0 / points[..., 2]
+    pixels[..., 0] = FOCAL * points[..., 0] * inverse_depth + CX
+    pixels[..., 1] = FOCAL * points[..., 1] * inverse_depth + CY
+    return pixels
 
 
 def project_jacobian(points: np.ndarray) -> np.ndarray:
     """d(u, v)/d(x, y, z), shape (..., 2, 3), of ``project`` at points (..., 3)."""
-    x, y, z = points[..., 0], points[..., 1], points[..., 2]
-    zero = np.zeros_like(z)
-    return np.stack(
-        [
-            np.stack([FOCAL / z, zero, -FOCAL * x / z**2], axis=-1),
-            np.stack([zero, FOCAL / z, -FOCAL * y / z**2], axis=-1),
-        ],
-        axis=-2,
-    )
+    inverse_depth = 1.0 / points[..., 2]
+    J = np.zeros(points.shape[:-1] + (2, 3))
+    J[..., 0, 0] = J[..., 1, 1] = FOCAL * inverse_depth
+    J[..., 0, 2] = -FOCAL * points[..., 0] * inverse_depth**2
+    J[..., 1, 2] = -FOCAL * points[..., 1] * inverse_depth**2
+    return J

@@ -13,6 +13,8 @@ def check_shape(name: str, array, expected: tuple, *, allow_batch: bool = False)
     Raises ``ValueError`` naming the expected and the actual shape.
     """
     arr = np.asarray(array, dtype=float)
+    if arr.ndim == len(expected) and arr.shape == expected:
+        return arr  # the common case, checked cheaply
     n = len(expected)
     ok = arr.ndim >= n if allow_batch else arr.ndim == n
     if ok and n:
@@ -27,10 +29,8 @@ def check_shape(name: str, array, expected: tuple, *, allow_batch: bool = False)
 
 def check_in_front(name: str, points: np.ndarray) -> None:
     """Raise ``ValueError`` unless every point (..., 3+) has depth z > 0 (camera frame)."""
-    depth = points[..., 2]
-    if not np.all(depth > 0):
-        bad = np.asarray(depth).ravel()
-        worst = bad[np.argmin(bad)]
+    nearest = points[..., 2].min()
+    if not nearest > 0:  # also catches NaN
         raise ValueError(
-            f"{name}: expected every point in front of the camera (z > 0), got z = {worst:.4g}"
+            f"{name}: expected every point in front of the camera (z > 0), got z = {nearest:.4g}"
         )

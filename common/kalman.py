@@ -21,7 +21,6 @@ import numpy as np
 from scipy.stats import chi2
 
 from common.checks import check_shape
-from common.consistency import normalized_squared
 
 
 @dataclass(frozen=True)
@@ -69,6 +68,29 @@ def check_observations(observations, dim: int) -> tuple[np.ndarray, np.ndarray]:
     return z, missing
 
 
+def solve_spd(S: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Solve S X = rhs for a batch of small symmetric positive-definite S (..., m, m).
+
+    rhs (..., m, k). A Cholesky factorisation and two triangular solves, written out
+    over the (tiny) dimension m and vectorised over the batch: numpy's batched LAPACK
+    solve costs about a microsecond per 2 x 2 system, which dominated the filter step.
+    """
+    m = S.shape[-1]
+    L = [[None] * m for _ in range(m)]
+    for j in range(m):
+        L[j][j] = np.sqrt(S[..., j, j] - sum(L[j][k] ** 2 for k in range(j)))
+        for i in range(j + 1, m):
+            L[i][j] = (S[..., i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    diag = [L[i][i][..., None] for i in range(m)]
+    y = []
+    for i in range(m):
+        y.append((rhs[..., i, :] - sum(L[i][k][..., None] * y[k] for k in range(i))) / diag[i])
+    x = [None] * m
+    for i in reversed(range(m)):
+        x[i] = (y[i] - sum(L[k][i][..., None] * x[k] for k in range(i + 1, m))) / diag[i]
+    return np.stack(x, axis=-2)
+
+
 def run_filter(model, observations, mean0, cov0, gate_probability: float | None = None):
     """Filter ``observations`` (N, m) or (B, N, m) from the prior N(mean0, cov0).
 
@@ -97,6 +119,10 @@ def run_filter(model, observations, mean0, cov0, gate_probability: float | None 
     nis = np.empty(batch + (steps,))
     accepted = np.empty(batch + (steps,), dtype=bool)
     AT = A.T
+    # LAPACK's solve has the lower call overhead for a few systems, solve_spd the lower
+    # cost per system for many.
+    solve = solve_spd if int(np.prod(batch)) > 32 else np.linalg.solve
+    any_missing = bool(missing.any())
     for t in range(steps):
         mean = mean @ AT
         cov = A @ cov @ AT + Q
@@ -105,20 +131,30 @@ def run_filter(model, observations, mean0, cov0, gate_probability: float | None 
         PHt = cov @ np.swapaxes(H, -1, -2)
         S = H @ PHt + R
         S = 0.5 * (S + np.swapaxes(S, -1, -2))
-        residual = np.where(missing[..., t, None], 0.0, z[..., t, :] - z_hat)
-        # K = P Hᵀ S⁻¹ = (S⁻¹ H P)ᵀ since S and P are symmetric.
-        gain = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, -1, -2)), -1, -2)
-        step_nis = normalized_squared(residual, S)
-        use = ~missing[..., t] & (step_nis <= threshold)
+        residual = z[..., t, :] - z_hat
+        if any_missing:
+            residual = np.where(missing[..., t, None], 0.0, residual)
+        # One solve gives the gain K = P Hᵀ S⁻¹ = (S⁻¹ H P)ᵀ and S⁻¹ r for the NIS.
+        solved = solve(S, np.concatenate([np.swapaxes(PHt, -1, -2), residual[..., None]], -1))
+        gain = np.swapaxes(solved[..., :n], -1, -2)
+        step_nis = (residual * solved[..., n]).sum(axis=-1)
+        use = step_nis <= threshold
+        if any_missing:
+            use &= ~missing[..., t]
         I_KH = identity - gain @ H
         cov_post = I_KH @ cov @ np.swapaxes(I_KH, -1, -2) + gain @ R @ np.swapaxes(gain, -1, -2)
-        mean = np.where(use[..., None], mean + (gain @ residual[..., None])[..., 0], mean)
-        cov = np.where(use[..., None, None], cov_post, cov)
+        mean_post = mean + (gain @ residual[..., None])[..., 0]
+        if use.all():
+            mean, cov = mean_post, cov_post
+        else:
+            mean = np.where(use[..., None], mean_post, mean)
+            cov = np.where(use[..., None, None], cov_post, cov)
 
         means[..., t, :] = mean
         covs[..., t, :, :] = cov
         obs_means[..., t, :] = z_hat
         obs_covs[..., t, :, :] = S
-        nis[..., t] = np.where(missing[..., t], np.nan, step_nis)
+        nis[..., t] = step_nis
         accepted[..., t] = use
+    nis[missing] = np.nan
     return FilterResult(means, covs, obs_means, obs_covs, nis, accepted)

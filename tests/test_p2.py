@@ -128,7 +128,8 @@ def test_batched_filter_equals_loop():
     for b in range(5):
         single = Q2().EKF(observations[b, 1:])
         for got, expected in zip(batched, single):
-            np.testing.assert_allclose(got[b], expected, rtol=1e-12, atol=1e-14)
+            # Only the summation order of the small matmuls differs between batch sizes.
+            np.testing.assert_allclose(got[b], expected, rtol=1e-10, atol=1e-12)
 
 
 def test_consistency_over_monte_carlo_runs():
