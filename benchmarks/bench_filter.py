@@ -66,7 +66,8 @@ def run(fast: bool = False):
     ]
     lines = [f"EKF of problem 2, {steps} steps per trajectory (median of {repeats} repeats)",
              f"{'filter':32s} {'workload':18s} {'µs/step':>10s} {'speed-up':>9s}"]
-    lines += [f"{name:32s} {work:18s} {1e6 * t:10.2f} {ratio:8.1f}x" for name, work, t, ratio in rows]
+    lines += [f"{name:32s} {work:18s} {1e6 * seconds:10.2f} {ratio:8.1f}x"
+              for name, work, seconds, ratio in rows]
     return "\n".join(lines), numbers
 
 

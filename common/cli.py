@@ -71,11 +71,19 @@ def cmd_bench(args) -> None:
         update_metrics("bench", {module_name.rsplit(".", 1)[-1]: numbers})
 
 
+def cmd_zip(args) -> None:
+    from common.autograder import cmd_zip as build
+
+    build(args)
+
+
 #: Extra commands (name -> (function, help)); the report and the zip register here.
-EXTRA_COMMANDS: dict = {}
+EXTRA_COMMANDS: dict = {
+    "zip": (cmd_zip, "write outputs/autograder.zip with the code for the course's autograder"),
+}
 
 #: The steps of ``pset4 all``, in order.
-ALL_STEPS = ["data", "train", "figures", "bench"]
+ALL_STEPS = ["data", "train", "figures", "bench", "zip"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -119,7 +127,7 @@ def main(argv=None) -> int:
     args.fast = args.fast or fast_mode()
     try:
         args.function(args)
-    except FileExistsError as error:
+    except (FileExistsError, FileNotFoundError) as error:
         _say(f"error: {error}")
         return 2
     return 0

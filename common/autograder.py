@@ -1,0 +1,39 @@
+"""``pset4 zip``: the code the course's autograder expects, at the top level of one archive."""
+
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+
+from common.io import atomic_path
+from common.paths import OUTPUT_DIR, REPO_ROOT
+
+#: Top-level modules and the packages whose Python files go in the archive.
+MODULES = ("p2.py", "p3.py", "p4.py")
+PACKAGES = ("p1", "common")
+
+
+def autograder_files(root: Path = REPO_ROOT) -> list[str]:
+    """Archive names (relative paths) of the autograder's files: code only, no data or caches."""
+    names = [name for name in MODULES if (root / name).is_file()]
+    for package in PACKAGES:
+        names += sorted(p.relative_to(root).as_posix() for p in (root / package).glob("*.py"))
+    return names
+
+
+def build_zip(path: Path = OUTPUT_DIR / "autograder.zip", root: Path = REPO_ROOT) -> Path:
+    """Write the autograder archive atomically (replacing an earlier one) and return its path."""
+    names = autograder_files(root)
+    missing = [m for m in MODULES if m not in names]
+    if missing:
+        raise FileNotFoundError(f"autograder zip: expected {', '.join(MODULES)}, missing {missing}")
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as archive:
+        for name in names:
+            archive.write(root / name, name)
+    return Path(path)
+
+
+def cmd_zip(args) -> None:
+    """The ``pset4 zip`` command."""
+    path = build_zip()
+    print(f"[pset4] autograder archive: {path} ({len(autograder_files())} files)", flush=True)
