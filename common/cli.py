@@ -22,6 +22,7 @@ STAGES = {
 }
 #: Benchmark modules run by ``pset4 bench``.
 BENCHMARKS = [
+    "benchmarks.bench_sampler",
     "benchmarks.bench_filter",
 ]
 
