@@ -32,8 +32,3 @@ def build_zip(path: Path = OUTPUT_DIR / "autograder.zip", root: Path = REPO_ROOT
             archive.write(root / name, name)
     return Path(path)
 
-
-def cmd_zip(args) -> None:
-    """The ``pset4 zip`` command."""
-    path = build_zip()
-    print(f"[pset4] autograder archive: {path} ({len(autograder_files())} files)", flush=True)

@@ -73,18 +73,25 @@ def cmd_bench(args) -> None:
 
 
 def cmd_zip(args) -> None:
-    from common.autograder import cmd_zip as build
+    from common.autograder import build_zip
 
-    build(args)
+    _say(f"autograder archive: {build_zip()}")
+
+
+def cmd_report(args) -> None:
+    from common.report import build_report
+
+    _say(f"report: {build_report()}")
 
 
 #: Extra commands (name -> (function, help)); the report and the zip register here.
 EXTRA_COMMANDS: dict = {
+    "report": (cmd_report, "build outputs/pset4_report.pdf with every figure and written answer"),
     "zip": (cmd_zip, "write outputs/autograder.zip with the code for the course's autograder"),
 }
 
 #: The steps of ``pset4 all``, in order.
-ALL_STEPS = ["data", "train", "figures", "bench", "zip"]
+ALL_STEPS = ["data", "train", "figures", "bench", "report", "zip"]
 
 
 def build_parser() -> argparse.ArgumentParser:

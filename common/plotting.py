@@ -53,7 +53,11 @@ def draw_3d(ax, covariance, mean, resolution: int = 16, **style):
 
 def new_3d_axes(fig, position=111):
     """A 3D axes in the camera frame, labelled in metres."""
+    from matplotlib.ticker import MaxNLocator
+
     ax = fig.add_subplot(position, projection="3d")
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+        axis.set_major_locator(MaxNLocator(5))
     ax.set_xlabel("x (m, right)")
     ax.set_ylabel("y (m, down)")
     ax.set_zlabel("z (m, forward)")

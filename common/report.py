@@ -1,0 +1,65 @@
+"""``pset4 report``: the PDF with every figure and written answer, built with Typst.
+
+The template ``report/pset4_report.typ`` reads ``metrics.json`` and the figures of
+this run, so a rerun updates every quoted number. Typst only reads files under its
+root, so the template is compiled from a copy placed in ``outputs/``.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from common.io import atomic_path, load_metrics
+from common.paths import FIGURE_DIR, METRICS_PATH, OUTPUT_DIR, REPO_ROOT
+
+TEMPLATE = REPO_ROOT / "report" / "pset4_report.typ"
+REPORT_PATH = OUTPUT_DIR / "pset4_report.pdf"
+#: Metric sections the report quotes, and the command that writes each.
+SECTIONS = {"p1": "pset4 figures", "p1_depth": "pset4 figures", "p2": "pset4 figures",
+            "p3": "pset4 figures", "p4": "pset4 train && pset4 figures"}
+
+
+def figures_in_template(template: Path = TEMPLATE) -> list[str]:
+    """The figure names (without .png) that the template shows."""
+    import re
+
+    return sorted(set(re.findall(r'fig\("([^"]+)"', template.read_text())))
+
+
+def outlier_code() -> str:
+    """The source of problem 4's outlier rejection, for the report (4d asks for it)."""
+    import inspect
+
+    import p4
+
+    return "\n\n".join(inspect.getsource(obj) for obj in p4.REPORTED_CODE)
+
+
+def check_inputs(template: Path = TEMPLATE) -> None:
+    """Raise ``FileNotFoundError`` naming the command that makes whatever is missing."""
+    metrics = load_metrics(METRICS_PATH)
+    missing = [f"metrics section '{s}' (run `{cmd}`)" for s, cmd in SECTIONS.items()
+               if s not in metrics]
+    missing += [f"{FIGURE_DIR / name}.png (run `pset4 figures`)"
+                for name in figures_in_template(template)
+                if not (FIGURE_DIR / f"{name}.png").exists()]
+    if missing:
+        raise FileNotFoundError("the report needs: " + "; ".join(missing))
+
+
+def build_report(output: Path = REPORT_PATH, template: Path = TEMPLATE) -> Path:
+    """Compile the report to ``output`` (atomically) and return its path."""
+    import typst
+
+    check_inputs(template)
+    source = OUTPUT_DIR / template.name
+    shutil.copyfile(template, source)
+    try:
+        with atomic_path(output) as tmp:
+            typst.compile(str(source), output=str(tmp), root=str(OUTPUT_DIR),
+                          sys_inputs={"outlier_code": outlier_code()})
+    finally:
+        source.unlink()
+    return Path(output)
+
