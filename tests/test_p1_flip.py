@@ -1,0 +1,132 @@
+"""StereoRandomFlip: mirror AND swap, an involution, a valid stereo pair, p = 0.5.
+
+References: numpy's [..., ::-1] mirror, PIL pixel arrays, the real Middlebury pair.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from p1.problems import StereoRandomFlip, generate_image_left, generate_image_right
+from p1.stereo_pair import build_pair
+
+
+@lru_cache(maxsize=1)
+def _real_pair():
+    arrays = build_pair()
+    disparities = torch.from_numpy(arrays["disparities"])
+    known = torch.isfinite(disparities)
+    disparities = torch.where(known, disparities, torch.zeros_like(disparities))
+    return (torch.from_numpy(arrays["left_image"]), torch.from_numpy(arrays["right_image"]),
+            disparities[:, :1], disparities[:, 1:], known[:, :1], known[:, 1:])
+
+
+def _images(shape, seed=0):
+    generator = torch.Generator().manual_seed(seed)
+    return torch.rand(shape, generator=generator), torch.rand(shape, generator=generator)
+
+
+@pytest.mark.parametrize("shape", [(3, 4, 6), (2, 3, 4, 6)])
+def test_flip_mirrors_and_swaps_tensors(shape):
+    left, right = _images(shape)
+    new_left, new_right = StereoRandomFlip._flip(left, right)
+    np.testing.assert_array_equal(new_left.numpy(), right.numpy()[..., ::-1])
+    np.testing.assert_array_equal(new_right.numpy(), left.numpy()[..., ::-1])
+
+
+@pytest.mark.parametrize("shape", [(3, 4, 6), (2, 3, 4, 6)])
+def test_flipping_twice_gives_the_original_pair(shape):
+    left, right = _images(shape, seed=1)
+    flip = StereoRandomFlip(probability=1.0)
+    once = flip({"left_image": left, "right_image": right})
+    twice = flip(once)
+    assert torch.equal(twice["left_image"], left) and torch.equal(twice["right_image"], right)
+    assert not torch.equal(once["left_image"], left)
+
+
+def test_flip_of_pil_images():
+    generator = np.random.default_rng(2)
+    left = Image.fromarray(generator.integers(0, 256, (4, 6, 3), dtype=np.uint8))
+    right = Image.fromarray(generator.integers(0, 256, (4, 6, 3), dtype=np.uint8))
+    new_left, new_right = StereoRandomFlip._flip(left, right)
+    assert isinstance(new_left, Image.Image)
+    np.testing.assert_array_equal(np.asarray(new_left), np.asarray(right)[:, ::-1])
+    np.testing.assert_array_equal(np.asarray(new_right), np.asarray(left)[:, ::-1])
+    back_left, back_right = StereoRandomFlip._flip(new_left, new_right)
+    np.testing.assert_array_equal(np.asarray(back_left), np.asarray(left))
+    np.testing.assert_array_equal(np.asarray(back_right), np.asarray(right))
+
+
+def test_about_half_of_many_calls_flip():
+    left, right = _images((1, 2, 3))
+    datum = {"left_image": left, "right_image": right, "name": "pair"}
+    flip = StereoRandomFlip(generator=torch.Generator().manual_seed(3))
+    calls = 2000
+    flipped = 0
+    for _ in range(calls):
+        out = flip(datum)
+        if out is datum:
+            continue
+        flipped += 1
+        assert out["name"] == "pair" and torch.equal(out["left_image"], torch.flip(right, (-1,)))
+    # Binomial(2000, 0.5): standard deviation 22.4; the bound is 4.5 of them.
+    assert abs(flipped - calls / 2) < 100
+    assert datum["left_image"] is left  # the input is never modified
+
+
+def test_disparities_are_flipped_and_swapped_with_the_images():
+    left, right = _images((3, 4, 6))
+    disp_left, disp_right = _images((1, 4, 6), seed=4)
+    out = StereoRandomFlip(probability=1.0)({"left_image": left, "right_image": right,
+                                             "left_disparity": disp_left,
+                                             "right_disparity": disp_right})
+    np.testing.assert_array_equal(out["left_disparity"].numpy(), disp_right.numpy()[..., ::-1])
+    np.testing.assert_array_equal(out["right_disparity"].numpy(), disp_left.numpy()[..., ::-1])
+
+
+def test_flipped_synthesis_is_the_mirrored_synthesis():
+    """For any pair: the new right view rebuilt from the new left with the mirrored
+    disparity equals the mirror of the old left view rebuilt from the old right."""
+    left, right = _images((2, 3, 5, 17), seed=5)
+    disp_left = 0.3 * torch.rand((2, 1, 5, 17), generator=torch.Generator().manual_seed(6))
+    new_left, new_right = StereoRandomFlip._flip(left, right)
+    new_disp_left, new_disp_right = StereoRandomFlip._flip(disp_left, disp_left)
+    rebuilt = generate_image_right(new_left, new_disp_right)
+    torch.testing.assert_close(rebuilt, torch.flip(generate_image_left(right, disp_left), (-1,)),
+                               rtol=0, atol=1e-5)
+
+
+def _masked_l1(estimate, target, mask):
+    return float((estimate - target).abs().mean(1, keepdim=True)[mask].mean())
+
+
+def test_flipped_real_pair_is_still_a_valid_stereo_pair():
+    left, right, disp_left, disp_right, known_left, _ = _real_pair()
+    flip = StereoRandomFlip(probability=1.0)
+    out = flip({"left_image": left, "right_image": right,
+                "left_disparity": disp_left, "right_disparity": disp_right})
+    known = torch.flip(known_left, (-1,))  # where the new right disparity is known
+    rebuilt = generate_image_right(out["left_image"], out["right_disparity"])
+    valid = _masked_l1(rebuilt, out["right_image"], known)
+    # Mirroring without swapping breaks the pair: d = x_left - x_right changes sign.
+    wrong_left, wrong_right = torch.flip(left, (-1,)), torch.flip(right, (-1,))
+    wrong = _masked_l1(generate_image_right(wrong_left, out["right_disparity"]), wrong_right,
+                       known)
+    unwarped = _masked_l1(out["left_image"], out["right_image"], known)
+    # Measured: valid 0.045, unwarped 0.152, mirrored-only 0.19.
+    assert valid < 0.4 * unwarped and valid < 0.4 * wrong
+
+
+def test_bad_input():
+    flip = StereoRandomFlip(probability=1.0)
+    with pytest.raises(ValueError, match="left_image"):
+        flip({"left": torch.zeros(3, 2, 2)})
+    with pytest.raises(ValueError, match="PIL"):
+        StereoRandomFlip._flip(np.zeros((3, 2, 2)), np.zeros((3, 2, 2)))
+    with pytest.raises(ValueError, match="probability"):
+        StereoRandomFlip(probability=1.5)
