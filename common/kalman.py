@@ -123,6 +123,7 @@ def run_filter(model, observations, mean0, cov0, gate_probability: float | None 
     # cost per system for many.
     solve = solve_spd if int(np.prod(batch)) > 32 else np.linalg.solve
     any_missing = bool(missing.any())
+    always_update = gate_probability is None and not any_missing
     for t in range(steps):
         mean = mean @ AT
         cov = A @ cov @ AT + Q
@@ -130,7 +131,6 @@ def run_filter(model, observations, mean0, cov0, gate_probability: float | None 
         H = model.observation_state_jacobian(mean)
         PHt = cov @ np.swapaxes(H, -1, -2)
         S = H @ PHt + R
-        S = 0.5 * (S + np.swapaxes(S, -1, -2))
         residual = z[..., t, :] - z_hat
         if any_missing:
             residual = np.where(missing[..., t, None], 0.0, residual)
@@ -144,7 +144,7 @@ def run_filter(model, observations, mean0, cov0, gate_probability: float | None 
         I_KH = identity - gain @ H
         cov_post = I_KH @ cov @ np.swapaxes(I_KH, -1, -2) + gain @ R @ np.swapaxes(gain, -1, -2)
         mean_post = mean + (gain @ residual[..., None])[..., 0]
-        if use.all():
+        if always_update or use.all():
             mean, cov = mean_post, cov_post
         else:
             mean = np.where(use[..., None], mean_post, mean)
