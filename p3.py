@@ -1,0 +1,521 @@
+"""Problem 3: the extended Kalman filter with a calibrated, perfectly parallel stereo camera.
+
+The measurement is z = (u_L, v_L, d_L) in pixels: the fly's pixel in the left image and
+its disparity d_L = u_L - u_R = f b / z > 0 (b = 0.2 m, the right camera at +b along x;
+states in the left camera's frame: x right, y down, z forward, metres). The process and
+the filter loop are those of problem 2; :class:`Q3_solution` overrides only the model.
+Run ``pset4 data`` then ``pset4 figures`` (or ``python p3.py``) for the figures and metrics.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common import process
+from common.camera import BASELINE, FOCAL, project, project_jacobian
+from common.checks import check_in_front, check_shape
+from common.kalman import run_filter
+from common.paths import DATA_DIR, FIGURE_DIR
+from p2 import PIXEL_VARIANCE, Q2_solution
+
+#: Steps simulated for the data set and the Monte Carlo runs (t = 0..99).
+STEPS = 100
+#: Seeds: the committed-format data set, the Monte Carlo trajectories, the particle filter.
+DATA_SEED = 3004
+MONTE_CARLO_SEED = 3100
+PARTICLE_SEED = 3200
+#: Full configuration: EKF Monte Carlo runs; particle-filter runs (a subset) and particles.
+MONTE_CARLO_RUNS = 200
+PARTICLE_RUNS = 32
+#: Runs with a second particle-filter replica (the particle filter's own Monte Carlo error).
+CHECK_RUNS = 8
+FAST_CHECK_RUNS = 2
+PARTICLES = 20_000
+#: The fast configuration (CI, notebooks).
+FAST_MONTE_CARLO_RUNS = 100
+FAST_PARTICLE_RUNS = 4
+FAST_PARTICLES = 2_000
+STATE_NAMES = ("x", "y", "z", "vx", "vy", "vz")
+STATE_FILE = "Q3D_state.npy"
+MEASUREMENT_FILE = "Q3D_measurement.npy"
+
+#: (u_L, v_L, u_R, v_R) -> (u_L, v_L, d_L = u_L - u_R): the linear map behind R.
+STEREO_SELECTION = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [1.0, 0.0, -1.0, 0.0]])
+#: (u_L, v_L, d_L) -> right-image pixel (u_R, v_R) = (u_L - d_L, v_L).
+RIGHT_IMAGE_MAP = np.array([[1.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+# --------------------------------------------------------------------------- the model
+
+
+def stereo_noise_covariance(pixel_variance: float = PIXEL_VARIANCE) -> np.ndarray:
+    """R (3, 3) px² of (u_L, v_L, d_L) for independent noise of ``pixel_variance`` on each pixel.
+
+    With M = ``STEREO_SELECTION`` and Cov(u_L, v_L, u_R, v_R) = σ² I4, R = σ² M Mᵀ =
+    σ² [[1, 0, 1], [0, 1, 0], [1, 0, 2]]: u_L and d_L share the noise of u_L.
+    """
+    return pixel_variance * STEREO_SELECTION @ STEREO_SELECTION.T
+
+
+def stereo_project(points: np.ndarray) -> np.ndarray:
+    """(u_L, v_L, d_L) pixels (..., 3) of left-camera-frame points (..., 3) in metres, z > 0.
+
+    d_L = u_L - u_R = f b / z: the right camera sees the point at x - b.
+    """
+    disparity = FOCAL * BASELINE / points[..., 2]
+    return np.concatenate([project(points), disparity[..., None]], axis=-1)
+
+
+def stereo_project_jacobian(points: np.ndarray) -> np.ndarray:
+    """d(u_L, v_L, d_L)/d(x, y, z), shape (..., 3, 3); the last row is (0, 0, -f b / z²)."""
+    z = points[..., 2]
+    zero = np.zeros_like(z)
+    disparity_row = np.stack([zero, zero, -FOCAL * BASELINE / z**2], axis=-1)
+    return np.concatenate([project_jacobian(points), disparity_row[..., None, :]], axis=-2)
+
+
+def to_right_image(mean, cov=None):
+    """Map stereo measurement means (..., 3) and covariances (..., 3, 3) to the right image.
+
+    z_R = (u_R, v_R) = (u_L - d_L, v_L) = M z with M = ``RIGHT_IMAGE_MAP`` (2, 3); the
+    covariance maps as M S Mᵀ (exact: the map is linear). Returns ``mean_R (..., 2)`` and,
+    when ``cov`` is given, ``(mean_R, cov_R (..., 2, 2))``.
+    """
+    mean = check_shape("mean", mean, (3,), allow_batch=True)
+    mean_right = mean @ RIGHT_IMAGE_MAP.T
+    if cov is None:
+        return mean_right
+    cov = check_shape("cov", cov, (3, 3), allow_batch=True)
+    return mean_right, RIGHT_IMAGE_MAP @ cov @ RIGHT_IMAGE_MAP.T
+
+
+def in_front(states: np.ndarray) -> np.ndarray:
+    """Mask (...) of states (..., 6) in front of the camera (z > 0), where h is defined."""
+    return states[..., 2] > 0
+
+
+class Q3_solution(Q2_solution):
+    """The stereo fly tracker: problem 2's filter with the measurement z = (u_L, v_L, d_L)."""
+
+    @staticmethod
+    def observation_noise_covariance() -> np.ndarray:
+        """R (3, 3) = [[5, 0, 5], [0, 5, 0], [5, 0, 10]] px².
+
+        u_L, v_L, u_R, v_R carry independent noise n of variance σ² = 5. Then
+        u_L = ū_L + n_uL, v_L = v̄_L + n_vL and d_L = u_L - u_R = d̄_L + n_uL - n_uR, so
+        Var(d_L) = 2σ² = 10, Cov(u_L, d_L) = Var(n_uL) = 5, and v_L is independent of
+        both (v_R is not used: with parallel cameras v_R = v_L carries no new geometry).
+        """
+        return stereo_noise_covariance(PIXEL_VARIANCE)
+
+    @staticmethod
+    def observation(x) -> np.ndarray:
+        """h(x) = (u_L, v_L, d_L) = (f x/z + c_x, f y/z + c_y, f b/z) px, shape (..., 3)."""
+        x = check_shape("x", x, (6,), allow_batch=True)
+        check_in_front("x", x)
+        return stereo_project(x[..., :3])
+
+    @staticmethod
+    def observation_state_jacobian(x) -> np.ndarray:
+        """H = dh/dx (..., 3, 6): problem 2's two rows and (0, 0, -f b/z², 0, 0, 0)."""
+        x = check_shape("x", x, (6,), allow_batch=True)
+        check_in_front("x", x)
+        H = np.zeros(x.shape[:-1] + (3, 6))
+        H[..., :3] = stereo_project_jacobian(x[..., :3])
+        return H
+
+
+# --------------------------------------------------------------------------- data
+
+
+def simulate_data_set(seed: int = DATA_SEED) -> tuple[np.ndarray, np.ndarray]:
+    """The data set of 3d: ``Q3_solution(seed).simulation(100)`` without row t = 0.
+
+    Returns ``(states (99, 6), measurements (99, 3))`` for t = 1..99.
+    """
+    states, measurements = Q3_solution(seed).simulation(STEPS)
+    return states[1:], measurements[1:]
+
+
+def generate_data(force: bool = False, fast: bool = False, directory=DATA_DIR) -> None:
+    """Write ``Q3D_state.npy`` (99, 6) and ``Q3D_measurement.npy`` (99, 3) into ``directory``.
+
+    Deterministic (seed ``DATA_SEED``), so a rerun writes identical bytes; existing files
+    are kept unless ``force``; the writes are atomic. ``fast`` changes nothing (it is small).
+    """
+    from pathlib import Path
+
+    from common.io import keep_existing, save_npy
+
+    directory = Path(directory)
+    paths = (directory / STATE_FILE, directory / MEASUREMENT_FILE)
+    if all(keep_existing(path, force) for path in paths):
+        return
+    states, measurements = simulate_data_set()
+    for path, array in zip(paths, (states, measurements)):
+        if force or not path.exists():
+            save_npy(path, array, force=force)
+            print(f"  wrote {path} {array.shape}", flush=True)
+
+
+def load_data(directory=DATA_DIR) -> tuple[np.ndarray, np.ndarray]:
+    """Read ``(states (99, 6), measurements (99, 3))`` of 3d; raise if ``pset4 data`` is due."""
+    from pathlib import Path
+
+    directory = Path(directory)
+    paths = (directory / STATE_FILE, directory / MEASUREMENT_FILE)
+    missing = [str(p) for p in paths if not p.exists()]
+    if missing:
+        raise FileNotFoundError(f"{', '.join(missing)} missing: run `pset4 data` first")
+    states = check_shape("Q3D states", np.load(paths[0]), (None, 6))
+    measurements = check_shape("Q3D measurements", np.load(paths[1]), (len(states), 3))
+    return states, measurements
+
+
+# --------------------------------------------------------------------------- Monte Carlo
+
+
+def simulate_runs(runs: int, seed: int = MONTE_CARLO_SEED, steps: int = STEPS):
+    """Simulate ``runs`` stereo trajectories from x_0 ~ N(INITIAL_MEAN, INITIAL_COV).
+
+    Returns ``(states (runs, steps-1, 6), measurements (runs, steps-1, 3))`` of t = 1..steps-1.
+    The mono problem's measurements of the same runs are ``measurements[..., :2]`` (the
+    left image): noise of covariance diag(5, 5), the same draws the stereo filter sees.
+    """
+    rng = np.random.default_rng(seed)
+    initial = process.sample_initial_states(rng, runs)
+    states, measurements = process.simulate(Q3_solution(), rng, steps, initial, batch=(runs,))
+    return states[:, 1:], measurements[:, 1:]
+
+
+def run_ekfs(measurements):
+    """Mono and stereo EKF on the same stereo measurements (..., N, 3): ``(mono, stereo)``.
+
+    Both are :class:`common.kalman.FilterResult`; mono sees only (u_L, v_L).
+    """
+    mean0, cov0 = process.INITIAL_MEAN, process.INITIAL_COV
+    stereo = run_filter(Q3_solution(), measurements, mean0, cov0)
+    mono = run_filter(Q2_solution(), measurements[..., :2], mean0, cov0)
+    return mono, stereo
+
+
+def run_particle_filters(measurements, particles: int, seed: int = PARTICLE_SEED,
+                         replica: int = 0, progress: bool = True):
+    """Bootstrap particle filters, mono and stereo, on measurements (B, N, 3): ``(mono, stereo)``.
+
+    Both are :class:`common.particle.ParticleResult`. ``replica`` k > 0 gives filters
+    statistically independent of replica 0 (other streams of the same ``seed``), to
+    measure the particle filter's own Monte Carlo error.
+    """
+    from common.particle import bootstrap_filter
+
+    mean0, cov0 = process.INITIAL_MEAN, process.INITIAL_COV
+    seeds = np.random.SeedSequence([seed, replica]).spawn(2)
+    mono = bootstrap_filter(Q2_solution(), measurements[..., :2], mean0, cov0, particles,
+                            seed=seeds[0], support=in_front, progress=progress)
+    stereo = bootstrap_filter(Q3_solution(), measurements, mean0, cov0, particles,
+                              seed=seeds[1], support=in_front, progress=progress)
+    return mono, stereo
+
+
+def particle_filter_variance(first, second) -> np.ndarray:
+    """Monte Carlo variance of a particle filter's mean, per axis (6,), from two replicas.
+
+    ``first``, ``second``: means (runs, N, 6) of independent replicas on the same data.
+    Each replica's mean is the posterior mean plus an independent error of variance V,
+    so E[(a - b)²] = 2 V; returns mean((a - b)²) / 2 over runs and steps. A filter's MSE
+    against the truth is then the optimal (posterior-mean) MSE plus V.
+    """
+    return np.mean((first - second) ** 2, axis=(0, 1)) / 2.0
+
+
+def rmse(states: np.ndarray, means: np.ndarray, axis=(0, 1)) -> np.ndarray:
+    """Root-mean-square error of ``means`` against ``states`` (runs, N, 6), per state axis.
+
+    ``axis=(0, 1)`` averages over runs and steps -> (6,); ``axis=0`` over runs -> (N, 6).
+    """
+    return np.sqrt(np.mean((means - states) ** 2, axis=axis))
+
+
+def posterior_std(covs: np.ndarray) -> np.ndarray:
+    """Standard deviations sqrt(diag P) (..., 6) of covariances (..., 6, 6)."""
+    return np.sqrt(np.diagonal(covs, axis1=-2, axis2=-1))
+
+
+def per_axis(values) -> dict:
+    """{"x": .., "y": .., "z": .., "vx": .., "vy": .., "vz": ..} of a (6,) array."""
+    return {name: float(v) for name, v in zip(STATE_NAMES, values)}
+
+
+def consistency(states, result):
+    """NEES (n-D) and NIS (m-D) summaries (:func:`common.consistency.consistency_summary`)."""
+    from common.consistency import consistency_summary, normalized_squared
+
+    nees = normalized_squared(result.means - states, result.covs)
+    nis_dim = result.predicted_obs_means.shape[-1]
+    return consistency_summary(nees, states.shape[-1]), consistency_summary(result.nis, nis_dim)
+
+
+def _summary_metrics(summary: dict) -> dict:
+    return {key: summary[key] for key in ("mean", "fraction_in_band", "band", "dim", "runs")}
+
+
+# --------------------------------------------------------------------------- figures
+
+
+def _image_limits(*pixel_sets, margin: float = 25.0):
+    points = np.concatenate([np.asarray(p).reshape(-1, 2) for p in pixel_sets])
+    lo, hi = points.min(axis=0) - margin, points.max(axis=0) + margin
+    return lo, hi
+
+
+def figure_predicted_measurements(measurements, obs_means, obs_covs):
+    """3d: predicted measurements with 95 % ellipses over the measurements, left and right image."""
+    import matplotlib.pyplot as plt
+
+    from common.plotting import draw_2d, plot_image_measurements
+
+    left_mean, left_cov = obs_means[:, :2], obs_covs[:, :2, :2]
+    right_mean, right_cov = to_right_image(obs_means, obs_covs)
+    left_meas, right_meas = measurements[:, :2], to_right_image(measurements)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.2), constrained_layout=True)
+    panels = [("left image", left_meas, left_mean, left_cov),
+              ("right image", right_meas, right_mean, right_cov)]
+    spans = [np.subtract(*_image_limits(p[1], p[2])[::-1]) for p in panels]
+    span = np.max(spans, axis=0)
+    for ax, (title, meas, mean, cov) in zip(axes, panels):
+        lo, hi = _image_limits(meas, mean)
+        centre = (lo + hi) / 2
+        plot_image_measurements(ax, meas, label="measurements z (t = 1..99)", s=10,
+                                color="tab:blue", zorder=3)
+        ax.plot(mean[:, 0], mean[:, 1], ".-", color="tab:red", ms=3, lw=0.6,
+                label="predicted measurement h(x̂⁻)")
+        for k in range(len(mean)):
+            draw_2d(ax, cov[k], mean[k], label="95 % ellipse of S" if k == 0 else None)
+        ax.annotate("t = 1: from the prior P0", mean[0], xytext=(8, -8),
+                    textcoords="offset points", fontsize="small", color="tab:red")
+        ax.set_xlim(centre[0] - span[0] / 2, centre[0] + span[0] / 2)
+        ax.set_ylim(centre[1] + span[1] / 2, centre[1] - span[1] / 2)  # v (row) points down
+        ax.set_aspect("equal")
+        ax.set_xlabel("u (px, column)")
+        ax.set_ylabel("v (px, row)")
+        ax.set_title(f"{title} (zoomed; full image 640 x 480 px)")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize="small")
+    fig.suptitle("3d: stereo EKF, predicted measurements with 95 % ellipses over the measurements")
+    return fig
+
+
+def figure_estimated_positions(states, means, covs, every: int = 3):
+    """3d: estimated positions with 95 % ellipsoids (every ``every``-th step) over the truth.
+
+    Left a 3D view (y, pointing down, drawn downwards); right the top view x-z with the
+    95 % ellipses of the (x, z) marginals, where the depth uncertainty shows best.
+    """
+    import matplotlib.pyplot as plt
+
+    from common.plotting import draw_2d, draw_3d, new_3d_axes, plot_trajectory_3d, set_equal_3d
+
+    fig = plt.figure(figsize=(14, 6.5), constrained_layout=True)
+    ax = new_3d_axes(fig, 121)
+    plot_trajectory_3d(ax, states[:, :3], color="black", lw=1.5)
+    ax.plot(means[:, 0], means[:, 1], means[:, 2], ".-", color="tab:blue", ms=3, lw=0.8,
+            label="EKF estimate")
+    for k in range(0, len(means), every):
+        draw_3d(ax, covs[k, :3, :3], means[k], label="95 % ellipsoid" if k == 0 else None)
+    set_equal_3d(ax, states[:, :3], means[:, :3])
+    ax.view_init(elev=25, azim=-60, vertical_axis="y")
+    ax.invert_yaxis()  # y points down in the camera frame
+    ax.legend(loc="upper left", fontsize="small")
+    ax.set_title(f"3D view, 95 % ellipsoids every {every} steps")
+
+    top = fig.add_subplot(122)
+    top.plot(states[:, 0], states[:, 2], color="black", lw=1.5, label="true trajectory")
+    top.plot(states[0, 0], states[0, 2], "o", color="black", ms=5)
+    top.plot(means[:, 0], means[:, 2], ".-", color="tab:blue", ms=3, lw=0.8,
+             label="EKF estimate")
+    xz = np.ix_([0, 2], [0, 2])
+    for k in range(0, len(means), every):
+        draw_2d(top, covs[k][xz], means[k, [0, 2]],
+                label="95 % ellipse of (x, z)" if k == 0 else None)
+    top.set_aspect("equal", adjustable="datalim")
+    top.set_xlabel("x (m, right)")
+    top.set_ylabel("z (m, forward, depth)")
+    top.set_title("top view (x-z plane): depth is the uncertain direction")
+    top.grid(alpha=0.3)
+    top.legend(loc="best", fontsize="small")
+    fig.suptitle("3d: stereo EKF position estimates over the true trajectory (data set Q3D)")
+    return fig
+
+
+def figure_mono_vs_stereo_std(times, mono_covs, stereo_covs, mono_mc=None, stereo_mc=None):
+    """Posterior std of x, y, z over time, mono vs stereo on the same trajectory, one scale."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.2), sharey=True, constrained_layout=True)
+    mono_std, stereo_std = posterior_std(mono_covs), posterior_std(stereo_covs)
+    for k, ax in enumerate(axes):
+        ax.semilogy(times, mono_std[:, k], color="tab:orange", lw=1.5, label="mono EKF")
+        ax.semilogy(times, stereo_std[:, k], color="tab:blue", lw=1.5, label="stereo EKF")
+        if mono_mc is not None:
+            ax.semilogy(times, mono_mc[:, k], color="tab:orange", lw=1.0, ls=":",
+                        label="mono, mean over Monte Carlo runs")
+            ax.semilogy(times, stereo_mc[:, k], color="tab:blue", lw=1.0, ls=":",
+                        label="stereo, mean over Monte Carlo runs")
+        ax.set_title(f"posterior std of {STATE_NAMES[k]}")
+        ax.set_xlabel("time (s)")
+        ax.grid(alpha=0.3, which="both")
+    axes[0].set_ylabel("standard deviation (m, log scale)")
+    axes[0].legend(loc="upper right", fontsize="small")
+    fig.suptitle("Mono vs stereo on the same trajectory (data set 3d; the mono filter sees "
+                 "the left image only)")
+    return fig
+
+
+def figure_consistency(nees_summary, nis_summary, times):
+    """NEES (6-D) and NIS (3-D) of the stereo EKF averaged over Monte Carlo runs, with bands."""
+    import matplotlib.pyplot as plt
+
+    from common.plotting import plot_consistency
+
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True, constrained_layout=True)
+    plot_consistency(axes[0], nees_summary, "NEES", times)
+    plot_consistency(axes[1], nis_summary, "NIS", times)
+    axes[1].set_xlabel("time (s)")
+    fig.suptitle(f"Stereo EKF consistency over {nees_summary['runs']} Monte Carlo runs")
+    return fig
+
+
+def figure_pf_rmse(times, curves: dict, runs: int, particles: int):
+    """Position RMSE over time (over runs) per axis: EKF vs particle filter, mono and stereo.
+
+    ``curves``: label -> (N, 6) RMSE; labels "mono EKF", "mono PF", "stereo EKF", "stereo PF".
+    """
+    import matplotlib.pyplot as plt
+
+    styles = {"mono EKF": ("tab:orange", "-"), "mono PF": ("tab:red", "--"),
+              "stereo EKF": ("tab:blue", "-"), "stereo PF": ("tab:cyan", "--")}
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.2), sharey=True, constrained_layout=True)
+    for k, ax in enumerate(axes):
+        for label, curve in curves.items():
+            color, ls = styles[label]
+            ax.semilogy(times, curve[:, k], color=color, ls=ls, lw=1.3, label=label)
+        if all(label in curves for label in styles):
+            total = {label: np.sqrt(np.mean(curve[:, k] ** 2)) for label, curve in curves.items()}
+            ax.set_title(f"RMSE of {STATE_NAMES[k]}; EKF/PF: mono "
+                         f"{total['mono EKF'] / total['mono PF']:.2f}, stereo "
+                         f"{total['stereo EKF'] / total['stereo PF']:.2f}", fontsize="medium")
+        else:
+            ax.set_title(f"RMSE of {STATE_NAMES[k]}")
+        ax.set_xlabel("time (s)")
+        ax.grid(alpha=0.3, which="both")
+    axes[0].set_ylabel("RMSE over runs (m, log scale)")
+    axes[0].legend(loc="upper right", fontsize="small")
+    fig.suptitle(f"EKF vs bootstrap particle filter ({particles:,} particles) on the same "
+                 f"{runs} simulated trajectories")
+    return fig
+
+
+# --------------------------------------------------------------------------- the stage
+
+
+def make_figures(fast: bool = False, data_dir=DATA_DIR, figure_dir=FIGURE_DIR) -> dict:
+    """Draw the figures of problem 3 and return its metrics (stage "p3" of ``pset4 figures``).
+
+    The 3d figures use ``data/Q3D_*.npy``; the comparisons use ``MONTE_CARLO_RUNS``
+    simulated trajectories (the particle filters the first ``PARTICLE_RUNS`` of them).
+    """
+    from common.plotting import save_figure
+
+    runs = FAST_MONTE_CARLO_RUNS if fast else MONTE_CARLO_RUNS
+    pf_runs = FAST_PARTICLE_RUNS if fast else PARTICLE_RUNS
+    check_runs = FAST_CHECK_RUNS if fast else CHECK_RUNS
+    particles = FAST_PARTICLES if fast else PARTICLES
+
+    print("  p3: stereo and mono EKF on the 3d data set", flush=True)
+    states, measurements = load_data(data_dir)
+    times = process.DT * np.arange(1, len(states) + 1)
+    mono, stereo = run_ekfs(measurements)
+    save_figure(figure_predicted_measurements(measurements, stereo.predicted_obs_means,
+                                              stereo.predicted_obs_covs),
+                "3d_predicted_measurements", figure_dir)
+    save_figure(figure_estimated_positions(states, stereo.means, stereo.covs),
+                "3d_estimated_positions", figure_dir)
+
+    print(f"  p3: Monte Carlo, {runs} trajectories, mono and stereo EKF", flush=True)
+    mc_states, mc_meas = simulate_runs(runs)
+    mc_mono, mc_stereo = run_ekfs(mc_meas)
+    save_figure(figure_mono_vs_stereo_std(times, mono.covs, stereo.covs,
+                                          posterior_std(mc_mono.covs).mean(axis=0),
+                                          posterior_std(mc_stereo.covs).mean(axis=0)),
+                "3_mono_vs_stereo_std", figure_dir)
+    nees, nis = consistency(mc_states, mc_stereo)
+    save_figure(figure_consistency(nees, nis, times), "3_consistency", figure_dir)
+
+    stereo_rmse, mono_rmse = rmse(mc_states, mc_stereo.means), rmse(mc_states, mc_mono.means)
+    stereo_std = posterior_std(mc_stereo.covs).mean(axis=(0, 1))
+    mono_std = posterior_std(mc_mono.covs).mean(axis=(0, 1))
+    stereo_var = np.diagonal(mc_stereo.covs, axis1=-2, axis2=-1)
+    mono_var = np.diagonal(mc_mono.covs, axis1=-2, axis2=-1)
+
+    print(f"  p3: bootstrap particle filters, {pf_runs} of those trajectories, "
+          f"{particles:,} particles", flush=True)
+    pf_states, pf_meas = mc_states[:pf_runs], mc_meas[:pf_runs]
+    pf_mono, pf_stereo = run_particle_filters(pf_meas, particles)
+    print(f"  p3: a second, independent particle-filter replica on {check_runs} of them, "
+          "for the particle filter's own Monte Carlo error", flush=True)
+    check_mono, check_stereo = run_particle_filters(pf_meas[:check_runs], particles, replica=1)
+    pf_var = {"mono": particle_filter_variance(pf_mono.means[:check_runs], check_mono.means),
+              "stereo": particle_filter_variance(pf_stereo.means[:check_runs],
+                                                 check_stereo.means)}
+    curves = {"mono EKF": rmse(pf_states, mc_mono.means[:pf_runs], axis=0),
+              "mono PF": rmse(pf_states, pf_mono.means, axis=0),
+              "stereo EKF": rmse(pf_states, mc_stereo.means[:pf_runs], axis=0),
+              "stereo PF": rmse(pf_states, pf_stereo.means, axis=0)}
+    save_figure(figure_pf_rmse(times, curves, pf_runs, particles), "3_pf_rmse", figure_dir)
+    total = {label: np.sqrt(np.mean(curve**2, axis=0)) for label, curve in curves.items()}
+
+    return {
+        "monte_carlo_runs": runs,
+        "steps": int(mc_states.shape[1]),
+        "stereo_rmse": per_axis(stereo_rmse),
+        "stereo_mean_std": per_axis(stereo_std),
+        "mono_rmse": per_axis(mono_rmse),
+        "mono_mean_std": per_axis(mono_std),
+        "mono_over_stereo_rmse": per_axis(mono_rmse / stereo_rmse),
+        "mono_over_stereo_mean_std": per_axis(mono_std / stereo_std),
+        "stereo_rms_std": per_axis(np.sqrt(np.mean(stereo_var, axis=(0, 1)))),
+        "mono_rms_std": per_axis(np.sqrt(np.mean(mono_var, axis=(0, 1)))),
+        "stereo_nees": _summary_metrics(nees),
+        "stereo_nis": _summary_metrics(nis),
+        "pf_runs": pf_runs,
+        "pf_particles": particles,
+        "pf_rmse_mono": per_axis(total["mono PF"]),
+        "pf_rmse_stereo": per_axis(total["stereo PF"]),
+        "ekf_over_pf_rmse_mono": per_axis(total["mono EKF"] / total["mono PF"]),
+        "ekf_over_pf_rmse_stereo": per_axis(total["stereo EKF"] / total["stereo PF"]),
+        "pf_min_effective_size_stereo": float(pf_stereo.effective_sizes.min()),
+        "pf_min_effective_size_mono": float(pf_mono.effective_sizes.min()),
+        "pf_check_runs": check_runs,
+        **{f"pf_relative_mc_variance_{name}": per_axis(pf_var[name] / total[f"{name} PF"] ** 2)
+           for name in ("mono", "stereo")},
+        **{f"ekf_over_optimal_rmse_{name}": per_axis(
+            total[f"{name} EKF"] / np.sqrt(np.clip(total[f"{name} PF"] ** 2 - pf_var[name],
+                                                   1e-300, None)))
+           for name in ("mono", "stereo")},
+    }
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from common.io import update_metrics
+
+    generate_data(force=False)
+    numbers = make_figures(fast="--fast" in sys.argv)
+    update_metrics("p3", numbers)
+    print(json.dumps(numbers, indent=2))
