@@ -19,6 +19,7 @@ import time
 STAGES = {
     "p1": "p1.pipeline",
     "p2": "p2",
+    "p3": "p3",
 }
 #: Benchmark modules run by ``pset4 bench``.
 BENCHMARKS = [
