@@ -43,12 +43,10 @@ def _equivalent_grid(disp: torch.Tensor) -> torch.Tensor:
     return torch.stack([x, y], dim=-1)
 
 
-def run(fast: bool = False, device: torch.device | None = None):
-    """Time both; return ``(table, numbers)``: median ms and the sampler / grid_sample ratios."""
-    shape, repeats = ((2, 3, 128, 256), 5) if fast else ((8, 3, 256, 512), 15)
-    device = device or choose_device()
+def _medians(shape, repeats: int, device: torch.device) -> dict:
+    """Median seconds of {("sampler" | "grid_sample", backward 0 | 1)}, interleaved repeats."""
     generator = torch.Generator().manual_seed(0)
-    batch, channels, height, width = shape
+    batch, _, height, width = shape
     img = torch.rand(shape, generator=generator).to(device).requires_grad_()
     disp = (0.1 * torch.rand((batch, 1, height, width), generator=generator)).to(device)
     grid = _equivalent_grid(disp).requires_grad_()
@@ -77,27 +75,43 @@ def run(fast: bool = False, device: torch.device | None = None):
                 function(bool(backward))
                 _sync(device)
                 times[(name, backward)].append(time.perf_counter() - start)
-    median = {key: float(np.median(value)) for key, value in times.items()}
-    numbers = {
-        "shape": list(shape),
-        "device": str(device),
-        "repeats": repeats,
-        "sampler_forward_backward_ms": 1e3 * median[("sampler", 1)],
-        "grid_sample_forward_backward_ms": 1e3 * median[("grid_sample", 1)],
-        "ratio_forward_backward": median[("sampler", 1)] / median[("grid_sample", 1)],
-        "sampler_forward_ms": 1e3 * median[("sampler", 0)],
-        "grid_sample_forward_ms": 1e3 * median[("grid_sample", 0)],
-        "ratio_forward": median[("sampler", 0)] / median[("grid_sample", 0)],
-    }
-    numbers["torch_threads"] = torch.get_num_threads()
-    numbers["load_average_1min"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-    lines = [f"bilinear_sampler vs grid_sample at {tuple(shape)} on {device}, "
-             f"{numbers['torch_threads']} torch threads, 1-min load {numbers['load_average_1min']}"
-             f" (median of {repeats} interleaved repeats; goal: ratio <= 1.2 forward+backward)",
-             f"{'pass':20s} {'sampler ms':>11s} {'grid_sample ms':>15s} {'ratio':>7s}"]
-    for backward, name in ((1, "forward + backward"), (0, "forward only")):
-        s, g = median[("sampler", backward)], median[("grid_sample", backward)]
-        lines.append(f"{name:20s} {1e3 * s:11.2f} {1e3 * g:15.2f} {s / g:6.2f}x")
+    return {key: float(np.median(value)) for key, value in times.items()}
+
+
+def run(fast: bool = False, device: torch.device | None = None):
+    """Time both; return ``(table, numbers)``: median ms and the sampler / grid_sample ratios.
+
+    On the CPU with several torch threads it measures twice: with the default thread count
+    (keys without suffix) and with one thread (suffix ``_1thread``), restoring the count.
+    """
+    shape, repeats = ((2, 3, 128, 256), 5) if fast else ((8, 3, 256, 512), 15)
+    device = device or choose_device()
+    threads = torch.get_num_threads()
+    configurations = [("", threads)]
+    if device.type == "cpu" and threads > 1:
+        configurations.append(("_1thread", 1))
+    load = round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None
+    numbers = {"shape": list(shape), "device": str(device), "repeats": repeats,
+               "torch_threads": threads, "load_average_1min": load}
+    lines = [f"bilinear_sampler vs grid_sample at {tuple(shape)} on {device}, 1-min load "
+             f"{load} (median of {repeats} interleaved repeats; goal: ratio <= 1.2 "
+             "forward+backward)",
+             f"{'threads':>7s} {'pass':20s} {'sampler ms':>11s} {'grid_sample ms':>15s} "
+             f"{'ratio':>7s}"]
+    for suffix, count in configurations:
+        torch.set_num_threads(count)
+        try:
+            median = _medians(shape, repeats, device)
+        finally:
+            torch.set_num_threads(threads)
+        for backward, key, name in ((1, "forward_backward", "forward + backward"),
+                                    (0, "forward", "forward only")):
+            sampler, baseline = median[("sampler", backward)], median[("grid_sample", backward)]
+            numbers[f"sampler_{key}_ms{suffix}"] = 1e3 * sampler
+            numbers[f"grid_sample_{key}_ms{suffix}"] = 1e3 * baseline
+            numbers[f"ratio_{key}{suffix}"] = sampler / baseline
+            lines.append(f"{count:7d} {name:20s} {1e3 * sampler:11.2f} {1e3 * baseline:15.2f} "
+                         f"{sampler / baseline:6.2f}x")
     return "\n".join(lines), numbers
 
 

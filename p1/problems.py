@@ -119,14 +119,15 @@ class _LinearAlongX(torch.autograd.Function):
         channels, height, width = img.shape[1:]
         shape = (batch, channels, height, width)
         columns = torch.arange(width, dtype=img.dtype, device=img.device)
-        source = columns + disp * width  # (B, 1, H, W): source column, pixels
+        source = torch.add(columns, disp, alpha=width)  # (B, 1, H, W): source column, pixels
         left = torch.floor(source)
-        weight_right = source - left  # in [0, 1)
+        weight_right = source.sub_(left)  # in [0, 1)
         # Indices into the image padded with one zero column on each side; clamping sends
         # every tap left of column 0 to the left zero column, right of W-1 to the right one.
-        left = torch.nan_to_num(left, nan=-1.0).clamp_(-2, width)
-        index_left = (left.clamp(min=-1) + 1).long().expand(shape)
-        index_right = ((left + 1).clamp_(max=width) + 1).long().expand(shape)
+        # (Few, in-place passes: on a busy CPU each multi-threaded pass costs a time slice.)
+        index = left.nan_to_num_(nan=-1.0).clamp_(-2, width).to(torch.long)
+        index_left = index.clamp(min=-1).add_(1).expand(shape)
+        index_right = index.add_(2).clamp_(max=width + 1).expand(shape)
         padded = F.pad(img, (1, 1)).expand(batch, channels, height, width + 2)
         value_left = torch.gather(padded, 3, index_left)
         difference = torch.gather(padded, 3, index_right).sub_(value_left)

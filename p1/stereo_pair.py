@@ -16,6 +16,7 @@ channel 1 the right one, as fractions of W (d = x_left - x_right >= 0), NaN wher
 from __future__ import annotations
 
 import io
+import os
 import zipfile
 from pathlib import Path
 
@@ -93,14 +94,16 @@ def save_npz(path: Path, arrays: dict[str, np.ndarray], force: bool = False) -> 
     ``np.savez_compressed`` stamps each member with the current time; this writes the same
     format with a fixed timestamp. Refuses to overwrite an existing file unless ``force``.
     """
-    with atomic_path(path, force) as tmp, zipfile.ZipFile(tmp, "w") as archive:
-        for name, array in arrays.items():
-            buffer = io.BytesIO()
-            np.lib.format.write_array(buffer, np.asarray(array), allow_pickle=False)
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE)
-            info.compress_type = zipfile.ZIP_DEFLATED
-            info.external_attr = 0o644 << 16
-            archive.writestr(info, buffer.getvalue())
+    with atomic_path(path, force) as tmp:
+        with zipfile.ZipFile(tmp, "w") as archive:
+            for name, array in arrays.items():
+                buffer = io.BytesIO()
+                np.lib.format.write_array(buffer, np.asarray(array), allow_pickle=False)
+                info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE)
+                info.compress_type = zipfile.ZIP_DEFLATED
+                info.external_attr = 0o644 << 16
+                archive.writestr(info, buffer.getvalue())
+        os.chmod(tmp, 0o644)  # the temporary file is created private (0600)
     return Path(path)
 
 
