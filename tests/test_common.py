@@ -106,3 +106,12 @@ def test_missing_data_names_the_command(tmp_path, monkeypatch):
     monkeypatch.setattr(common.paths, "DATA_DIR", tmp_path)
     with pytest.raises(FileNotFoundError, match="pset4 data"):
         p2.load_data()
+
+
+def test_atomic_write_gets_the_usual_permissions(tmp_path):
+    import os
+
+    path = io.save_npy(tmp_path / "p.npy", np.zeros(2))
+    mask = os.umask(0)
+    os.umask(mask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~mask
