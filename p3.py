@@ -260,6 +260,38 @@ def _summary_metrics(summary: dict) -> dict:
     return {key: summary[key] for key in ("mean", "fraction_in_band", "band", "dim", "runs")}
 
 
+def particle_filter_study(states, measurements, ekf_means: dict, particles: int,
+                          check_runs: int):
+    """EKF against the bootstrap particle filter on the same runs, mono and stereo.
+
+    ``states`` (B, N, 6) and stereo ``measurements`` (B, N, 3); ``ekf_means``: {"mono",
+    "stereo"} -> (B, N, 6) EKF means on those runs. A second, independent replica of
+    each particle filter on the first ``check_runs`` runs measures the particle filter's
+    own Monte Carlo variance V (:func:`particle_filter_variance`): its MSE is the optimal
+    MSE plus V, so V / MSE is the fraction of the particle filter's MSE that is its own
+    sampling error. Returns ``(curves, metrics)``: curves maps "mono EKF", "mono PF",
+    "stereo EKF", "stereo PF" to RMSE over runs per step (N, 6); metrics holds, per
+    filter, ``pf_rmse_*``, ``ekf_over_pf_rmse_*``, ``pf_min_effective_size_*`` (all B
+    runs) and ``pf_relative_mc_variance_*`` (V / the PF's MSE, on the check runs).
+    """
+    first = dict(zip(("mono", "stereo"), run_particle_filters(measurements, particles)))
+    second = dict(zip(("mono", "stereo"),
+                      run_particle_filters(measurements[:check_runs], particles, replica=1)))
+    curves, metrics = {}, {"pf_runs": len(states), "pf_particles": particles,
+                           "pf_check_runs": check_runs}
+    truth = states[:check_runs]
+    for name in ("mono", "stereo"):
+        pf, ekf = first[name].means, ekf_means[name]
+        curves[f"{name} EKF"], curves[f"{name} PF"] = rmse(states, ekf, 0), rmse(states, pf, 0)
+        metrics[f"pf_rmse_{name}"] = per_axis(rmse(states, pf))
+        metrics[f"ekf_over_pf_rmse_{name}"] = per_axis(rmse(states, ekf) / rmse(states, pf))
+        metrics[f"pf_min_effective_size_{name}"] = float(first[name].effective_sizes.min())
+        a, b = pf[:check_runs], second[name].means
+        variance = particle_filter_variance(a, b)
+        metrics[f"pf_relative_mc_variance_{name}"] = per_axis(variance / rmse(truth, a) ** 2)
+    return curves, metrics
+
+
 # --------------------------------------------------------------------------- figures
 
 
@@ -459,21 +491,12 @@ def make_figures(fast: bool = False, data_dir=DATA_DIR, figure_dir=FIGURE_DIR) -
     mono_var = np.diagonal(mc_mono.covs, axis1=-2, axis2=-1)
 
     print(f"  p3: bootstrap particle filters, {pf_runs} of those trajectories, "
-          f"{particles:,} particles", flush=True)
-    pf_states, pf_meas = mc_states[:pf_runs], mc_meas[:pf_runs]
-    pf_mono, pf_stereo = run_particle_filters(pf_meas, particles)
-    print(f"  p3: a second, independent particle-filter replica on {check_runs} of them, "
-          "for the particle filter's own Monte Carlo error", flush=True)
-    check_mono, check_stereo = run_particle_filters(pf_meas[:check_runs], particles, replica=1)
-    pf_var = {"mono": particle_filter_variance(pf_mono.means[:check_runs], check_mono.means),
-              "stereo": particle_filter_variance(pf_stereo.means[:check_runs],
-                                                 check_stereo.means)}
-    curves = {"mono EKF": rmse(pf_states, mc_mono.means[:pf_runs], axis=0),
-              "mono PF": rmse(pf_states, pf_mono.means, axis=0),
-              "stereo EKF": rmse(pf_states, mc_stereo.means[:pf_runs], axis=0),
-              "stereo PF": rmse(pf_states, pf_stereo.means, axis=0)}
+          f"{particles:,} particles, and a second replica on {check_runs} of them", flush=True)
+    curves, pf_metrics = particle_filter_study(mc_states[:pf_runs], mc_meas[:pf_runs],
+                                               {"mono": mc_mono.means[:pf_runs],
+                                                "stereo": mc_stereo.means[:pf_runs]},
+                                               particles, check_runs)
     save_figure(figure_pf_rmse(times, curves, pf_runs, particles), "3_pf_rmse", figure_dir)
-    total = {label: np.sqrt(np.mean(curve**2, axis=0)) for label, curve in curves.items()}
 
     return {
         "monte_carlo_runs": runs,
@@ -488,21 +511,7 @@ def make_figures(fast: bool = False, data_dir=DATA_DIR, figure_dir=FIGURE_DIR) -
         "mono_rms_std": per_axis(np.sqrt(np.mean(mono_var, axis=(0, 1)))),
         "stereo_nees": _summary_metrics(nees),
         "stereo_nis": _summary_metrics(nis),
-        "pf_runs": pf_runs,
-        "pf_particles": particles,
-        "pf_rmse_mono": per_axis(total["mono PF"]),
-        "pf_rmse_stereo": per_axis(total["stereo PF"]),
-        "ekf_over_pf_rmse_mono": per_axis(total["mono EKF"] / total["mono PF"]),
-        "ekf_over_pf_rmse_stereo": per_axis(total["stereo EKF"] / total["stereo PF"]),
-        "pf_min_effective_size_stereo": float(pf_stereo.effective_sizes.min()),
-        "pf_min_effective_size_mono": float(pf_mono.effective_sizes.min()),
-        "pf_check_runs": check_runs,
-        **{f"pf_relative_mc_variance_{name}": per_axis(pf_var[name] / total[f"{name} PF"] ** 2)
-           for name in ("mono", "stereo")},
-        **{f"ekf_over_optimal_rmse_{name}": per_axis(
-            total[f"{name} EKF"] / np.sqrt(np.clip(total[f"{name} PF"] ** 2 - pf_var[name],
-                                                   1e-300, None)))
-           for name in ("mono", "stereo")},
+        **pf_metrics,
     }
 
 
