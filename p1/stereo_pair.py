@@ -16,7 +16,6 @@ channel 1 the right one, as fractions of W (d = x_left - x_right >= 0), NaN wher
 from __future__ import annotations
 
 import io
-import os
 import zipfile
 from pathlib import Path
 
@@ -103,7 +102,6 @@ def save_npz(path: Path, arrays: dict[str, np.ndarray], force: bool = False) -> 
                 info.compress_type = zipfile.ZIP_DEFLATED
                 info.external_attr = 0o644 << 16
                 archive.writestr(info, buffer.getvalue())
-        os.chmod(tmp, 0o644)  # the temporary file is created private (0600)
     return Path(path)
 
 
