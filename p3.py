@@ -310,7 +310,7 @@ def figure_predicted_measurements(measurements, obs_means, obs_covs):
     left_mean, left_cov = obs_means[:, :2], obs_covs[:, :2, :2]
     right_mean, right_cov = to_right_image(obs_means, obs_covs)
     left_meas, right_meas = measurements[:, :2], to_right_image(measurements)
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5.2), constrained_layout=True)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), constrained_layout=True)
     panels = [("left image", left_meas, left_mean, left_cov),
               ("right image", right_meas, right_mean, right_cov)]
     spans = [np.subtract(*_image_limits(p[1], p[2])[::-1]) for p in panels]
@@ -324,8 +324,9 @@ def figure_predicted_measurements(measurements, obs_means, obs_covs):
                 label="predicted measurement h(x̂⁻)")
         for k in range(len(mean)):
             draw_2d(ax, cov[k], mean[k], label="95 % ellipse of S" if k == 0 else None)
-        ax.annotate("t = 1: from the prior P0", mean[0], xytext=(8, -8),
-                    textcoords="offset points", fontsize="small", color="tab:red")
+        ax.text(0.98, 0.02, "largest ellipse: t = 1, predicted from the prior P0",
+                transform=ax.transAxes, ha="right", va="bottom", fontsize="small",
+                color="tab:red", bbox={"facecolor": "white", "alpha": 0.8, "lw": 0})
         ax.set_xlim(centre[0] - span[0] / 2, centre[0] + span[0] / 2)
         ax.set_ylim(centre[1] + span[1] / 2, centre[1] - span[1] / 2)  # v (row) points down
         ax.set_aspect("equal")
