@@ -143,4 +143,84 @@ $sqrt(0.05) approx 0.22$ m/s per step.
 
 = Problem 3: EKF with a stereo camera
 
+#let p3 = m.at("p3")
+
+== 3a. Observation model
+
+With baseline $b = 0.2$ m and the right camera at $+b$ along x, the right image sees
+$u^R = f (p_x - b) \/ p_z + c_x$, so the disparity is $d^L = u^L - u^R = f b \/ p_z > 0$ and
+$ h(x) = vec(f p_x \/ p_z + c_x, f p_y \/ p_z + c_y, f b \/ p_z) . $
+
+== 3b. Jacobian
+
+$ H = mat(
+  f / p_z, 0, -f p_x / p_z^2, 0, 0, 0;
+  0, f / p_z, -f p_y / p_z^2, 0, 0, 0;
+  0, 0, -f b / p_z^2, 0, 0, 0) . $
+
+== 3c. Observation noise
+
+$z = M (u^L, v^L, u^R, v^R)^T$ with $M = mat(1, 0, 0, 0; 0, 1, 0, 0; 1, 0, -1, 0)$ and
+independent pixel noise of covariance $5 I_4$, so
+$ R = 5 M M^T = mat(5, 0, 5; 0, 5, 0; 5, 0, 10) "px"^2 . $
+The disparity noise has twice the pixel variance and is correlated with the noise on $u^L$
+(they share it). The predictions in the right image follow from the same linear map:
+$z^R = (u^L - d^L, v^L)$ with covariance $M_R S M_R^T$, $M_R = mat(1, 0, -1; 0, 1, 0)$.
+
+== 3d. The stereo EKF
+
+#fig("3d_predicted_measurements", caption: [3d: predicted measurements with 95 % ellipses over
+  the measurements, in the left and in the right image.])
+#fig("3d_estimated_positions", caption: [3d: estimated positions with 95 % ellipsoids over the
+  true trajectory (3D, and seen from above).])
+
+== 3e. $(u^L, v^L, d^L)$ or triangulated $(x, y, z)$?
+
+#let sr = p3.stereo_rmse
+#let mr = p3.mono_rmse
+*For $(u^L, v^L, d^L)$.* The noise lives where it is made: pixel noise is (close to) Gaussian,
+independent of the state, and $R$ is a constant matrix derived in 3c. Triangulation
+$z = f b \/ d$ is a strongly nonlinear function of the measurement: its noise grows with the
+square of the depth ($sigma_z = z^2 sigma_d \/ (f b)$, about
+#num(calc.pow(5, 2) * calc.sqrt(10) / (500 * 0.2), d: 2) m at 5 m for $sigma_d = sqrt(10)$ px),
+it is skewed and heavy-tailed (a disparity near zero sends the point to infinity, a negative
+one behind the camera), and x, y, z errors are strongly correlated. A Kalman filter on
+triangulated points would need a state-dependent, non-diagonal $R$ and would still treat a
+skewed error as Gaussian. With $(u^L, v^L, d^L)$ a small or negative measured disparity is
+just a measurement with a large residual, and the filter weighs it correctly.
+
+*For $(x, y, z)$.* The observation becomes linear, $h(x) = [I_3 | 0] x$: a plain Kalman filter,
+no Jacobian, no linearisation error, and estimates and measurements in the same units.
+Triangulation also makes the measurement easy to gate or fuse with other 3D sensors.
+
+On #p3.monte_carlo_runs Monte Carlo trajectories the stereo EKF reaches a position RMSE of
+x #num(sr.x) m, y #num(sr.y) m, z #num(sr.z) m, against x #num(mr.x), y #num(mr.y),
+z #num(mr.z) m for the mono EKF on the same trajectories and the same left-image noise
+(ratios #num(p3.mono_over_stereo_rmse.x, d: 2), #num(p3.mono_over_stereo_rmse.y, d: 2),
+#num(p3.mono_over_stereo_rmse.z, d: 2)). The stereo filter is consistent: NEES mean
+#num(p3.stereo_nees.mean, d: 2) for dimension 6 (#pct(p3.stereo_nees.fraction_in_band, d: 0) of
+the steps in the 95 % band; the excess is in the first second, linearised about the wide
+prior), NIS mean #num(p3.stereo_nis.mean, d: 2) for dimension 3
+(#pct(p3.stereo_nis.fraction_in_band, d: 0) in band).
+
+#fig("3_mono_vs_stereo_std", caption: [Posterior standard deviation of x, y, z over time,
+  mono against stereo, on one scale.])
+#fig("3_consistency", width: 80%, caption: [Stereo EKF: NEES and NIS averaged over
+  #p3.stereo_nees.runs Monte Carlo runs, with their 95 % bands.])
+
+*How close to optimal?* A bootstrap particle filter with #p3.pf_particles particles
+approximates the minimum-mean-square-error estimate of this model. On #p3.pf_runs of the
+trajectories the EKF's position RMSE is #num(p3.ekf_over_pf_rmse_stereo.x, d: 2),
+#num(p3.ekf_over_pf_rmse_stereo.y, d: 2) and #num(p3.ekf_over_pf_rmse_stereo.z, d: 2) times the
+particle filter's (x, y, z) for stereo: the stereo EKF is as good as the optimum within the
+particle filter's own sampling error (its Monte Carlo variance is
+#pct(p3.pf_relative_mc_variance_stereo.z, d: 0) of its MSE in z). For mono the ratios are
+#num(p3.ekf_over_pf_rmse_mono.x, d: 2), #num(p3.ekf_over_pf_rmse_mono.y, d: 2) and
+#num(p3.ekf_over_pf_rmse_mono.z, d: 2), but here the yardstick itself is noisy: the mono
+posterior is a long thin needle along the line of sight, the particle cloud degenerates (its
+Monte Carlo variance reaches #pct(p3.pf_relative_mc_variance_mono.z, d: 0) of its MSE in z),
+so these ratios bound the mono EKF's loss only loosely.
+
+#fig("3_pf_rmse", caption: [Position RMSE over time: EKF against the particle filter, mono and stereo.])
+
 = Problem 4: KF with a learned observation model

@@ -1,0 +1,33 @@
+"""Small helpers for the notebooks: show saved figures and print metrics readably."""
+
+from __future__ import annotations
+
+import json
+
+from common.paths import FIGURE_DIR
+
+
+def show(*names: str) -> None:
+    """Display ``outputs/figures/<name>.png`` for each name, in order."""
+    from IPython.display import Image, display
+
+    for name in names:
+        path = FIGURE_DIR / f"{name}.png"
+        if not path.exists():
+            raise FileNotFoundError(f"{path} is missing: run the cell that makes the figures")
+        display(Image(filename=str(path)))
+
+
+def print_metrics(metrics: dict, digits: int = 4) -> None:
+    """Print a metrics dict as indented JSON, floats rounded to ``digits`` significant digits."""
+
+    def rounded(value):
+        if isinstance(value, float):
+            return float(f"{value:.{digits}g}")
+        if isinstance(value, dict):
+            return {k: rounded(v) for k, v in value.items()}
+        if isinstance(value, list):
+            return [rounded(v) for v in value]
+        return value
+
+    print(json.dumps(rounded(metrics), indent=2))
