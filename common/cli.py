@@ -20,6 +20,7 @@ STAGES = {
     "p1": "p1.pipeline",
     "p2": "p2",
     "p3": "p3",
+    "p4": "p4",
 }
 #: Benchmark modules run by ``pset4 bench``.
 BENCHMARKS = [
@@ -89,6 +90,8 @@ def cmd_report(args) -> None:
 EXTRA_COMMANDS: dict = {
     "report": (cmd_report, "build outputs/pset4_report.pdf with every figure and written answer"),
     "zip": (cmd_zip, "write outputs/autograder.zip with the code for the course's autograder"),
+    "train-depth": (lambda args: importlib.import_module("p1.train_depth").train_depth_command(args), "train the problem-1 disparity network on synthetic stereo (keeps p1/depth_checkpoint.pt unless --force; --fast writes outputs/depth/)"),  # noqa: E501
+    "train-depth-ablation": (lambda args: importlib.import_module("p1.train_depth").train_ablation_command(args), "the same without the left-right consistency term (p1/depth_checkpoint_no_lr.pt)"),  # noqa: E501
 }
 
 #: The steps of ``pset4 all``, in order.
