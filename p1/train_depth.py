@@ -1,0 +1,267 @@
+"""Training the small Monodepth network on synthetic stereo pairs (``pset4 train-depth``).
+
+The network sees the left image only and predicts both disparities; the loss is the
+problem-1 Monodepth loss (:func:`p1.losses.monodepth_loss`: appearance, left-right
+consistency, edge-aware smoothness, the paper's weights) at every output scale, each
+disparity upsampled to the input size first (Monodepth2-style), the smoothness weight
+divided by 2^s at scale s (Monodepth). The training pairs are flipped with
+:class:`p1.problems.StereoRandomFlip` (mirror both views and swap them).
+
+Keeping the shipped checkpoint safe. ``pset4 train-depth`` (the default, ~5 minutes on two
+CPU cores) writes ``p1/depth_checkpoint.pt`` and its evaluation ``p1/depth_checkpoint.json``
+only when they are absent or ``--force`` is given; without ``--force`` an existing
+checkpoint is kept and nothing is trained. With ``--force`` the old checkpoint is first
+copied to ``outputs/depth/depth_checkpoint.previous.pt``, the new one is written atomically
+(an interrupted run leaves the old file), and the shipped file is in git anyway
+(``git checkout p1/depth_checkpoint.pt`` restores it). ``--fast`` (under a minute, for CI)
+never touches ``p1/``: it writes ``outputs/depth/fast_checkpoint.pt``.
+``pset4 train-depth-ablation`` does the same for the run without the left-right
+consistency term (``p1/depth_checkpoint_no_lr.pt``, fast: ``outputs/depth/``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from common.device import choose_device
+from common.io import atomic_path, keep_existing
+from common.paths import OUTPUT_DIR
+from p1.depth_eval import evaluate
+from p1.depth_net import DEFAULT_CHANNELS, DepthNet, count_parameters, upsample
+from p1.losses import monodepth_loss
+from p1.problems import StereoRandomFlip
+from p1.synthetic import TEST_SEED, TRAIN_SEED, StereoRig, make_dataset
+
+#: The shipped checkpoints (committed) and their evaluation summaries.
+SHIPPED_CHECKPOINT = Path(__file__).with_name("depth_checkpoint.pt")
+ABLATION_CHECKPOINT = Path(__file__).with_name("depth_checkpoint_no_lr.pt")
+#: Where fast runs and backups go (never p1/).
+FAST_DIR = OUTPUT_DIR / "depth"
+#: Held-out pairs evaluated at the end of training.
+TRAIN_EVAL_PAIRS = 64
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyper-parameters of one training run (the loss weights are Godard et al.'s)."""
+
+    steps: int = 600
+    batch_size: int = 8
+    learning_rate: float = 1e-3
+    lr_drop_at: float = 0.8  # the learning rate drops tenfold after this fraction of steps
+    train_pairs: int = 400
+    appearance_weight: float = 1.0
+    lr_weight: float = 1.0
+    smoothness_weight: float = 0.1
+    alpha: float = 0.85
+    flip: bool = True
+    seed: int = 0
+    channels: tuple = DEFAULT_CHANNELS
+    scales: int = 3
+    norm: bool = True
+
+
+#: The default run (the shipped checkpoint) and the CI run.
+DEFAULT = TrainConfig()
+FAST = replace(DEFAULT, steps=50, train_pairs=48)
+
+
+def summary_path(checkpoint: Path) -> Path:
+    """The JSON evaluation summary written beside a checkpoint."""
+    return Path(checkpoint).with_suffix(".json")
+
+
+def choose_threads() -> int:
+    """Torch CPU threads: ``PSET4_THREADS`` if set, else the cores left idle by the load.
+
+    On a shared machine, more threads than free cores make each step several times slower
+    (the threads wait on each other), so a busy two-core machine gets one thread.
+    """
+    if os.environ.get("PSET4_THREADS"):
+        return max(1, int(os.environ["PSET4_THREADS"]))
+    cores = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except OSError:  # pragma: no cover - not on every platform
+        load = 0.0
+    return max(1, min(cores, int(round(cores - load))))
+
+
+def multiscale_loss(outputs: list, left: torch.Tensor, right: torch.Tensor,
+                    config: TrainConfig) -> dict:
+    """Mean over scales of :func:`monodepth_loss` with each disparity upsampled to (H, W).
+
+    outputs: the network's list of (B, 2, h, w) disparities, finest first; left, right:
+    (B, 3, H, W). The smoothness weight is divided by 2^s at scale s (Monodepth).
+    """
+    totals: dict = {}
+    for s, disp in enumerate(outputs):
+        full = upsample(disp, left.shape[-2:])
+        terms = monodepth_loss(left, right, full[:, :1], full[:, 1:],
+                               appearance_weight=config.appearance_weight,
+                               lr_weight=config.lr_weight,
+                               smoothness_weight=config.smoothness_weight / 2 ** s,
+                               alpha=config.alpha)
+        for name, value in terms.items():
+            totals[name] = totals.get(name, 0.0) + value / len(outputs)
+    return totals
+
+
+def make_model(config: TrainConfig) -> DepthNet:
+    """The network of a configuration."""
+    return DepthNet(channels=tuple(config.channels), scales=config.scales, norm=config.norm)
+
+
+def _batch(left, right, indices, flip):
+    """Stack the pairs ``indices``, each flipped (mirrored and swapped) at random."""
+    pairs = [{"left_image": left[i], "right_image": right[i]} for i in indices.tolist()]
+    if flip is not None:
+        pairs = [flip(p) for p in pairs]
+    return (torch.stack([p["left_image"] for p in pairs]),
+            torch.stack([p["right_image"] for p in pairs]))
+
+
+def train(config: TrainConfig = DEFAULT, rig: StereoRig | None = None, device=None,
+          progress: bool = True, data: dict | None = None):
+    """Train a network; return (model, info) with the loss history and the timing.
+
+    ``data`` (make_dataset format) replaces the generated training pairs (tests). The run
+    is seeded by ``config.seed`` (initial weights, batches, flips).
+    """
+    rig = rig or StereoRig()
+    device = device or choose_device()
+    threads = choose_threads()
+    torch.set_num_threads(threads)
+    start = time.perf_counter()
+    if data is None:
+        data = make_dataset(config.train_pairs, TRAIN_SEED, rig, progress=progress)
+    left = torch.from_numpy(data["left_image"])
+    right = torch.from_numpy(data["right_image"])
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    model = make_model(config).to(device)
+    optimiser = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    flip = StereoRandomFlip(generator=generator) if config.flip else None
+    history = {"step": [], "total": [], "appearance": [], "lr_consistency": [], "smoothness": []}
+    drop_step = int(config.lr_drop_at * config.steps)
+    bar = tqdm(range(config.steps), disable=not progress,
+               desc=f"training the disparity network ({device}, {threads} thread(s))")
+    model.train()
+    for step in bar:
+        if step == drop_step:
+            for group in optimiser.param_groups:
+                group["lr"] = config.learning_rate / 10
+        indices = torch.randint(0, left.shape[0], (config.batch_size,), generator=generator)
+        img_l, img_r = _batch(left, right, indices, flip)
+        img_l, img_r = img_l.to(device), img_r.to(device)
+        terms = multiscale_loss(model(img_l), img_l, img_r, config)
+        optimiser.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        optimiser.step()
+        if step % 10 == 0 or step == config.steps - 1:
+            history["step"].append(step)
+            for name in ("total", "appearance", "lr_consistency", "smoothness"):
+                history[name].append(float(terms[name].detach()))
+            bar.set_postfix(loss=f"{history['total'][-1]:.4f}")
+    info = {"history": history, "train_seconds": time.perf_counter() - start,
+            "threads": threads, "device": str(device), "parameters": count_parameters(model),
+            "torch_version": torch.__version__}
+    return model, info
+
+
+def save_checkpoint(path: Path, model: DepthNet, config: TrainConfig, rig: StereoRig,
+                    info: dict) -> Path:
+    """Write the weights, configuration, rig and training info to ``path`` atomically."""
+    payload = {"state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+               "config": asdict(config) | {"channels": list(config.channels)},
+               "rig": asdict(rig), "info": info}
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+    return Path(path)
+
+
+def load_checkpoint(path: Path, device=None):
+    """Load a checkpoint: returns (model in eval mode, TrainConfig, StereoRig, info)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path} is missing; run `pset4 train-depth` to train it")
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    config = TrainConfig(**(payload["config"] | {"channels": tuple(payload["config"]["channels"])}))
+    rig = StereoRig(**payload["rig"])
+    model = make_model(config)
+    model.load_state_dict(payload["state_dict"])
+    model.to(device or choose_device()).eval()
+    return model, config, rig, payload["info"]
+
+
+def evaluation_summary(model, rig: StereoRig, pairs: int = TRAIN_EVAL_PAIRS) -> dict:
+    """Evaluate on ``pairs`` held-out pairs (TEST_SEED); the numbers without the arrays."""
+    data = make_dataset(pairs, TEST_SEED, rig)
+    result = evaluate(model, data, rig)
+    result.pop("predictions")
+    return result | {"held_out_pairs": pairs}
+
+
+def run(checkpoint: Path, config: TrainConfig, force: bool, label: str) -> dict | None:
+    """Train ``config`` and write ``checkpoint`` + its JSON summary, keeping existing files.
+
+    Returns the summary, or None when an existing checkpoint was kept (no ``force``).
+    """
+    checkpoint = Path(checkpoint)
+    if keep_existing(checkpoint, force):
+        return None
+    if checkpoint.exists():
+        FAST_DIR.mkdir(parents=True, exist_ok=True)
+        backup = FAST_DIR / f"{checkpoint.stem}.previous.pt"
+        shutil.copy2(checkpoint, backup)
+        print(f"  the previous {checkpoint.name} is saved as {backup}", flush=True)
+    print(f"  training {label}: {config.steps} steps of {config.batch_size} pairs "
+          f"(lr_weight={config.lr_weight})", flush=True)
+    rig = StereoRig()
+    model, info = train(config, rig)
+    start = time.perf_counter()
+    summary = evaluation_summary(model, rig)
+    info["eval_seconds"] = time.perf_counter() - start
+    save_checkpoint(checkpoint, model, config, rig, info)
+    summary = {"config": asdict(config) | {"channels": list(config.channels)},
+               "train_seconds": info["train_seconds"], "threads": info["threads"],
+               "device": info["device"], "parameters": info["parameters"],
+               "history": info["history"], "evaluation": summary}
+    with atomic_path(summary_path(checkpoint)) as tmp:
+        tmp.write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    plain = summary["evaluation"]["plain"]
+    print(f"  {label}: {info['train_seconds']:.0f} s of training, held-out abs rel "
+          f"{plain['abs_rel']:.3f}, a1 {plain['a1']:.3f}; wrote {checkpoint}", flush=True)
+    return summary
+
+
+def train_depth_command(args) -> None:
+    """``pset4 train-depth``: the default run into p1/ (fast: outputs/depth/), see the module."""
+    if args.fast:
+        run(FAST_DIR / "fast_checkpoint.pt", FAST, args.force, "the fast run")
+    else:
+        run(SHIPPED_CHECKPOINT, DEFAULT, args.force, "the default run")
+
+
+def train_ablation_command(args) -> None:
+    """``pset4 train-depth-ablation``: the same run without the left-right consistency term."""
+    if args.fast:
+        run(FAST_DIR / "fast_checkpoint_no_lr.pt", replace(FAST, lr_weight=0.0), args.force,
+            "the fast run without left-right consistency")
+    else:
+        run(ABLATION_CHECKPOINT, replace(DEFAULT, lr_weight=0.0), args.force,
+            "the run without left-right consistency")
+
+
+def history_arrays(summary: dict) -> dict:
+    """The loss history of a summary as numpy arrays."""
+    return {k: np.asarray(v) for k, v in summary["history"].items()}
