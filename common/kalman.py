@@ -91,6 +91,44 @@ def solve_spd(S: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     return np.stack(x, axis=-2)
 
 
+def predict(mean, cov, A, AT, Q):
+    """Prediction x⁻ = A x, P⁻ = A P Aᵀ + Q for means (..., n) and covariances (..., n, n)."""
+    return mean @ AT, A @ cov @ AT + Q
+
+
+def update(model, mean, cov, z, missing, R, threshold, solve=np.linalg.solve):
+    """One measurement update of N(mean (..., n), cov (..., n, n)) with z (..., m).
+
+    Returns ``(mean, cov, z_hat, S, nis, used)``: the posterior (the prediction where the
+    measurement is ``missing`` (...) or its NIS exceeds ``threshold``), the predicted
+    measurement h(x⁻) and its covariance S = H P⁻ Hᵀ + R, the NIS rᵀ S⁻¹ r, and whether
+    the measurement was used. The covariance update is the Joseph form
+    (I - K H) P (I - K H)ᵀ + K R Kᵀ, symmetric and positive for any gain.
+    """
+    n = mean.shape[-1]
+    z_hat = model.observation(mean)
+    H = model.observation_state_jacobian(mean)
+    PHt = cov @ np.swapaxes(H, -1, -2)
+    S = H @ PHt + R
+    residual = z - z_hat
+    if missing is not None:
+        residual = np.where(missing[..., None], 0.0, residual)
+    # One solve gives the gain K = P Hᵀ S⁻¹ = (S⁻¹ H P)ᵀ and S⁻¹ r for the NIS.
+    solved = solve(S, np.concatenate([np.swapaxes(PHt, -1, -2), residual[..., None]], -1))
+    gain = np.swapaxes(solved[..., :n], -1, -2)
+    nis = (residual * solved[..., n]).sum(axis=-1)
+    used = nis <= threshold
+    if missing is not None:
+        used &= ~missing
+    I_KH = np.eye(n) - gain @ H
+    cov_post = I_KH @ cov @ np.swapaxes(I_KH, -1, -2) + gain @ R @ np.swapaxes(gain, -1, -2)
+    mean_post = mean + (gain @ residual[..., None])[..., 0]
+    if not used.all():
+        mean_post = np.where(used[..., None], mean_post, mean)
+        cov_post = np.where(used[..., None, None], cov_post, cov)
+    return mean_post, cov_post, z_hat, S, nis, used
+
+
 def run_filter(model, observations, mean0, cov0, gate_probability: float | None = None):
     """Filter ``observations`` (N, m) or (B, N, m) from the prior N(mean0, cov0).
 
@@ -106,55 +144,23 @@ def run_filter(model, observations, mean0, cov0, gate_probability: float | None 
     n, m = A.shape[0], R.shape[0]
     z, missing = check_observations(observations, m)
     batch = z.shape[:-2]
-    steps = z.shape[-2]
     mean = np.broadcast_to(check_shape("mean0", mean0, (n,), allow_batch=True), batch + (n,))
     cov = np.broadcast_to(check_shape("cov0", cov0, (n, n), allow_batch=True), batch + (n, n))
     threshold = np.inf if gate_probability is None else gate_threshold(m, gate_probability)
-    identity = np.eye(n)
-
-    means = np.empty(batch + (steps, n))
-    covs = np.empty(batch + (steps, n, n))
-    obs_means = np.empty(batch + (steps, m))
-    obs_covs = np.empty(batch + (steps, m, m))
-    nis = np.empty(batch + (steps,))
-    accepted = np.empty(batch + (steps,), dtype=bool)
-    AT = A.T
     # LAPACK's solve has the lower call overhead for a few systems, solve_spd the lower
     # cost per system for many.
     solve = solve_spd if int(np.prod(batch)) > 32 else np.linalg.solve
     any_missing = bool(missing.any())
-    always_update = gate_probability is None and not any_missing
+    AT = A.T
+    steps = z.shape[-2]
+    means, covs = np.empty(batch + (steps, n)), np.empty(batch + (steps, n, n))
+    obs_means, obs_covs = np.empty(batch + (steps, m)), np.empty(batch + (steps, m, m))
+    nis, accepted = np.empty(batch + (steps,)), np.empty(batch + (steps,), dtype=bool)
     for t in range(steps):
-        mean = mean @ AT
-        cov = A @ cov @ AT + Q
-        z_hat = model.observation(mean)
-        H = model.observation_state_jacobian(mean)
-        PHt = cov @ np.swapaxes(H, -1, -2)
-        S = H @ PHt + R
-        residual = z[..., t, :] - z_hat
-        if any_missing:
-            residual = np.where(missing[..., t, None], 0.0, residual)
-        # One solve gives the gain K = P Hᵀ S⁻¹ = (S⁻¹ H P)ᵀ and S⁻¹ r for the NIS.
-        solved = solve(S, np.concatenate([np.swapaxes(PHt, -1, -2), residual[..., None]], -1))
-        gain = np.swapaxes(solved[..., :n], -1, -2)
-        step_nis = (residual * solved[..., n]).sum(axis=-1)
-        use = step_nis <= threshold
-        if any_missing:
-            use &= ~missing[..., t]
-        I_KH = identity - gain @ H
-        cov_post = I_KH @ cov @ np.swapaxes(I_KH, -1, -2) + gain @ R @ np.swapaxes(gain, -1, -2)
-        mean_post = mean + (gain @ residual[..., None])[..., 0]
-        if always_update or use.all():
-            mean, cov = mean_post, cov_post
-        else:
-            mean = np.where(use[..., None], mean_post, mean)
-            cov = np.where(use[..., None, None], cov_post, cov)
-
-        means[..., t, :] = mean
-        covs[..., t, :, :] = cov
-        obs_means[..., t, :] = z_hat
-        obs_covs[..., t, :, :] = S
-        nis[..., t] = step_nis
-        accepted[..., t] = use
+        mean, cov = predict(mean, cov, A, AT, Q)
+        (mean, cov, obs_means[..., t, :], obs_covs[..., t, :, :], nis[..., t],
+         accepted[..., t]) = update(model, mean, cov, z[..., t, :],
+                                    missing[..., t] if any_missing else None, R, threshold, solve)
+        means[..., t, :], covs[..., t, :, :] = mean, cov
     nis[missing] = np.nan
     return FilterResult(means, covs, obs_means, obs_covs, nis, accepted)
