@@ -18,6 +18,7 @@ import time
 #: Stage name -> module, in the handout's order.
 STAGES = {
     "p1": "p1.pipeline",
+    "p1_depth": "p1.depth_pipeline",
     "p2": "p2",
     "p3": "p3",
     "p4": "p4",

@@ -44,7 +44,7 @@ class DepthNet(nn.Module):
     """
 
     def __init__(self, channels: tuple = DEFAULT_CHANNELS, scales: int = 3,
-                 max_disparity: float = 0.3, init_disparity: float = 0.03, norm: bool = True):
+                 max_disparity: float = 0.3, init_disparity: float = 0.05, norm: bool = True):
         super().__init__()
         if not 1 <= scales <= 3:
             raise ValueError(f"scales: expected 1 to 3, got {scales}")

@@ -231,7 +231,7 @@ def _shade(scene: Scene, rig: StereoRig, depth, surface, box_index, x, y) -> np.
         fp = np.sqrt(gz / f * gz * gz / (f * h))  # geometric mean of the two directions
         noise = _fbm(lat[:5], off[:5], (6.0, 2.0, 0.7, 0.25, 0.1), gx, gz, fp)
         road = _soft_band(gx, scene.road_half_width, fp)
-        asphalt = scene.road_colour[None] * (1 + 0.6 * noise[:, None])
+        asphalt = scene.road_colour[None] * (1 + 0.9 * noise[:, None])
         grass = scene.grass_colour[None] * (1 + 0.9 * noise[:, None])
         colour = road[:, None] * asphalt + (1 - road[:, None]) * grass
         lines = _soft_band(np.abs(gx) - (scene.road_half_width - 0.3), 0.08, fp)

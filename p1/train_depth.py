@@ -54,9 +54,9 @@ TRAIN_EVAL_PAIRS = 64
 class TrainConfig:
     """Hyper-parameters of one training run (the loss weights are Godard et al.'s)."""
 
-    steps: int = 600
+    steps: int = 1000
     batch_size: int = 8
-    learning_rate: float = 1e-3
+    learning_rate: float = 2e-3
     lr_drop_at: float = 0.8  # the learning rate drops tenfold after this fraction of steps
     train_pairs: int = 400
     appearance_weight: float = 1.0
@@ -66,7 +66,7 @@ class TrainConfig:
     flip: bool = True
     seed: int = 0
     channels: tuple = DEFAULT_CHANNELS
-    scales: int = 3
+    scales: int = 1  # three scales cost about twice as much per CPU step (the loss dominates)
     norm: bool = True
 
 
@@ -174,7 +174,7 @@ def train(config: TrainConfig = DEFAULT, rig: StereoRig | None = None, device=No
             bar.set_postfix(loss=f"{history['total'][-1]:.4f}")
     info = {"history": history, "train_seconds": time.perf_counter() - start,
             "threads": threads, "device": str(device), "parameters": count_parameters(model),
-            "torch_version": torch.__version__}
+            "torch_version": str(torch.__version__)}
     return model, info
 
 

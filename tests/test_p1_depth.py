@@ -24,6 +24,7 @@ from p1.problems import generate_image_left, generate_image_right
 from p1.synthetic import StereoRig, make_dataset, render, scene_for, visible_in_right
 from p1.train_depth import (
     FAST,
+    SHIPPED_CHECKPOINT,
     load_checkpoint,
     make_model,
     multiscale_loss,
@@ -110,7 +111,7 @@ def test_network_output_shapes_and_range():
     for o in outputs:
         assert (o > 0).all() and (o < 0.3).all()
     # Untrained heads start at init_disparity everywhere.
-    torch.testing.assert_close(full, torch.full_like(full, 0.03))
+    torch.testing.assert_close(full, torch.full_like(full, 0.05))
 
 
 @pytest.mark.parametrize("shape", [(2, 3, 60, 128), (2, 3, 32, 64), (2, 1, 64, 128),
@@ -120,7 +121,7 @@ def test_network_rejects_bad_images(shape):
         DepthNet()(torch.rand(shape))
 
 
-def test_a_few_training_steps_lower_the_loss():
+def test_a_few_training_steps_lower_the_loss(tmp_path):
     data = make_dataset(4, 2, SMALL)
     config = dataclasses.replace(FAST, steps=25, batch_size=4, train_pairs=4, flip=False,
                                  channels=(8, 16, 16, 16, 16))
@@ -136,6 +137,10 @@ def test_a_few_training_steps_lower_the_loss():
     after = loss_of(model.train())
     assert after < 0.85 * before
     assert len(info["history"]["step"]) >= 3
+    # What training returns can be saved and loaded with torch.load(weights_only=True).
+    loaded, *_ , loaded_info = load_checkpoint(save_checkpoint(tmp_path / "t.pt", model, config,
+                                                               SMALL, info))
+    assert loaded_info["history"] == info["history"]
 
 
 def test_checkpoint_round_trip(tmp_path):
@@ -238,3 +243,25 @@ def test_predict_flips_back_the_prediction_of_the_mirrored_image():
     np.testing.assert_allclose(out["left"], plain[:, 0].numpy(), atol=1e-6)
     np.testing.assert_allclose(out["right"], plain[:, 1].numpy(), atol=1e-6)
     np.testing.assert_allclose(out["left_flipped"], mirrored[:, 0].numpy(), atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- stage
+
+
+@pytest.mark.skipif(not SHIPPED_CHECKPOINT.exists(), reason="no shipped checkpoint")
+def test_stage_evaluates_the_shipped_checkpoint(tmp_path, monkeypatch):
+    from common import plotting
+    from p1 import depth_pipeline
+
+    monkeypatch.setattr(depth_pipeline, "save_figure",
+                        lambda fig, name: plotting.save_figure(fig, name, directory=tmp_path))
+    metrics = depth_pipeline.make_figures(fast=True)
+    assert {p.name for p in tmp_path.iterdir()} >= {"1e_figure3.png", "1e_edge_error.png"}
+    assert metrics["held_out_pairs"] == depth_pipeline.FAST_HELD_OUT_PAIRS
+    for key in ("plain", "post_processed"):
+        assert 0 < metrics[key]["abs_rel"] < 0.3 and 0.5 < metrics[key]["a1"] <= 1
+    # The shipped network learnt something: far better than predicting one disparity.
+    data = make_dataset(4, synthetic.TEST_SEED, RIG)
+    gt = data["disparities"][:, 0]
+    constant = disparity_metrics(np.full_like(gt, np.median(gt)), gt, RIG)
+    assert metrics["plain"]["abs_rel"] < 0.6 * constant["abs_rel"]

@@ -1,0 +1,215 @@
+"""Stage ``p1_depth``: the trained disparity network's figures and metrics (problem 1e).
+
+``make_figures`` loads the SHIPPED checkpoint ``p1/depth_checkpoint.pt`` (and the ablation
+without left-right consistency, ``p1/depth_checkpoint_no_lr.pt``, when present), renders the
+held-out synthetic pairs afresh (deterministic, seed ``TEST_SEED``), evaluates both networks
+on them and draws the figures. It never trains: ``pset4 train-depth`` does (see
+:mod:`p1.train_depth`).
+"""
+
+from __future__ import annotations
+
+import time
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from common.plotting import save_figure
+from p1.depth_eval import EDGE_FRACTION, INTERIOR, evaluate
+from p1.problems import generate_image_left
+from p1.synthetic import TEST_SEED, make_dataset
+from p1.train_depth import ABLATION_CHECKPOINT, SHIPPED_CHECKPOINT, choose_threads, load_checkpoint
+
+#: Held-out pairs evaluated at figure time (the same 64 as at the end of training).
+HELD_OUT_PAIRS = 64
+FAST_HELD_OUT_PAIRS = 16
+#: Held-out pairs shown in Figure 3.
+FIGURE3_EXAMPLES = (0, 1, 2)
+
+
+def _image(array):
+    """(3, H, W) -> (H, W, 3) for imshow."""
+    return np.clip(np.moveaxis(np.asarray(array), 0, -1), 0, 1)
+
+
+def figure3(data, pred, width, examples=FIGURE3_EXAMPLES):
+    """Figure 3 of the handout on synthetic pairs: input, predicted and true disparities."""
+    fig, axes = plt.subplots(len(examples), 5, figsize=(17, 1.75 * len(examples) + 0.7),
+                             squeeze=False, layout="constrained")
+    vmax = float(np.percentile(data["disparities"][list(examples)], 99.5) * width)
+    titles = ("input: left image", "predicted left disparity", "predicted right disparity",
+              "true left disparity", "true right disparity")
+    for row, i in enumerate(examples):
+        panels = (pred["left"][i], pred["right"][i], data["disparities"][i, 0],
+                  data["disparities"][i, 1])
+        axes[row, 0].imshow(_image(data["left_image"][i]))
+        for col, panel in enumerate(panels, start=1):
+            shown = axes[row, col].imshow(panel * width, cmap="magma", vmin=0, vmax=vmax)
+        for col in range(5):
+            axes[row, col].set_xticks([])
+            axes[row, col].set_yticks([])
+            if row == 0:
+                axes[row, col].set_title(titles[col])
+        axes[row, 0].set_ylabel(f"held-out pair {i}")
+    bar = fig.colorbar(shown, ax=axes, shrink=0.9, pad=0.01)
+    bar.set_label("disparity (px)")
+    fig.suptitle("Figure 3 reproduced: a network trained on synthetic stereo (left image in, "
+                 "both disparities out)")
+    return fig
+
+
+def edge_error_figure(results: dict, width: int, band: int):
+    """Mean |d - d*| (px) against the column for the left and the right disparity."""
+    fig, (ax_l, ax_r) = plt.subplots(1, 2, figsize=(13, 4.2), sharey=True)
+    columns = np.arange(width)
+    styles = {"default": {"color": "tab:blue"}, "no_lr": {"color": "tab:orange"}}
+    for name, result in results.items():
+        label = "with LR consistency" if name == "default" else "without LR consistency"
+        profiles = result["profiles"]
+        ax_l.plot(columns, profiles["left_plain"], lw=1.3, label=f"{label}, plain",
+                  **styles[name])
+        ax_l.plot(columns, profiles["left_post_processed"], lw=1.3, ls="--",
+                  label=f"{label}, post-processed", **styles[name])
+        ax_r.plot(columns, profiles["right_plain"], lw=1.3, label=f"{label}, plain",
+                  **styles[name])
+    for ax, side in ((ax_l, "left"), (ax_r, "right")):
+        start = 0 if side == "left" else width - band
+        ax.axvspan(start - 0.5, start + band - 0.5, color="tab:red", alpha=0.12,
+                   label=f"{side} border band ({band} px)")
+        ax.axvspan(INTERIOR[0] * width, INTERIOR[1] * width, color="tab:green", alpha=0.08,
+                   label="interior")
+        ax.set_xlabel("column u (px)")
+        ax.set_xlim(0, width - 1)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small", loc="upper center")
+    ax_l.set_ylabel("mean |predicted - true disparity| (px)")
+    ax_l.set_title("left disparity (its left border has no match in the right view)")
+    ax_r.set_title("right disparity (its right border is not in the input left image)")
+    fig.suptitle(f"The boundary artifacts of 1e, measured on {results['default']['pairs']} "
+                 "held-out synthetic pairs (mean over rows and pairs)")
+    return fig
+
+
+def post_processing_figure(data, pred, width, i=0):
+    """One example: the plain, the mirrored and the post-processed left disparity and errors."""
+    truth = data["disparities"][i, 0] * width
+    maps = (pred["left"][i] * width, pred["left_flipped"][i] * width,
+            pred["left_post_processed"][i] * width)
+    fig, axes = plt.subplots(2, 4, figsize=(17, 4.6))
+    vmax = float(np.percentile(truth, 99.5))
+    axes[0, 0].imshow(_image(data["left_image"][i]))
+    axes[0, 0].set_title("input: left image")
+    axes[1, 0].imshow(truth, cmap="magma", vmin=0, vmax=vmax)
+    axes[1, 0].set_title("true left disparity")
+    titles = ("plain prediction", "mirrored prediction of the mirrored image", "post-processed")
+    errors = [np.abs(m - truth) for m in maps]
+    emax = float(np.percentile(np.stack(errors), 99))
+    for col, (m, e, title) in enumerate(zip(maps, errors, titles), start=1):
+        shown = axes[0, col].imshow(m, cmap="magma", vmin=0, vmax=vmax)
+        axes[0, col].set_title(title)
+        err = axes[1, col].imshow(e, cmap="viridis", vmin=0, vmax=emax)
+        axes[1, col].set_title(f"|error|, mean {e.mean():.2f} px")
+    for ax in axes.ravel():
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.colorbar(shown, ax=axes[0], shrink=0.85, pad=0.01).set_label("disparity (px)")
+    fig.colorbar(err, ax=axes[1], shrink=0.85, pad=0.01).set_label("|error| (px)")
+    fig.suptitle(f"Monodepth post-processing of the left disparity (held-out pair {i})")
+    return fig
+
+
+def training_curve_figure(infos: dict):
+    """Training loss (total and appearance) against the step for each run."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    colours = {"default": "tab:blue", "no_lr": "tab:orange"}
+    for name, info in infos.items():
+        history = info["history"]
+        label = "with LR consistency" if name == "default" else "without LR consistency"
+        ax.plot(history["step"], history["total"], color=colours[name], lw=1.0,
+                label=f"{label}: total")
+        ax.plot(history["step"], history["appearance"], color=colours[name], lw=1.0, ls=":",
+                label=f"{label}: appearance")
+    ax.set_xlabel("training step (batches of 8 pairs)")
+    ax.set_ylabel("loss (mean over the scales)")
+    ax.set_title("Training on synthetic stereo")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    return fig
+
+
+def synthetic_pair_figure(data, width, i=0):
+    """The generator's ground truth at work: a pair, its disparities and the rebuilt left view."""
+    import torch
+
+    right = torch.from_numpy(data["right_image"][i:i + 1])
+    disp_l = torch.from_numpy(data["disparities"][i:i + 1, :1])
+    rebuilt = generate_image_left(right, disp_l)[0].numpy()
+    error = np.abs(rebuilt - data["left_image"][i]).mean(axis=0)
+    fig, axes = plt.subplots(2, 3, figsize=(14, 4.6), layout="constrained")
+    axes[0, 0].imshow(_image(data["left_image"][i]))
+    axes[0, 0].set_title("left view")
+    axes[0, 1].imshow(_image(data["right_image"][i]))
+    axes[0, 1].set_title("right view")
+    axes[0, 2].imshow(_image(rebuilt))
+    axes[0, 2].set_title("left view rebuilt from the right (true disparity)")
+    vmax = float(data["disparities"][i].max() * width)
+    for col, (channel, name) in enumerate(((0, "left"), (1, "right"))):
+        shown = axes[1, col].imshow(data["disparities"][i, channel] * width, cmap="magma",
+                                    vmin=0, vmax=vmax)
+        axes[1, col].set_title(f"true {name} disparity")
+    fig.colorbar(shown, ax=axes[1, 1], shrink=0.9, pad=0.01).set_label("disparity (px)")
+    err = axes[1, 2].imshow(error, cmap="viridis", vmin=0, vmax=0.3)
+    axes[1, 2].set_title(f"|rebuilt - left|, mean {error.mean():.3f} (occlusions, left border)")
+    fig.colorbar(err, ax=axes[1, 2], shrink=0.9, pad=0.01).set_label("|error| (intensity)")
+    for ax in axes.ravel():
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle("A synthetic stereo pair (road plane, boxes, backdrop at 18 m) and its exact "
+                 "ground truth")
+    return fig
+
+
+def _numbers(result: dict) -> dict:
+    """The metrics of an evaluation without the arrays and the per-column profiles."""
+    return {"plain": result["plain"], "post_processed": result["post_processed"],
+            "right": result["right"], "edge_px": result["edges"]}
+
+
+def make_figures(fast: bool) -> dict:
+    """Evaluate the shipped checkpoint(s) on held-out pairs; draw the 1e figures; metrics."""
+    import torch
+
+    torch.set_num_threads(choose_threads())
+    start = time.perf_counter()
+    model, config, rig, info = load_checkpoint(SHIPPED_CHECKPOINT)
+    pairs = FAST_HELD_OUT_PAIRS if fast else HELD_OUT_PAIRS
+    data = make_dataset(pairs, TEST_SEED, rig)
+    result = evaluate(model, data, rig) | {"pairs": pairs}
+    results, infos = {"default": result}, {"default": info}
+    if ABLATION_CHECKPOINT.exists():
+        ablation, _, ablation_rig, ablation_info = load_checkpoint(ABLATION_CHECKPOINT)
+        if ablation_rig != rig:
+            raise ValueError(f"{ABLATION_CHECKPOINT} was trained on another rig: "
+                             f"{ablation_rig} != {rig}")
+        results["no_lr"] = evaluate(ablation, data, rig) | {"pairs": pairs}
+        infos["no_lr"] = ablation_info
+    pred, width = result["predictions"], rig.width
+    band = result["edges"]["band_columns"]
+    save_figure(figure3(data, pred, width), "1e_figure3")
+    save_figure(edge_error_figure(results, width, band), "1e_edge_error")
+    save_figure(post_processing_figure(data, pred, width), "1e_post_processing")
+    save_figure(training_curve_figure(infos), "1e_training_curve")
+    save_figure(synthetic_pair_figure(data, width), "1e_synthetic_pair")
+    metrics = _numbers(result) | {
+        "held_out_pairs": pairs,
+        "edge_band_fraction": EDGE_FRACTION,
+        "interior_fraction": list(INTERIOR),
+        "training": {k: info[k] for k in ("train_seconds", "threads", "device", "parameters")}
+        | {"steps": config.steps, "batch_size": config.batch_size,
+           "train_pairs": config.train_pairs, "image_size": [rig.height, rig.width]},
+    }
+    if "no_lr" in results:
+        metrics["no_lr"] = _numbers(results["no_lr"]) | {
+            "training": {k: infos["no_lr"][k] for k in ("train_seconds", "threads")}}
+    metrics["figure_seconds"] = time.perf_counter() - start
+    return metrics
