@@ -130,7 +130,7 @@ def training_curve_figure(infos: dict):
         ax.plot(history["step"], history["appearance"], color=colours[name], lw=1.0, ls=":",
                 label=f"{label}: appearance")
     ax.set_xlabel("training step (batches of 8 pairs)")
-    ax.set_ylabel("loss (mean over the scales)")
+    ax.set_ylabel("training loss (one batch)")
     ax.set_title("Training on synthetic stereo")
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
