@@ -154,47 +154,76 @@ class BallNet(nn.Module):
     """Spatial-softmax keypoint CNN: image (B, 3, h, w) -> ball centre (B, 3) in metres.
 
     The input is ``to_input`` of a ``DETECTOR_SIZE`` image; ``input_size`` = (w, h).
-    A pixel-unshuffle by 4 (no information lost) feeds 3 x 3 convolutions on a
-    (h/4) x (w/4) grid (16 x 16 full-resolution pixels per cell); a 1 x 1 convolution
-    gives the keypoint logits whose spatial softmax yields the expected (u, v). The
-    depth head sees the features pooled at the keypoint, globally pooled deeper
-    features and the log soft area. ``forward`` returns (x, y, z) in the camera frame;
-    ``keypoints`` the intermediate (u, v) pixels (full resolution) and z.
+
+    * Keypoint: a per-pixel map at the input resolution, c = sigmoid(f(image)) with f
+      a 1 x 1 convolution plus a small 3 x 3 residual CNN, estimates how much of each
+      pixel the ball covers. The spatial softmax of log c, i.e. the weights c / sum c,
+      gives the expected pixel (u, v), sub-pixel accurate; sum c is the apparent area.
+    * Depth: log z = log 5 + a (log area - log area_5) + MLP(features), with a
+      (initialised to -1/2: the area falls as 1/z²) and the MLP learned; the MLP
+      reads the ray direction, the coverage's area and second moments, globally
+      pooled CNN features (a pixel-unshuffle by 4 and 3 x 3 convolutions) and the
+      features at the keypoint, so that it can correct for occluding stripes and the
+      stretched image of an off-axis ball.
+    * The 3D point is the back-projection x = (u - cx) z / f, y = (v - cy) z / f.
     """
 
-    def __init__(self, width: int = 32, input_size=DETECTOR_SIZE):
+    def __init__(self, width: int = 16, input_size=DETECTOR_SIZE):
         super().__init__()
         self.input_size = tuple(input_size)
+        self.factor = WIDTH / input_size[0]
+        # Coverage logits, initialised to "dark in green and blue" (the red ball).
+        self.coverage = nn.Conv2d(3, 1, 1)
+        with torch.no_grad():
+            self.coverage.weight.copy_(torch.tensor([0.0, 8.0, 8.0]).view(1, 3, 1, 1))
+            self.coverage.bias.fill_(-12.0)
+        self.refine = nn.Sequential(nn.Conv2d(3, 8, 3, padding=1), nn.ReLU(inplace=True),
+                                    nn.Conv2d(8, 1, 3, padding=1))
+        nn.init.zeros_(self.refine[2].weight)
+        nn.init.zeros_(self.refine[2].bias)
         self.stem = nn.Sequential(nn.PixelUnshuffle(4), _conv(48, width, 1), _conv(width, width),
                                   _conv(width, width))
-        self.keypoint = nn.Conv2d(width, 1, 1)
-        self.mask = nn.Conv2d(width, 1, 1)
         self.body = nn.Sequential(_conv(width, 2 * width, 3, 2), _conv(2 * width, 2 * width))
-        self.depth = nn.Sequential(nn.Linear(5 * width + 1, 64), nn.ReLU(inplace=True),
+        self.depth = nn.Sequential(nn.Linear(5 * width + 6, 64), nn.ReLU(inplace=True),
                                    nn.Linear(64, 1))
-        self.log_temperature = nn.Parameter(torch.zeros(()))
-        # Pixel coordinates (full resolution) of the centres of the stem's output cells.
-        cell = WIDTH / (input_size[0] / 4)
-        grid_w, grid_h = input_size[0] // 4, input_size[1] // 4
-        self.register_buffer("u_grid", (torch.arange(grid_w) + 0.5) * cell - 0.5)
-        self.register_buffer("v_grid", (torch.arange(grid_h) + 0.5) * cell - 0.5)
+        nn.init.zeros_(self.depth[2].weight)
+        nn.init.zeros_(self.depth[2].bias)
+        self.area_slope = nn.Parameter(torch.tensor(-0.5))
+        #: log of the apparent area (input pixels) of the ball on the axis at z = 5 m.
+        self.log_area_5 = float(np.log(np.pi * (FOCAL * BALL_RADIUS / 5.0 / self.factor) ** 2))
+        # Full-resolution pixel coordinates of the input pixels' centres.
+        self.register_buffer("u_grid", (torch.arange(input_size[0]) + 0.5) * self.factor - 0.5)
+        self.register_buffer("v_grid", (torch.arange(input_size[1]) + 0.5) * self.factor - 0.5)
 
     def keypoints(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(u (B,), v (B,)) expected pixel of the ball and z (B,) metres."""
-        features = self.stem(images)
-        logits = self.keypoint(features).flatten(1) * torch.exp(self.log_temperature)
-        weights = torch.softmax(logits, dim=1).view(features.shape[0], *features.shape[2:])
+        """(u (B,), v (B,)) expected pixel of the ball (full resolution) and z (B,) metres."""
+        coverage = torch.sigmoid(self.coverage(images) + self.refine(images))[:, 0]
+        area = coverage.sum(dim=(1, 2)) + 1e-3
+        weights = coverage / area[:, None, None]  # = spatial softmax of log(coverage)
         u = (weights.sum(dim=1) * self.u_grid).sum(dim=1)
         v = (weights.sum(dim=2) * self.v_grid).sum(dim=1)
-        # Soft apparent area (in cells): a learned mask summed over the image (~ 1/z²).
-        area = torch.sigmoid(self.mask(features)).flatten(1).sum(dim=1, keepdim=True)
-        # Features at the keypoint (attention pooling) and over the whole image.
-        attended = (features * weights[:, None]).sum(dim=(2, 3))
+        # Second moments of the coverage (input px²): with the area they tell a thin
+        # occluding stripe (area lost, extent kept) from a farther ball.
+        du = (self.u_grid - u[:, None]) / self.factor
+        dv = (self.v_grid - v[:, None]) / self.factor
+        var_u = (weights.sum(dim=1) * du**2).sum(dim=1)
+        var_v = (weights.sum(dim=2) * dv**2).sum(dim=1)
+        cov_uv = (weights * dv[:, :, None] * du[:, None, :]).sum(dim=(1, 2))
+        half_trace = 0.5 * (var_u + var_v)
+        spread = torch.sqrt(((var_u - var_v) / 2) ** 2 + cov_uv**2 + 1e-9)
+        moments = torch.stack([torch.log(half_trace + spread + 1e-3),
+                               torch.log(torch.clamp(half_trace - spread, min=0) + 1e-3)], dim=1)
+        moments = moments - (self.log_area_5 - np.log(4 * np.pi))  # a disc: rho² / 4
+        features = self.stem(images)
+        cell_weights = nn.functional.avg_pool2d(weights[:, None], 4)[:, 0] * 16
+        attended = (features * cell_weights[:, None]).sum(dim=(2, 3))
         deep = self.body(features)
+        tan_u, tan_v = ((u.detach() - CX) / FOCAL)[:, None], ((v.detach() - CY) / FOCAL)[:, None]
+        log_area = torch.log(area)[:, None] - self.log_area_5
         pooled = torch.cat([deep.mean(dim=(2, 3)), deep.amax(dim=(2, 3)), attended,
-                            torch.log(area + 1e-3)], dim=1)
-        z = torch.exp(self.depth(pooled)[:, 0] + np.log(5.0))
-        return u, v, z
+                            tan_u, tan_v, tan_u**2 + tan_v**2, log_area, moments], dim=1)
+        log_z = np.log(5.0) + self.area_slope * log_area[:, 0] + self.depth(pooled)[:, 0]
+        return u, v, torch.exp(log_z)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         u, v, z = self.keypoints(images)
@@ -208,11 +237,11 @@ class BallNet(nn.Module):
 class TrainConfig:
     """Hyper-parameters of ``train_detector`` (the default is ``pset4 train``'s)."""
 
-    epochs: int = 40
+    epochs: int = 20
     batch_size: int = 32
     learning_rate: float = 3e-3
     weight_decay: float = 1e-4
-    width: int = 32
+    width: int = 16
     seed: int = 0
     train_limit: int | None = None
     augment: bool = True
