@@ -4,7 +4,8 @@
 without left-right consistency, ``p1/depth_checkpoint_no_lr.pt``, when present), renders the
 held-out synthetic pairs afresh (deterministic, seed ``TEST_SEED``), evaluates both networks
 on them and draws the figures. It never trains: ``pset4 train-depth`` does (see
-:mod:`p1.train_depth`).
+:mod:`p1.train_depth`). The seed study (:mod:`p1.depth_seed_study`), when its JSON exists,
+is quoted under ``seed_study``.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 
 from common.plotting import save_figure
 from p1.depth_eval import EDGE_FRACTION, INTERIOR, evaluate
+from p1.depth_seed_study import load_study
 from p1.problems import generate_image_left
 from p1.synthetic import TEST_SEED, make_dataset
 from p1.train_depth import ABLATION_CHECKPOINT, SHIPPED_CHECKPOINT, choose_threads, load_checkpoint
@@ -211,5 +213,17 @@ def make_figures(fast: bool) -> dict:
     if "no_lr" in results:
         metrics["no_lr"] = _numbers(results["no_lr"]) | {
             "training": {k: infos["no_lr"][k] for k in ("train_seconds", "threads")}}
+    study = load_study()
+    if study:
+        metrics["seed_study"] = [
+            {"seed": row["seed"], "lr_weight": row["lr_weight"],
+             "abs_rel_plain": row["plain"]["abs_rel"],
+             "abs_rel_post_processed": row["post_processed"]["abs_rel"],
+             "left_edge_px_plain": row["edge_px"]["left_plain"]["edge"],
+             "left_edge_px_post_processed": row["edge_px"]["left_post_processed"]["edge"],
+             "left_opposite_edge_px_plain": row["edge_px"]["left_plain"]["opposite_edge"],
+             "left_interior_px_plain": row["edge_px"]["left_plain"]["interior"],
+             "right_edge_px_plain": row["edge_px"]["right_plain"]["edge"]}
+            for row in study]
     metrics["figure_seconds"] = time.perf_counter() - start
     return metrics
