@@ -181,7 +181,15 @@ def make_figures(fast: bool) -> dict:
     """Evaluate the shipped checkpoint(s) on held-out pairs; draw the 1e figures; metrics."""
     import torch
 
+    previous_threads = torch.get_num_threads()
     torch.set_num_threads(choose_threads())
+    try:
+        return _make_figures(fast)
+    finally:
+        torch.set_num_threads(previous_threads)  # other stages run in the same process
+
+
+def _make_figures(fast: bool) -> dict:
     start = time.perf_counter()
     model, config, rig, info = load_checkpoint(SHIPPED_CHECKPOINT)
     pairs = FAST_HELD_OUT_PAIRS if fast else HELD_OUT_PAIRS
