@@ -3,7 +3,17 @@
 #let m = json("/metrics.json")
 #let fig(name, width: 100%, caption: none) = figure(
   image("/figures/" + name + ".png", width: width), caption: caption)
-#let num(x, d: 3) = str(calc.round(float(x), digits: d))
+// x rounded to d decimals, trailing zeros kept (1.00, not 1).
+#let num(x, d: 3) = {
+  let s = str(calc.round(float(x), digits: d))
+  if d > 0 {
+    let parts = s.split(".")
+    let decimals = if parts.len() > 1 { parts.at(1).len() } else { 0 }
+    if decimals == 0 { s += "." }
+    s += "0" * (d - decimals)
+  }
+  s
+}
 #let pct(x, d: 1) = str(calc.round(100 * float(x), digits: d)) + " %"
 #let ratio(a, b, d: 2) = num(float(a) / float(b), d: d)
 
@@ -77,6 +87,47 @@ the right image.
 #fig("1d_rebuilt_disparities", caption: [1d: the disparities warped the same way,
   $"disp"'_l$ = `generate_image_left(disp_r, disp_l)` and $"disp"'_r$ =
   `generate_image_right(disp_l, disp_r)`.])
+
+== 1e. Why the boundary artifacts appear
+
+#let dp = m.at("p1_depth")
+#let el = dp.edge_px.left_plain
+#let ep = dp.edge_px.left_post_processed
+#let er = dp.edge_px.right_plain
+A scene point seen in the leftmost columns of the left image is, in the right image,
+$d$ pixels further left: for $u < d$ it falls outside the right camera's field of view. So
+`generate_image_left(img_r, disp_l)` can only sample the zeros outside the image there: no
+disparity reconstructs those pixels, the appearance loss gives no (or a misleading) signal,
+and the left-right consistency term cannot help either, because $"disp"'_l$ samples
+$"disp"_r$ outside the image too. The network fills these columns only by smoothness and by
+what it learned elsewhere, hence the artifacts. The mirror holds for the rightmost columns of
+the right disparity: those points are not even in the input (left) image. The artifacts are
+bands about as wide as the largest disparity, on the left of the left disparity and on the
+right of the right disparity, as in Figure 3.
+
+We can show this because we train a small Monodepth network ourselves, on synthetic road
+scenes where the true disparity is known (#dp.training.train_pairs training pairs of
+#dp.training.image_size.at(0) × #dp.training.image_size.at(1) pixels, #dp.training.steps
+steps, #calc.round(dp.training.train_seconds) s on a CPU; evaluated on
+#dp.held_out_pairs held-out pairs). Its mean absolute disparity error is
+#num(el.edge, d: 2) px in the left border band (#dp.edge_px.band_columns columns) of the left
+disparity against #num(el.interior, d: 2) px in the interior (#num(el.ratio, d: 1) times) and
+#num(el.opposite_edge, d: 2) px at the opposite border; for the right disparity
+#num(er.edge, d: 2) px at its right border against #num(er.interior, d: 2) px inside. Every
+image border is a little worse than the interior (less context for the network), but the
+occluded border is the worst. Monodepth's post-processing, which averages the prediction with
+the mirrored prediction of the mirrored image and ramps to the mirrored one at the left edge
+(where the mirrored image has its good right side), lowers the left-border error to
+#num(ep.edge, d: 2) px. Abs rel on the held-out pairs is #num(dp.plain.abs_rel) plain and
+#num(dp.post_processed.abs_rel) post-processed (δ < 1.25: #pct(dp.plain.a1) and
+#pct(dp.post_processed.a1)). Without the left-right consistency term the network reaches
+#num(dp.no_lr.plain.abs_rel) (left-border error #num(dp.no_lr.edge_px.left_plain.edge, d: 2) px):
+on these simple scenes and with the zero padding at the borders, the consistency term does
+not help.
+
+#fig("1e_figure3", caption: [Figure 3 reproduced: input, predicted and true disparities.])
+#fig("1e_edge_error", caption: [1e measured: disparity error against the image column, with
+  and without post-processing and the consistency term.])
 
 = Problem 2: EKF with a monocular camera
 
