@@ -57,16 +57,30 @@ from common.paths import DATA_DIR
 from common.plotting import new_3d_axes, save_figure, set_equal_3d
 
 #: The gate: a detection is rejected when its NIS exceeds chi2.ppf(GATE_PROBABILITY, 3)
-#: (= 21.1). A correct detection of a consistent filter is rejected with probability
-#: 1e-4, while a blank frame's detection lies metres (tens of sigmas) away.
-GATE_PROBABILITY = 0.9999
+#: (= 30.7). Were the detector's errors white and Gaussian with covariance R, a correct
+#: detection would be rejected once in 10⁶ frames; they are heavier-tailed (occluding
+#: stripes) and correlated, so on Q4B about 1 % of the frames exceed the usual
+#: chi2.ppf(0.9999, 3) = 21.1, and the gate sits further out. A blank frame's detection
+#: (the CNN sees no ball: tiny area, so z ~ 70 m) has an NIS in the thousands, far
+#: beyond any of these levels.
+GATE_PROBABILITY = 0.999999
 #: Used, with a warning, only when no trained detector has stored its R yet: the
 #: residual variances of the accuracy goal (0.05 m in x, y; 0.10 m in z), m².
 DEFAULT_R = np.diag([0.05**2, 0.05**2, 0.10**2])
 #: Where the detector's predictions of the trajectories are written (CONVENTIONS.md).
 PREDICTION_PATHS = {"B": DATA_DIR / "Q4B_predictions.npy", "D": DATA_DIR / "Q4D_predictions.npy"}
-#: The small training configuration of ``--fast`` (CI, the notebooks' tests).
+#: The small training configuration of ``--fast`` (CI, the notebooks' tests). Its
+#: checkpoint has its own file, so that a fast run never replaces the full detector.
 FAST_CONFIG = TrainConfig(epochs=2, train_limit=300)
+FAST_CHECKPOINT_PATH = CHECKPOINT_PATH.with_name("Q4_detector_fast.pt")
+
+
+def checkpoint_path(fast: bool = False):
+    """The checkpoint to use: the fast one with ``fast``, else the full one; either falls
+    back to the other when it does not exist (the one ``pset4 train`` last wrote)."""
+    first, second = ((FAST_CHECKPOINT_PATH, CHECKPOINT_PATH) if fast
+                     else (CHECKPOINT_PATH, FAST_CHECKPOINT_PATH))
+    return first if first.exists() or not second.exists() else second
 
 
 def observation_noise_from_detector() -> np.ndarray:
@@ -145,15 +159,15 @@ def generate_data(force: bool = False, fast: bool = False) -> None:
 # ----------------------------------------------------------------------------- stage: train
 
 
-def _checkpoint_matches(config: TrainConfig) -> bool:
-    if not CHECKPOINT_PATH.exists():
+def _checkpoint_matches(path, config: TrainConfig) -> bool:
+    if not path.exists():
         return False
-    _, info = load_checkpoint(CHECKPOINT_PATH)
+    _, info = load_checkpoint(path)
     return info.get("config") == asdict(config)
 
 
-def train_and_save(config: TrainConfig, progress: bool = True) -> dict:
-    """Train the detector with ``config`` on Q4A_data and save the checkpoint.
+def train_and_save(config: TrainConfig, progress: bool = True, path=CHECKPOINT_PATH) -> dict:
+    """Train the detector with ``config`` on Q4A_data and save the checkpoint at ``path``.
 
     Returns the history (per-epoch ``train_mse``, ``test_mse`` in m², ``seconds``)
     with ``device`` added. For the notebook: shows a tqdm bar.
@@ -165,7 +179,7 @@ def train_and_save(config: TrainConfig, progress: bool = True) -> dict:
           f"{config.train_limit or len(train_set)} images)", flush=True)
     model, history = train_detector(train_set, test_set, config, device=device, progress=progress)
     history["device"] = str(device)
-    save_checkpoint(CHECKPOINT_PATH, model, config, history)
+    save_checkpoint(path, model, config, history)
     return history
 
 
@@ -178,15 +192,16 @@ def train(force: bool = False, fast: bool = False) -> dict:
     Returns the metrics of part a (MSE in m², averaged over x, y, z).
     """
     config = FAST_CONFIG if fast else TrainConfig()
-    reused = not force and _checkpoint_matches(config)
+    path = FAST_CHECKPOINT_PATH if fast else CHECKPOINT_PATH
+    reused = not force and _checkpoint_matches(path, config)
     start = time.perf_counter()
     if reused:
-        print(f"  {CHECKPOINT_PATH} was trained with this configuration; reusing it "
+        print(f"  {path} was trained with this configuration; reusing it "
               "(pass --force to retrain)", flush=True)
     else:
-        train_and_save(config)
+        train_and_save(config, path=path)
     train_seconds = time.perf_counter() - start
-    model, info = load_checkpoint(CHECKPOINT_PATH)
+    model, info = load_checkpoint(path)
     train_set = BallImageDataset.from_folder("train")
     test_set = BallImageDataset.from_folder("test")
     train_pred, train_mse = evaluate(model, *train_set.tensors())
@@ -197,11 +212,14 @@ def train(force: bool = False, fast: bool = False) -> dict:
     test_paths = dataset_layout()["test"][0]
     baseline = classical_detect_files(test_paths)
     baseline_error = baseline - test_truth
-    for name, path in PREDICTION_PATHS.items():
+    for name, prediction_path in PREDICTION_PATHS.items():
         images = BallImageDataset.from_folder(name).images
-        save_npy(path, evaluate(model, images).astype(np.float32), force=True)
+        save_npy(prediction_path, evaluate(model, images).astype(np.float32), force=True)
     test_error = test_pred - test_truth
     history = info["history"]
+    save_checkpoint(path, model, TrainConfig(**info["config"]), history,
+                    extra={"baseline_test_mse": float(np.nanmean(baseline_error**2)),
+                           "test_mse": test_mse, "train_mse": train_mse})
     return {
         "train_mse": train_mse,
         "test_mse": test_mse,
@@ -312,6 +330,7 @@ def plot_learning_curve(ax, history: dict, baseline_mse: float | None = None):
         lines.append(ax.axhline(baseline_mse, color="gray", ls="--",
                                 label=f"classical baseline, test ({baseline_mse:.2g})"))
     ax.set_yscale("log")
+    ax.xaxis.set_major_locator(plt.MaxNLocator(integer=True))
     ax.set_xlabel("epoch")
     ax.set_ylabel("MSE (m², mean over x, y, z)")
     ax.grid(alpha=0.3, which="both")
@@ -340,9 +359,9 @@ def plot_test_examples(axes, images, truth, predictions, half: int = 60):
     return axes
 
 
-def show_test_examples(count: int = 6, start: int = 0):
+def show_test_examples(count: int = 6, start: int = 0, fast: bool = False):
     """A figure of ``count`` test images with the detector's predictions (for the notebook)."""
-    model, _ = load_checkpoint(CHECKPOINT_PATH)
+    model, _ = load_checkpoint(checkpoint_path(fast))
     test_set = BallImageDataset.from_folder("test", progress=False)
     index = np.arange(start, start + count)
     predictions = evaluate(model, test_set.images[index])
@@ -359,14 +378,22 @@ def show_test_examples(count: int = 6, start: int = 0):
 
 
 def _plot_tracks(fig, run: dict, title: str, rejected: np.ndarray | None = None,
-                 blank: np.ndarray | None = None):
-    """3D view and x–z, y–z views of truth, detections and the filtered estimate."""
+                 blank: np.ndarray | None = None, zoom: bool = False):
+    """3D view and x–z, y–z views of truth, detections and the filtered estimate.
+
+    ``zoom``: limit the views to the true trajectory (with equal metres in 3D) and say
+    how many detections lie outside; otherwise the axes span everything drawn.
+    """
     truth, det, est = run["truth"], run["detections"], run["means"][:, :3]
+    lo, hi = truth.min(axis=0) - 0.3, truth.max(axis=0) + 0.3
+    outside = ~np.all((det >= lo) & (det <= hi), axis=1)
     ax3 = new_3d_axes(fig, 131)
     ax3.plot(*truth.T, color="black", lw=1.0, label="ground truth")
-    ax3.scatter(*det[1:].T, s=2, color="tab:orange", alpha=0.4, label="detections")
+    shown = det[1:][~outside[1:]] if zoom else det[1:]
+    ax3.scatter(*shown.T, s=2, color="tab:orange", alpha=0.4, label="detections")
     ax3.plot(*est.T, color="tab:blue", lw=1.0, label="Kalman filter")
-    set_equal_3d(ax3, truth, est)
+    if zoom:
+        set_equal_3d(ax3, truth, est)
     ax3.set_title(title, fontsize=10)
     ax3.legend(fontsize="x-small", loc="upper left")
     for position, (k, name) in zip((132, 133), ((0, "x"), (1, "y"))):
@@ -382,6 +409,14 @@ def _plot_tracks(fig, run: dict, title: str, rejected: np.ndarray | None = None,
             ax.scatter(det[r, 2], det[r, k], s=18, marker="x", color="tab:red", lw=0.8,
                        label=f"rejected ({len(r)})")
         ax.plot(est[:, 2], est[:, k], color="tab:blue", lw=1.0, label="Kalman filter")
+        if zoom:
+            ax.set_xlim(lo[2], hi[2])
+            ax.set_ylim(lo[k], hi[k])
+            far = det[outside]
+            if len(far):
+                ax.text(0.02, 0.02, f"{len(far)} detections outside the axes, e.g. at "
+                        f"z = {far[0, 2]:.0f} m (blank frames)", transform=ax.transAxes,
+                        fontsize="x-small", color="tab:red")
         ax.set_xlabel("z (m, forward)")
         ax.set_ylabel(f"{name} (m, {'right' if k == 0 else 'down'})")
         if k == 1:
@@ -416,7 +451,7 @@ def plot_trajectory_b(run: dict, metrics: dict):
         ax.set_ylabel(f"{name} (m)")
         ax.grid(alpha=0.3)
         if k == 0:
-            ax.legend(fontsize="x-small", ncol=4, loc="upper left")
+            ax.legend(fontsize="x-small", ncol=4, loc="lower center", bbox_to_anchor=(0.5, 1.0))
     ax.set_xlabel("time (s)")
     fig.tight_layout()
     return fig
@@ -424,33 +459,30 @@ def plot_trajectory_b(run: dict, metrics: dict):
 
 def make_figures(fast: bool = False) -> dict:
     """``pset4 figures``: filter Q4B and Q4D, draw 4a–4d, return the numbers of parts b–d."""
-    del fast
-    _, info = load_checkpoint(CHECKPOINT_PATH)
+    _, info = load_checkpoint(checkpoint_path(fast))
     blank = np.load(blank_mask_path())
     B = track("B", remove_outliers=False)
     D_plain = track("D", remove_outliers=False)
     D_gated = track("D", remove_outliers=True)
     metrics = tracking_metrics(B, D_plain, D_gated, blank)
 
-    from common.io import load_metrics
-
-    baseline = load_metrics().get("p4", {}).get("baseline_test_mse")
+    baseline = info.get("baseline_test_mse")
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     plot_learning_curve(ax, info["history"], baseline)
     ax.set_title("Q4A: ball detector learning curve")
     save_figure(fig, "4a_learning_curve")
-    save_figure(show_test_examples(6), "4a_test_examples")
+    save_figure(show_test_examples(6, fast=fast), "4a_test_examples")
     save_figure(plot_trajectory_b(B, metrics), "4b_trajectory")
 
     fig = plt.figure(figsize=(16, 5))
     _plot_tracks(fig, D_plain, "Q4D without outlier rejection: RMSE "
-                 f"{100 * metrics['D_no_rejection_filtered_rmse']:.0f} cm", blank=blank)
+                 f"{metrics['D_no_rejection_filtered_rmse']:.1f} m", blank=blank)
     fig.tight_layout()
     save_figure(fig, "4c_no_rejection")
     fig = plt.figure(figsize=(16, 5))
     _plot_tracks(fig, D_gated, f"Q4D with NIS gate (p = {GATE_PROBABILITY}): RMSE "
                  f"{100 * metrics['D_with_rejection_filtered_rmse']:.1f} cm",
-                 rejected=~D_gated["accepted"])
+                 rejected=~D_gated["accepted"], zoom=True)
     fig.tight_layout()
     save_figure(fig, "4d_with_rejection")
     return metrics

@@ -237,7 +237,7 @@ class BallNet(nn.Module):
 class TrainConfig:
     """Hyper-parameters of ``train_detector`` (the default is ``pset4 train``'s)."""
 
-    epochs: int = 20
+    epochs: int = 25
     batch_size: int = 32
     learning_rate: float = 3e-3
     weight_decay: float = 1e-4

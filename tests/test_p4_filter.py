@@ -106,3 +106,35 @@ def test_default_r_with_a_warning_when_no_detector(monkeypatch, tmp_path):
     with pytest.warns(UserWarning, match="pset4 train"):
         R = p4.Q4_solution.observation_noise_covariance()
     assert np.array_equal(R, p4.DEFAULT_R)
+
+
+def test_tracking_metrics_score_the_rejection_against_blank_frames(monkeypatch):
+    monkeypatch.setattr(p4.Q4_solution, "observation_noise_covariance",
+                        staticmethod(lambda: R_TEST.copy()))
+    rng = np.random.default_rng(5)
+    states, z = process.simulate(FixedR(), rng, 400, process.INITIAL_MEAN)
+    truth = states[:, :3]
+    blank = rng.random(400) < 0.2
+    blank[0] = False
+    corrupted = z.copy()
+    corrupted[blank] = [0.0, 0.0, 70.0]  # what the detector says on a white frame
+
+    def run(detections, gate):
+        means, covs, _, _ = FixedR().KF(detections[1:], process.INITIAL_MEAN,
+                                        process.INITIAL_COV, gate)
+        result = FixedR().filter(detections[1:], process.INITIAL_MEAN, process.INITIAL_COV,
+                                 gate)
+        return {"truth": truth, "detections": detections, "means": means, "covs": covs,
+                "accepted": result.accepted, "nis": result.nis}
+
+    m = p4.tracking_metrics(run(z, False), run(corrupted, False), run(corrupted, True), blank)
+    rejected = ~run(corrupted, True)["accepted"]
+    hits = np.sum(rejected & blank[1:])
+    assert m["rejection_precision"] == pytest.approx(hits / rejected.sum())
+    assert m["rejection_recall"] == pytest.approx(hits / blank[1:].sum())
+    assert m["rejection_recall"] == 1.0 and m["rejection_precision"] > 0.97
+    assert m["D_with_rejection_to_B_ratio"] < 1.3 < m["D_no_rejection_filtered_rmse"]
+    error = z[1:] - truth[1:]
+    lag1 = [np.corrcoef(error[1:, k], error[:-1, k])[0, 1] for k in range(3)]
+    assert np.allclose(m["B_detection_error_autocorrelation"]["lag_1"], lag1, atol=0.02)
+    assert np.allclose(m["B_detection_rmse_xyz"], np.sqrt(np.mean(error**2, axis=0)))
