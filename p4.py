@@ -16,6 +16,13 @@ is a predict-only step too. Both are done by the shared loop
 Stages of ``pset4``: ``generate_data`` renders the images (``common.ball_render``),
 ``train`` trains the detector and writes data/Q4B_predictions.npy and
 data/Q4D_predictions.npy, ``make_figures`` filters them and draws the figures.
+
+``--fast`` renders the same, full data (identical bytes, so a later full run never
+meets a partial data set) but trains only 2 epochs on 300 images, into its own
+checkpoint data/Q4_detector_fast.pt; the predictions and R it writes are those of
+that small model. For a notebook: ``train_and_save(TrainConfig(...))`` trains with a
+progress bar and returns the per-epoch history; ``show_test_examples()`` draws test
+images with the predictions.
 """
 
 from __future__ import annotations
@@ -215,6 +222,7 @@ def train(force: bool = False, fast: bool = False) -> dict:
     for name, prediction_path in PREDICTION_PATHS.items():
         images = BallImageDataset.from_folder(name).images
         save_npy(prediction_path, evaluate(model, images).astype(np.float32), force=True)
+        print(f"  wrote {prediction_path}", flush=True)
     test_error = test_pred - test_truth
     history = info["history"]
     save_checkpoint(path, model, TrainConfig(**info["config"]), history,
