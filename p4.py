@@ -145,9 +145,14 @@ class Q4_solution:
         mu_0 = check_shape("mu_0", mu_0, (6,))
         sigma_0 = check_shape("sigma_0", sigma_0, (6, 6))
         result = self.filter(observations, mu_0, sigma_0, remove_outliers)
-        means = np.concatenate([mu_0[None], result.means])
-        covs = np.concatenate([sigma_0[None], result.covs])
+        means, covs = with_initial_state(result, mu_0, sigma_0)
         return means, covs, result.predicted_obs_means, result.predicted_obs_covs
+
+
+def with_initial_state(result, mu_0, sigma_0):
+    """Posterior means (N+1, 6) and covariances (N+1, 6, 6) of a FilterResult, t = 0 first."""
+    return (np.concatenate([np.asarray(mu_0)[None], result.means]),
+            np.concatenate([np.asarray(sigma_0)[None], result.covs]))
 
 
 # ----------------------------------------------------------------------------- stage: data
@@ -284,7 +289,7 @@ def track(name: str, remove_outliers: bool) -> dict:
     solution = Q4_solution()
     mu_0, sigma_0 = process.INITIAL_MEAN, process.INITIAL_COV
     result = solution.filter(detections[1:], mu_0, sigma_0, remove_outliers)
-    means, covs, _, _ = solution.KF(detections[1:], mu_0, sigma_0, remove_outliers)
+    means, covs = with_initial_state(result, mu_0, sigma_0)
     return {"truth": truth, "detections": detections, "means": means, "covs": covs,
             "accepted": result.accepted, "nis": result.nis}
 

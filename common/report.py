@@ -30,10 +30,13 @@ def figures_in_template(template: Path = TEMPLATE) -> list[str]:
 def outlier_code() -> str:
     """The source of problem 4's outlier rejection, for the report (4d asks for it)."""
     import inspect
+    import textwrap
 
     import p4
+    from common import kalman
 
-    return "\n\n".join(inspect.getsource(obj) for obj in p4.REPORTED_CODE)
+    parts = (p4.Q4_solution.filter, kalman.gate_threshold, kalman.update)
+    return "\n\n".join(textwrap.dedent(inspect.getsource(part)).rstrip() for part in parts)
 
 
 def check_inputs(template: Path = TEMPLATE) -> None:

@@ -275,3 +275,84 @@ so these ratios bound the mono EKF's loss only loosely.
 #fig("3_pf_rmse", caption: [Position RMSE over time: EKF against the particle filter, mono and stereo.])
 
 = Problem 4: KF with a learned observation model
+
+#let p4 = m.at("p4")
+#let xyz(v, d: 3) = num(v.at(0), d: d) + ", " + num(v.at(1), d: d) + ", " + num(v.at(2), d: d)
+
+The images are rendered by this project: a shaded red sphere of radius 0.2 m seen through
+$K$ on a white background, 640 × 480, with pixel noise and thin white stripes across the
+ball in some images (partial occlusion). Training and test positions cover the volume the
+trajectory visits; the trajectory follows the process model of problem 2 from
+$p_0 = (0.5, 0, 5)$ m for 1000 frames, its noise redrawn where a step would leave that
+volume; in `Q4D_data` #p4.blank_frames of the frames are pure white (the ball occluded).
+
+== 4a. The learned detector
+
+A small CNN on the image downsampled to 160 × 120 predicts a per-pixel map of the ball; a
+spatial softmax over it gives the ball's image position, its apparent size gives the depth,
+and back-projection through $K$ gives the 3D point (#p4.epochs epochs, on the
+#p4.training_device, #calc.round(p4.training_seconds) s). Mean squared error over x, y, z:
+
+#align(center, table(columns: 3, align: (left, right, right),
+  [], [*train*], [*test*],
+  [CNN detector, MSE (m²)], [#num(p4.train_mse, d: 5)], [#num(p4.test_mse, d: 5)],
+  [classical baseline, MSE (m²)], [], [#num(p4.baseline_test_mse, d: 5)],
+))
+
+The test RMSE per axis is #xyz(p4.detector_test_rmse_xyz) m (x, y, z): depth is the hard
+axis. The baseline (red-pixel segmentation, centroid and apparent radius, back-projected with
+the known radius) reaches #xyz(p4.baseline_test_rmse_xyz) m on these clean renderings; the
+CNN is within a factor 1.5 of it and, unlike the baseline, needs no knowledge of colour,
+radius or camera.
+
+#fig("4a_learning_curve", width: 65%, caption: [4a: training and test MSE per epoch.])
+#fig("4a_test_examples", width: 90%, caption: [4a: test images with the true (+) and the predicted (×) centre.])
+
+== 4b. Kalman filter on the detections
+
+The measurement model is linear, $z = [I_3 | 0] x + v$, so the filter is the ordinary Kalman
+filter (the shared loop of problems 2 and 3 with a constant $H$). $R$ is not guessed: it is the
+diagonal of the detector's mean squared residuals on the test set,
+$R = "diag"(#xyz(p4.R_diagonal_m2, d: 5))$ m². On `Q4B_data` the raw detections have an RMSE of
+#num(p4.B_detection_rmse) m (3D) and the filtered estimate #num(p4.B_filtered_rmse) m
+(#num(p4.B_filtered_to_detection_ratio, d: 2) times). The filter's predicted standard
+deviation is #xyz(p4.B_predicted_std_xyz) m against an actual error of
+#xyz(p4.B_filtered_rmse_xyz) m: close, but somewhat optimistic, because the detector's
+errors are not white (autocorrelation at lag 1: #xyz(p4.B_detection_error_autocorrelation.lag_1, d: 2)),
+which a Kalman filter with white measurement noise cannot know.
+
+#fig("4b_trajectory", caption: [4b: estimated trajectory with the detections and the ground truth.])
+
+== 4c. Without outlier rejection
+
+On a blank frame the detector still answers, and far off: for a white image it predicts a
+ball tens of metres away (the detections of `Q4D_data` have an RMSE of
+#num(p4.D_detection_rmse_all, d: 1) m over all frames). Used as a measurement with the
+small $R$ tuned for real detections, each such frame drags the estimate most of the way there,
+and the estimate then needs several frames to come back, so the filtered RMSE is
+#num(p4.D_no_rejection_filtered_rmse, d: 1) m instead of #num(p4.B_filtered_rmse) m.
+
+#fig("4c_no_rejection", caption: [4c: filter on `Q4D_data` without rejection: 3D, x–z and y–z views.])
+
+== 4d. Outlier rejection
+
+The filter predicts where the next detection should be and how uncertain it is:
+$hat(z) = H hat(x)^-$ with covariance $S = H P^- H^T + R$. A detection is rejected when its
+normalised innovation squared $r^T S^(-1) r$, $r = z - hat(z)$, exceeds the chi-square
+quantile $chi^2_3(p)$ with $p = #p4.gate_probability$ (threshold
+#num(p4.gate_threshold_nis, d: 1)); then the step only predicts, as for a missing
+detection. A correct detection exceeds it with probability $1 - p$ if the errors were
+Gaussian; the level is this high because the detector's errors are heavy-tailed (on the clean
+sequence #p4.B_frames_failing_gate frames still exceed it), and it was chosen on this data.
+The blank frames' detections are hundreds of standard deviations away, so any level
+rejects them. Of the #p4.rejected_frames rejected frames,
+#calc.round(p4.rejection_precision * p4.rejected_frames) are blank frames: precision #num(p4.rejection_precision), recall #num(p4.rejection_recall) against
+the known blank frames. The filtered RMSE with rejection is
+#num(p4.D_with_rejection_filtered_rmse) m, #num(p4.D_with_rejection_to_B_ratio, d: 2) times
+that of the sequence without occlusions.
+
+#fig("4d_with_rejection", caption: [4d: the same with `remove_outliers=True`; rejected detections marked ×.])
+
+The code (`p4.py` and the shared loop `common/kalman.py`):
+
+#text(size: 7.5pt, raw(sys.inputs.at("outlier_code", default: "(built by pset4 report)"), lang: "python", block: true))
