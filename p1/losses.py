@@ -44,10 +44,10 @@ def _shifted_slice_mean(padded: torch.Tensor, window: int) -> torch.Tensor:
     """Mean of the window² shifted (H, W) slices of a tensor padded by window // 2 per side.
 
     ``padded`` is (B, C, H + window - 1, W + window - 1); the result (B, C, H, W) equals
-    ``F.avg_pool2d(padded, window, stride=1)``, but summing the shifted views is about three
-    times faster on the CPU, forward and backward (~5 ms instead of ~15 ms at (8, 3, 66, 130),
-    one thread), and the box means were about two thirds of a training step of the Monodepth
-    network (:mod:`p1.train_depth`).
+    ``F.avg_pool2d(padded, window, stride=1)`` (the same sums), but summing the shifted views
+    is about twice as fast on the CPU, forward and backward (measured ~3.7 ms instead of ~7 ms
+    at (8, 3, 66, 130), window 3, one thread), and SSIM takes four box means per view: a
+    default training step of :mod:`p1.train_depth` went from ~245 ms to ~195 ms.
     """
     height = padded.shape[-2] - window + 1
     width = padded.shape[-1] - window + 1
