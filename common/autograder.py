@@ -6,14 +6,14 @@ import zipfile
 from pathlib import Path
 
 from common.io import atomic_path
-from common.paths import OUTPUT_DIR, REPO_ROOT
+from common.paths import CODE_ROOT, OUTPUT_DIR
 
 #: Top-level modules and the packages whose Python files go in the archive.
 MODULES = ("p2.py", "p3.py", "p4.py")
 PACKAGES = ("p1", "common")
 
 
-def autograder_files(root: Path = REPO_ROOT) -> list[str]:
+def autograder_files(root: Path = CODE_ROOT) -> list[str]:
     """Archive names (relative paths) of the autograder's files: code only, no data or caches."""
     names = [name for name in MODULES if (root / name).is_file()]
     for package in PACKAGES:
@@ -21,7 +21,7 @@ def autograder_files(root: Path = REPO_ROOT) -> list[str]:
     return names
 
 
-def build_zip(path: Path = OUTPUT_DIR / "autograder.zip", root: Path = REPO_ROOT) -> Path:
+def build_zip(path: Path = OUTPUT_DIR / "autograder.zip", root: Path = CODE_ROOT) -> Path:
     """Write the autograder archive atomically (replacing an earlier one) and return its path."""
     names = autograder_files(root)
     missing = [m for m in MODULES if m not in names]

@@ -101,7 +101,9 @@ class BallImageDataset(torch.utils.data.Dataset):
         if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
             raise ValueError(f"images: expected uint8 (N, h, w, 3), got {images.dtype} "
                              f"{images.shape}")
-        self.images = torch.from_numpy(np.asarray(images)).permute(0, 3, 1, 2).contiguous()
+        # A memory-mapped cache is read-only; torch wants a writable array to share.
+        images = images if images.flags.writeable else np.array(images)
+        self.images = torch.from_numpy(images).permute(0, 3, 1, 2).contiguous()
         if positions is None:
             positions = np.full((len(images), 3), np.nan)
         positions = check_shape("positions", positions, (len(images), 3))

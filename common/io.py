@@ -65,19 +65,20 @@ def load_metrics(path: Path = METRICS_PATH) -> dict:
 def update_metrics(section: str, values: dict, path: Path = METRICS_PATH) -> dict:
     """Merge ``values`` into ``metrics[section]`` and rewrite the file atomically."""
     metrics = load_metrics(path)
-    metrics.setdefault(section, {}).update(_jsonable(values))
+    metrics.setdefault(section, {}).update(jsonable(values))
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     return metrics
 
 
-def _jsonable(value):
+def jsonable(value):
+    """``value`` with numpy arrays and scalars (also inside dicts and lists) as Python types."""
     if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
+        return jsonable(value.tolist())
     if isinstance(value, np.generic):
         return value.item()
     return value

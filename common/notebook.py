@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+from common.io import jsonable, update_metrics
 from common.paths import FIGURE_DIR
 
 
@@ -30,4 +31,10 @@ def print_metrics(metrics: dict, digits: int = 4) -> None:
             return [rounded(v) for v in value]
         return value
 
-    print(json.dumps(rounded(metrics), indent=2))
+    print(json.dumps(rounded(jsonable(metrics)), indent=2))
+
+
+def record(section: str, metrics: dict) -> dict:
+    """Store ``metrics`` under ``section`` in outputs/metrics.json (as ``pset4`` does); return them."""
+    update_metrics(section, metrics)
+    return metrics

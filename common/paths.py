@@ -5,10 +5,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-#: The repository root (the folder holding p2.py). ``PSET4_ROOT`` overrides it.
-REPO_ROOT = Path(os.environ.get("PSET4_ROOT", Path(__file__).resolve().parents[1]))
-DATA_DIR = REPO_ROOT / "data"
-OUTPUT_DIR = REPO_ROOT / "outputs"
+#: The repository: the folder holding p2.py, p1/, common/ and report/.
+CODE_ROOT = Path(__file__).resolve().parents[1]
+#: Where data/ and outputs/ live: the repository, unless ``PSET4_ROOT`` names another folder.
+WORK_ROOT = Path(os.environ.get("PSET4_ROOT", CODE_ROOT))
+DATA_DIR = WORK_ROOT / "data"
+OUTPUT_DIR = WORK_ROOT / "outputs"
 FIGURE_DIR = OUTPUT_DIR / "figures"
 METRICS_PATH = OUTPUT_DIR / "metrics.json"
 

@@ -11,9 +11,9 @@ import shutil
 from pathlib import Path
 
 from common.io import atomic_path, load_metrics
-from common.paths import FIGURE_DIR, METRICS_PATH, OUTPUT_DIR, REPO_ROOT
+from common.paths import CODE_ROOT, FIGURE_DIR, METRICS_PATH, OUTPUT_DIR
 
-TEMPLATE = REPO_ROOT / "report" / "pset4_report.typ"
+TEMPLATE = CODE_ROOT / "report" / "pset4_report.typ"
 REPORT_PATH = OUTPUT_DIR / "pset4_report.pdf"
 #: Metric sections the report quotes, and the command that writes each.
 SECTIONS = {"p1": "pset4 figures", "p1_depth": "pset4 figures", "p2": "pset4 figures",
