@@ -35,6 +35,7 @@ def print_metrics(metrics: dict, digits: int = 4) -> None:
 
 
 def record(section: str, metrics: dict) -> dict:
-    """Store ``metrics`` under ``section`` in outputs/metrics.json (as ``pset4`` does); return them."""
+    """Store ``metrics`` under ``section`` of outputs/metrics.json (as ``pset4`` does); return them.
+    """
     update_metrics(section, metrics)
     return metrics
