@@ -123,11 +123,55 @@ def build_parser() -> argparse.ArgumentParser:
 def cmd_all(args) -> None:
     commands = {"data": cmd_data, "train": cmd_train, "figures": cmd_figures, "bench": cmd_bench}
     commands.update({name: function for name, (function, _) in EXTRA_COMMANDS.items()})
+    begin = time.perf_counter()
     for step in ALL_STEPS:
         start = time.perf_counter()
         _say(f"== {step} ==")
         commands[step](args)
         _say(f"{step} done in {time.perf_counter() - start:.1f} s")
+    _say(f"all done in {time.perf_counter() - begin:.0f} s")
+    print(summary(), flush=True)
+
+
+#: Headline numbers of ``pset4 all``: label -> text from the metrics (skipped if absent).
+HEADLINES = {
+    "1d  L1 of the rebuilt / the unwarped left view":
+        lambda m: f"{m['p1']['l1_rebuilt_left']:.3f} / {m['p1']['l1_unwarped_left']:.3f}",
+    "1e  abs rel of the Monodepth network, plain / post-processed":
+        lambda m: f"{m['p1_depth']['plain']['abs_rel']:.3f} / "
+                  f"{m['p1_depth']['post_processed']['abs_rel']:.3f}",
+    "2f  mono EKF posterior std, x / z (m)":
+        lambda m: f"{m['p2']['monte_carlo']['mean_std']['x']:.3f} / "
+                  f"{m['p2']['monte_carlo']['mean_std']['z']:.3f}",
+    "3e  position RMSE z, mono / stereo EKF (m)":
+        lambda m: f"{m['p3']['mono_rmse']['z']:.3f} / {m['p3']['stereo_rmse']['z']:.3f}",
+    "4a  detector MSE, train / test (m²)":
+        lambda m: f"{m['p4']['train_mse']:.5f} / {m['p4']['test_mse']:.5f}",
+    "4d  filtered RMSE on D, without / with rejection (m)":
+        lambda m: f"{m['p4']['D_no_rejection_filtered_rmse']:.3f} / "
+                  f"{m['p4']['D_with_rejection_filtered_rmse']:.3f}",
+    "4d  rejection precision / recall":
+        lambda m: f"{m['p4']['rejection_precision']:.3f} / {m['p4']['rejection_recall']:.3f}",
+}
+
+
+def summary() -> str:
+    """Where everything is, and the headline numbers of this run's metrics."""
+    from common.io import load_metrics
+    from common.paths import DATA_DIR, FIGURE_DIR, METRICS_PATH, OUTPUT_DIR
+
+    lines = [f"  report      {OUTPUT_DIR / 'pset4_report.pdf'}",
+             f"  autograder  {OUTPUT_DIR / 'autograder.zip'}",
+             f"  figures     {FIGURE_DIR}",
+             f"  metrics     {METRICS_PATH}",
+             f"  data        {DATA_DIR}"]
+    metrics = load_metrics()
+    for label, text in HEADLINES.items():
+        try:
+            lines.append(f"  {label:60s} {text(metrics)}")
+        except KeyError:
+            continue
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:

@@ -22,7 +22,6 @@
 #set text(size: 10pt)
 #set par(justify: true)
 #set heading(numbering: none)
-#show heading.where(level: 1): it => { pagebreak(weak: true); it }
 #show figure.caption: set text(size: 9pt)
 
 #align(center)[
@@ -129,6 +128,7 @@ not help.
 #fig("1e_edge_error", caption: [1e measured: disparity error against the image column, with
   and without post-processing and the consistency term.])
 
+#pagebreak()
 = Problem 2: EKF with a monocular camera
 
 #let p2 = m.at("p2")
@@ -192,6 +192,7 @@ $sqrt(0.05) approx 0.22$ m/s per step.
   #num(p2.nees.mean, d: 2) for dimension 6) runs above its band: depth is weakly observable and
   the linearisation at a wrong depth makes the filter slightly overconfident.])
 
+#pagebreak()
 = Problem 3: EKF with a stereo camera
 
 #let p3 = m.at("p3")
@@ -274,6 +275,7 @@ so these ratios bound the mono EKF's loss only loosely.
 
 #fig("3_pf_rmse", caption: [Position RMSE over time: EKF against the particle filter, mono and stereo.])
 
+#pagebreak()
 = Problem 4: KF with a learned observation model
 
 #let p4 = m.at("p4")
