@@ -100,13 +100,11 @@ def generate_data(force: bool = False, fast: bool = False) -> None:
     """
     from common.io import keep_existing, save_npy
 
-    state_path, measurement_path = data_paths()
-    if keep_existing(state_path, force) and keep_existing(measurement_path, force):
-        return
     states, observations = Q2_solution(DATA_SEED).simulation(100)
-    save_npy(state_path, states[1:], force=True)
-    save_npy(measurement_path, observations[1:], force=True)
-    print(f"  wrote {state_path} and {measurement_path}")
+    for path, rows in zip(data_paths(), (states[1:], observations[1:])):
+        if not keep_existing(path, force):
+            save_npy(path, rows, force=True)
+            print(f"  wrote {path}")
 
 
 def load_data(state_path=None, measurement_path=None):

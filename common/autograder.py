@@ -27,8 +27,9 @@ def build_zip(path: Path = OUTPUT_DIR / "autograder.zip", root: Path = CODE_ROOT
     missing = [m for m in MODULES if m not in names]
     if missing:
         raise FileNotFoundError(f"autograder zip: expected {', '.join(MODULES)}, missing {missing}")
-    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as archive:
-        for name in names:
-            archive.write(root / name, name)
+    with atomic_path(path, force=True) as tmp:
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as archive:
+            for name in names:
+                archive.write(root / name, name)
     return Path(path)
 

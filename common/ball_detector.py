@@ -357,7 +357,7 @@ def save_checkpoint(path: Path, model: BallNet, config: TrainConfig, history: di
     """Write the model's weights, its config and training history to ``path`` atomically."""
     payload = {"state_dict": model.state_dict(), "config": asdict(config), "history": history,
                "input_size": list(model.input_size), **(extra or {})}
-    with atomic_path(path) as tmp:
+    with atomic_path(path, force=True) as tmp:
         torch.save(payload, tmp)
     return Path(path)
 
@@ -397,7 +397,7 @@ def residual_covariance(predictions, truth) -> np.ndarray:
 def save_noise(R: np.ndarray, path: Path = NOISE_PATH, note: str = "") -> Path:
     """Store the diagonal of R (3, 3) m² as JSON at ``path`` atomically."""
     R = check_shape("R", R, (3, 3))
-    with atomic_path(path) as tmp:
+    with atomic_path(path, force=True) as tmp:
         tmp.write_text(json.dumps({"R_diagonal_m2": np.diag(R).tolist(), "note": note},
                                   indent=2) + "\n")
     return Path(path)

@@ -301,7 +301,7 @@ def encode_png(image: np.ndarray) -> bytes:
             + chunk(b"IEND", b""))
 
 
-def write_png(path: Path, image: np.ndarray, force: bool = True) -> None:
+def write_png(path: Path, image: np.ndarray, force: bool = False) -> None:
     """Write a uint8 RGB image (H, W, 3) as PNG (``encode_png``) atomically."""
     with atomic_path(path, force) as tmp:
         Path(tmp).write_bytes(encode_png(image))
@@ -320,11 +320,12 @@ def _render_job(job):
     """Worker: render (or blank, or copy) one frame, write it, return its downsampled copy."""
     path, position, set_number, index, blank, source = job
     if source is not None and not blank:
-        with atomic_path(Path(path)) as tmp:
+        # Jobs exist only for missing files or under --force, so replacing is intended.
+        with atomic_path(Path(path), force=True) as tmp:
             Path(tmp).write_bytes(Path(source).read_bytes())
         return downsample(read_png(Path(path)))
     image = blank_image() if blank else render_ball(position, image_seed(set_number, index))
-    write_png(Path(path), image)
+    write_png(Path(path), image, force=True)
     return downsample(image)
 
 
@@ -394,17 +395,24 @@ def generate_datasets(force: bool = False, data_dir: Path = DATA_DIR,
     blank = blank_frames()
     set_numbers = {"train": SET_TRAIN, "test": SET_TEST, "B": SET_TRAJECTORY, "D": SET_TRAJECTORY}
     for name, (paths, positions_path, cache) in layout.items():
-        complete = all(p.exists() for p in paths) and cache.exists()
-        if complete and keep_existing(positions_path, force):
+        todo = [i for i, p in enumerate(paths) if force or not p.exists()]
+        if not todo and cache.exists() and keep_existing(positions_path, force):
             continue
+        if len(todo) < len(paths):
+            print(f"  {positions_path.parent.name} ({name}): keeping {len(paths) - len(todo)} "
+                  "existing images (pass --force to re-render them)", flush=True)
         is_blank = blank if name == "D" else np.zeros(len(paths), dtype=bool)
         # Q4D's visible frames are Q4B's (the same seeds give the same bytes): copy them.
         sources = layout["B"][0] if name == "D" else [None] * len(paths)
-        jobs = [(str(p), positions[name][i], set_numbers[name], i, bool(is_blank[i]),
+        jobs = [(str(paths[i]), positions[name][i], set_numbers[name], i, bool(is_blank[i]),
                  None if sources[i] is None or not sources[i].exists() else str(sources[i]))
-                for i, p in enumerate(paths)]
-        small = _run_jobs(jobs, f"rendering {positions_path.parent.name} ({name})", workers)
-        save_npy(cache, small, force=True)
-        if name == "D":
+                for i in todo]
+        rendered = dict(zip(todo, _run_jobs(jobs, f"rendering {positions_path.parent.name} "
+                                                  f"({name})", workers))) if todo else {}
+        small = np.stack([rendered[i] if i in rendered else downsample(read_png(paths[i]))
+                          for i in range(len(paths))])
+        save_npy(cache, small, force=True)  # derived from the images: always refreshed
+        if name == "D" and not keep_existing(blank_mask_path(data_dir), force):
             save_npy(blank_mask_path(data_dir), blank, force=True)
-        save_npy(positions_path, positions[name].astype(np.float64), force=True)
+        if not keep_existing(positions_path, force):
+            save_npy(positions_path, positions[name].astype(np.float64), force=True)

@@ -24,7 +24,7 @@ def refuse_overwrite(path: Path, force: bool) -> None:
 
 
 @contextmanager
-def atomic_path(path: Path, force: bool = True):
+def atomic_path(path: Path, force: bool = False):
     """Yield a temporary path beside ``path``; on success rename it onto ``path``.
 
     A crash leaves either the old file or none, never a half-written one.
@@ -66,7 +66,7 @@ def update_metrics(section: str, values: dict, path: Path = METRICS_PATH) -> dic
     """Merge ``values`` into ``metrics[section]`` and rewrite the file atomically."""
     metrics = load_metrics(path)
     metrics.setdefault(section, {}).update(jsonable(values))
-    with atomic_path(path) as tmp:
+    with atomic_path(path, force=True) as tmp:
         tmp.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     return metrics
 

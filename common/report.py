@@ -59,7 +59,7 @@ def build_report(output: Path = REPORT_PATH, template: Path = TEMPLATE) -> Path:
     source = OUTPUT_DIR / template.name
     shutil.copyfile(template, source)
     try:
-        with atomic_path(output) as tmp:
+        with atomic_path(output, force=True) as tmp:
             typst.compile(str(source), output=str(tmp), root=str(OUTPUT_DIR),
                           sys_inputs={"outlier_code": outlier_code()})
     finally:

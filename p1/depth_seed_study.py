@@ -51,7 +51,7 @@ def run_study(seeds=(1,)) -> list:
             model, info = train_network(config, rig)
             rows.append(_row(seed, lr_weight, info["train_seconds"],
                              evaluation_summary(model, rig)))
-    with atomic_path(STUDY_PATH) as tmp:
+    with atomic_path(STUDY_PATH, force=True) as tmp:
         tmp.write_text(json.dumps(rows, indent=1, sort_keys=True) + "\n")
     return rows
 

@@ -184,7 +184,7 @@ def save_checkpoint(path: Path, model: DepthNet, config: TrainConfig, rig: Stere
     payload = {"state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
                "config": asdict(config) | {"channels": list(config.channels)},
                "rig": asdict(rig), "info": info}
-    with atomic_path(path) as tmp:
+    with atomic_path(path, force=True) as tmp:
         torch.save(payload, tmp)
     return Path(path)
 
@@ -236,7 +236,7 @@ def run(checkpoint: Path, config: TrainConfig, force: bool, label: str) -> dict 
                "train_seconds": info["train_seconds"], "threads": info["threads"],
                "device": info["device"], "parameters": info["parameters"],
                "history": info["history"], "evaluation": summary}
-    with atomic_path(summary_path(checkpoint)) as tmp:
+    with atomic_path(summary_path(checkpoint), force=True) as tmp:
         tmp.write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
     plain = summary["evaluation"]["plain"]
     print(f"  {label}: {info['train_seconds']:.0f} s of training, held-out abs rel "

@@ -68,7 +68,7 @@ def test_save_npy_refuses_to_overwrite(tmp_path):
 def test_failed_write_leaves_the_old_file(tmp_path):
     path = tmp_path / "m.json"
     path.write_text("old")
-    with pytest.raises(RuntimeError), io.atomic_path(path) as tmp:
+    with pytest.raises(RuntimeError), io.atomic_path(path, force=True) as tmp:
         tmp.write_text("half")
         raise RuntimeError("crash")
     assert path.read_text() == "old"
@@ -95,9 +95,11 @@ def test_p2_data_is_byte_identical_and_kept(tmp_path, monkeypatch, capsys):
     assert states.shape == (99, 6) and measurements.shape == (99, 2)
     assert states.dtype == measurements.dtype == np.float64
     paths[1].write_bytes(b"user data")
+    paths[0].unlink()
     p2.generate_data()
     assert "kept" in capsys.readouterr().out
-    assert paths[1].read_bytes() == b"user data"
+    assert paths[1].read_bytes() == b"user data"  # kept although its sibling was missing
+    assert digest(paths[:1]) == first[:1]
     p2.generate_data(force=True)
     assert digest(paths) == first
 
