@@ -44,6 +44,7 @@ from common.ball_detector import (
     evaluate,
     load_checkpoint,
     load_noise,
+    noise_model,
     residual_covariance,
     save_checkpoint,
     save_noise,
@@ -220,7 +221,8 @@ def train(force: bool = False, fast: bool = False) -> dict:
     test_pred, test_mse = evaluate(model, *test_set.tensors())
     test_truth = test_set.positions.numpy().astype(float)
     R = residual_covariance(test_pred, test_truth)
-    save_noise(R, note="diagonal mean squared residual of the detector on the 100 test images")
+    save_noise(R, note="diagonal mean squared residual of the detector on the 100 test images",
+               model=path.name)
     test_paths = dataset_layout()["test"][0]
     baseline = classical_detect_files(test_paths)
     baseline_error = baseline - test_truth
@@ -472,6 +474,11 @@ def plot_trajectory_b(run: dict, metrics: dict):
 
 def make_figures(fast: bool = False) -> dict:
     """``pset4 figures``: filter Q4B and Q4D, draw 4a–4d, return the numbers of parts b–d."""
+    expected = checkpoint_path(fast).name
+    if noise_model() != expected:
+        # The predictions and R are derived files that the last `pset4 train` rewrote.
+        raise FileNotFoundError(f"the detections in data/ are not those of {expected}: run "
+                                f"`pset4 train{' --fast' if fast else ''}` first")
     _, info = load_checkpoint(checkpoint_path(fast))
     blank = np.load(blank_mask_path())
     B = track("B", remove_outliers=False)

@@ -394,13 +394,22 @@ def residual_covariance(predictions, truth) -> np.ndarray:
     return np.diag(np.mean(residual**2, axis=0))
 
 
-def save_noise(R: np.ndarray, path: Path = NOISE_PATH, note: str = "") -> Path:
-    """Store the diagonal of R (3, 3) m² as JSON at ``path`` atomically."""
+def save_noise(R: np.ndarray, path: Path = NOISE_PATH, note: str = "", model: str = "") -> Path:
+    """Store the diagonal of R (3, 3) m² as JSON at ``path`` atomically.
+
+    ``model`` names the checkpoint whose residuals (and predictions) these are.
+    """
     R = check_shape("R", R, (3, 3))
     with atomic_path(path, force=True) as tmp:
-        tmp.write_text(json.dumps({"R_diagonal_m2": np.diag(R).tolist(), "note": note},
-                                  indent=2) + "\n")
+        tmp.write_text(json.dumps({"R_diagonal_m2": np.diag(R).tolist(), "note": note,
+                                   "model": model}, indent=2) + "\n")
     return Path(path)
+
+
+def noise_model(path: Path = NOISE_PATH) -> str | None:
+    """The checkpoint name recorded by ``save_noise`` (None when there is no file)."""
+    path = Path(path)
+    return json.loads(path.read_text()).get("model") if path.exists() else None
 
 
 def load_noise(path: Path = NOISE_PATH) -> np.ndarray | None:

@@ -138,3 +138,9 @@ def test_tracking_metrics_score_the_rejection_against_blank_frames(monkeypatch):
     lag1 = [np.corrcoef(error[1:, k], error[:-1, k])[0, 1] for k in range(3)]
     assert np.allclose(m["B_detection_error_autocorrelation"]["lag_1"], lag1, atol=0.02)
     assert np.allclose(m["B_detection_rmse_xyz"], np.sqrt(np.mean(error**2, axis=0)))
+
+
+def test_figures_refuse_detections_of_another_model(monkeypatch):
+    monkeypatch.setattr(p4, "noise_model", lambda: "Q4_detector_fast.pt")
+    with pytest.raises(FileNotFoundError, match="pset4 train`"):
+        p4.make_figures(fast=False)
