@@ -51,16 +51,17 @@ a valid rectified pair with positive disparity.
 
 == 1b. Other augmentations
 
-Anything that keeps the two views a rectified pair, i.e. applied identically to both:
-photometric changes (brightness, contrast, gamma, colour shifts, noise, blur), which do not
-move pixels; scaling both views by the same factor and cropping both at the same window,
-which keeps corresponding points on the same row (disparity as a fraction of the width is
-preserved under scaling, and a common crop shifts both views alike); small rotations *about
-the optical axis are not* allowed, since they break the epipolar (same-row) geometry, and
-neither are independent crops or flips of one view. From the course, the projective
-geometry of the pinhole camera also lets us synthesise new rectified pairs by warping with a
-known disparity (view synthesis itself), and the stereo-rectification homographies let us
-treat slightly unrectified pairs as rectified ones.
+Any transformation that keeps the two views a rectified pair, applied to both alike.
+*Photometric* changes (brightness, contrast, gamma, colour shifts, noise, blur) move no pixel,
+so they are always safe (Monodepth draws random gamma, brightness and colour shifts and
+applies the same ones to both views); small differences between the views would also mimic
+two real cameras. A
+*common crop* of both views at the same window keeps corresponding points on the same row and
+their pixel disparity unchanged. *Scaling* both views alike keeps the pair rectified, but it
+changes the focal length in pixels, hence the depth–disparity relation $d = f b \/ z$ the
+network learns, so it is best kept small (or the crop and the scale chosen so that $f$ stays
+fixed). Not allowed: flipping, cropping or shifting one view alone, vertical shifts, and
+rotations, which all break the same-row (epipolar) geometry of the rectified pair.
 
 == 1c. The horizontal bilinear sampler
 
@@ -78,7 +79,9 @@ comes from outside the image is zero (black).
 known ground-truth disparity the rebuilt left view has a mean L1 error of
 #num(p1.l1_rebuilt_left) (images in [0, 1]) against #num(p1.l1_unwarped_left) for the
 unwarped right view, and the rebuilt right view #num(p1.l1_rebuilt_right) against
-#num(p1.l1_unwarped_right). What remains is occlusion (pixels seen by one camera only),
+#num(p1.l1_unwarped_right). (The right disparity is not measured by Middlebury: it is derived from the left one by
+forward warping, the nearer surface winning, so its rebuilt view is the better one by
+construction.) What remains is occlusion (pixels seen by one camera only),
 specular highlights, and the strip at the left edge of the left view whose source lies outside
 the right image.
 
@@ -117,7 +120,10 @@ image border is a little worse than the interior (less context for the network),
 occluded border is the worst. Monodepth's post-processing, which averages the prediction with
 the mirrored prediction of the mirrored image and ramps to the mirrored one at the left edge
 (where the mirrored image has its good right side), lowers the left-border error to
-#num(ep.edge, d: 2) px. Abs rel on the held-out pairs is #num(dp.plain.abs_rel) plain and
+#num(ep.edge, d: 2) px; in a second training run (another seed) it left it unchanged
+(#num(dp.seed_study.at(2).left_edge_px_plain, d: 2) and
+#num(dp.seed_study.at(2).left_edge_px_post_processed, d: 2) px), so on our small network the
+effect is weak. Abs rel on the held-out pairs is #num(dp.plain.abs_rel) plain and
 #num(dp.post_processed.abs_rel) post-processed (δ < 1.25: #pct(dp.plain.a1) and
 #pct(dp.post_processed.a1)). Without the left-right consistency term the network reaches
 #num(dp.no_lr.plain.abs_rel) (left-border error #num(dp.no_lr.edge_px.left_plain.edge, d: 2) px):
@@ -170,9 +176,10 @@ $ H = (partial h) / (partial x) = mat(
 The camera measures two bearing angles, not range. The lateral coordinates are pinned down
 by every measurement (a pixel of noise $sqrt(5)$ px at $z approx 5$ m is about
 #num(calc.sqrt(5) * 5 / 500 * 100, d: 1) cm), but depth enters $h$ only through the scale
-$f\/p_z$, so a single image carries almost no information about $p_z$: it is learned only
-slowly, through the way the image motion couples to the motion model. On the data of 2e the
-mean posterior standard deviations are
+$f\/p_z$: a single image carries almost no information about $p_z$, and the only source is the
+way the image motion couples to the motion model. So the depth uncertainty is not reduced at
+all: it grows from the prior ($sqrt(0.1) approx 0.32$ m) until the process noise and that weak
+information balance. On the data of 2e the mean posterior standard deviations are
 x #num(d.mean_std.x) m, y #num(d.mean_std.y) m and z #num(d.mean_std.z) m,
 and the RMSEs x #num(d.rmse.x) m, y #num(d.rmse.y) m, z #num(d.rmse.z) m; over
 #mc.runs Monte Carlo runs the mean standard deviations are x #num(mc.mean_std.x),
@@ -181,16 +188,16 @@ y #num(mc.mean_std.y), z #num(mc.mean_std.z) m: depth is about
 than the lateral position, and the ellipsoids are long needles along the line of sight. The
 lateral uncertainty itself grows with depth (it scales with $p_z \/ f$) and with the depth
 uncertainty (an error in $p_z$ turns into a lateral error of $(p_x\/p_z) delta p_z$), so x and y
-differ as the fly's offset from the optical axis differs. Velocities are even less certain
-(std about #num(mc.mean_std.vx, d: 2) m/s laterally, #num(mc.mean_std.vz, d: 2) m/s in depth),
-since they are never measured and the process noise drives them at
-$sqrt(0.05) approx 0.22$ m/s per step.
+differ as the fly's offset from the optical axis differs. The velocities are never measured:
+the lateral ones are inferred from the image motion (std #num(mc.mean_std.vx, d: 2) m/s), while
+the depth velocity's std, #num(mc.mean_std.vz, d: 2) m/s, is that of its stationary prior
+$sqrt(0.05 \/ (1 - 0.8^2)) approx 0.37$ m/s: it is not observed at all.
 
 #fig("2_consistency", width: 80%, caption: [Consistency over #p2.nees.runs Monte Carlo runs
   (initial states drawn from $N(p_0, P_0)$): the NIS is consistent (mean #num(p2.nis.mean, d: 2),
   #pct(p2.nis.fraction_in_band, d: 0) of the steps in the 95 % band); the NEES (mean
-  #num(p2.nees.mean, d: 2) for dimension 6) runs above its band: depth is weakly observable and
-  the linearisation at a wrong depth makes the filter slightly overconfident.])
+  #num(p2.nees.mean, d: 2) for dimension 6) runs above its band at almost every step: depth is
+  barely observable and the linearisation at a wrong depth makes the filter overconfident.])
 
 #pagebreak()
 = Problem 3: EKF with a stereo camera
@@ -249,7 +256,7 @@ On #p3.monte_carlo_runs Monte Carlo trajectories the stereo EKF reaches a positi
 x #num(sr.x) m, y #num(sr.y) m, z #num(sr.z) m, against x #num(mr.x), y #num(mr.y),
 z #num(mr.z) m for the mono EKF on the same trajectories and the same left-image noise
 (ratios #num(p3.mono_over_stereo_rmse.x, d: 2), #num(p3.mono_over_stereo_rmse.y, d: 2),
-#num(p3.mono_over_stereo_rmse.z, d: 2)). The stereo filter is consistent: NEES mean
+#num(p3.mono_over_stereo_rmse.z, d: 2)). The stereo filter is close to consistent: NEES mean
 #num(p3.stereo_nees.mean, d: 2) for dimension 6 (#pct(p3.stereo_nees.fraction_in_band, d: 0) of
 the steps in the 95 % band; the excess is in the first second, linearised about the wide
 prior), NIS mean #num(p3.stereo_nis.mean, d: 2) for dimension 3
@@ -261,17 +268,20 @@ prior), NIS mean #num(p3.stereo_nis.mean, d: 2) for dimension 3
   #p3.stereo_nees.runs Monte Carlo runs, with their 95 % bands.])
 
 *How close to optimal?* A bootstrap particle filter with #p3.pf_particles particles
-approximates the minimum-mean-square-error estimate of this model. On #p3.pf_runs of the
-trajectories the EKF's position RMSE is #num(p3.ekf_over_pf_rmse_stereo.x, d: 2),
-#num(p3.ekf_over_pf_rmse_stereo.y, d: 2) and #num(p3.ekf_over_pf_rmse_stereo.z, d: 2) times the
-particle filter's (x, y, z) for stereo: the stereo EKF is as good as the optimum within the
-particle filter's own sampling error (its Monte Carlo variance is
-#pct(p3.pf_relative_mc_variance_stereo.z, d: 0) of its MSE in z). For mono the ratios are
-#num(p3.ekf_over_pf_rmse_mono.x, d: 2), #num(p3.ekf_over_pf_rmse_mono.y, d: 2) and
-#num(p3.ekf_over_pf_rmse_mono.z, d: 2), but here the yardstick itself is noisy: the mono
-posterior is a long thin needle along the line of sight, the particle cloud degenerates (its
-Monte Carlo variance reaches #pct(p3.pf_relative_mc_variance_mono.z, d: 0) of its MSE in z),
-so these ratios bound the mono EKF's loss only loosely.
+approximates the minimum-mean-square-error estimate of this model. Its RMSE can only exceed
+the optimum's, so the ratio EKF / particle filter is a lower bound on how far the EKF is from
+optimal. On #p3.pf_runs of the trajectories it is #num(p3.ekf_over_pf_rmse_stereo.x, d: 2),
+#num(p3.ekf_over_pf_rmse_stereo.y, d: 2) and #num(p3.ekf_over_pf_rmse_stereo.z, d: 2) for
+stereo (x, y, z): the stereo EKF is at least as good as this particle filter, whose own
+sampling error is still visible (its Monte Carlo variance is
+#pct(p3.pf_relative_mc_variance_stereo.z, d: 0) of its MSE in z, and its effective sample size
+falls to #num(p3.pf_min_effective_size_stereo, d: 1) at times); the linearisation costs the
+stereo EKF little. For mono the ratios are #num(p3.ekf_over_pf_rmse_mono.x, d: 2),
+#num(p3.ekf_over_pf_rmse_mono.y, d: 2) and #num(p3.ekf_over_pf_rmse_mono.z, d: 2): the mono
+EKF is measurably worse than the optimum, by at least these factors; the mono posterior is a
+long thin needle along the line of sight, poorly represented both by the EKF's Gaussian and by
+the particle cloud (whose Monte Carlo variance reaches
+#pct(p3.pf_relative_mc_variance_mono.z, d: 0) of its MSE in z), so the true gap may be larger.
 
 #fig("3_pf_rmse", caption: [Position RMSE over time: EKF against the particle filter, mono and stereo.])
 
@@ -304,8 +314,10 @@ and back-projection through $K$ gives the 3D point (#p4.epochs epochs, on the
 The test RMSE per axis is #xyz(p4.detector_test_rmse_xyz) m (x, y, z): depth is the hard
 axis. The baseline (red-pixel segmentation, centroid and apparent radius, back-projected with
 the known radius) reaches #xyz(p4.baseline_test_rmse_xyz) m on these clean renderings; the
-CNN is within a factor 1.5 of it and, unlike the baseline, needs no knowledge of colour,
-radius or camera.
+CNN's test MSE is #ratio(p4.test_mse, p4.baseline_test_mse, d: 1) times the baseline's. The
+baseline is told what the CNN has to learn from 1000 examples (the ball's colour and
+radius), and on these clean synthetic renderings that knowledge wins; the CNN's errors come
+mostly from the partially occluded (striped) images.
 
 #fig("4a_learning_curve", width: 65%, caption: [4a: training and test MSE per epoch.])
 #fig("4a_test_examples", width: 90%, caption: [4a: test images with the true (+) and the predicted (×) centre.])
@@ -330,8 +342,9 @@ which a Kalman filter with white measurement noise cannot know.
 On a blank frame the detector still answers, and far off: for a white image it predicts a
 ball tens of metres away (the detections of `Q4D_data` have an RMSE of
 #num(p4.D_detection_rmse_all, d: 1) m over all frames). Used as a measurement with the
-small $R$ tuned for real detections, each such frame drags the estimate most of the way there,
-and the estimate then needs several frames to come back, so the filtered RMSE is
+small $R$ tuned for real detections, each such frame pulls the estimate a large part of the
+way there (the gain is large, since R is small) and corrupts the velocity, and the
+estimate then needs several frames to come back, so the filtered RMSE is
 #num(p4.D_no_rejection_filtered_rmse, d: 1) m instead of #num(p4.B_filtered_rmse) m.
 
 #fig("4c_no_rejection", caption: [4c: filter on `Q4D_data` without rejection: 3D, x–z and y–z views.])
