@@ -260,10 +260,12 @@ def main() -> None:
     """``python p2.py``: make the data if missing, then the figures and the numbers of 2f."""
     import json
 
-    generate_data()
-    metrics = make_figures()
+    from common.io import update_metrics
     from common.paths import FIGURE_DIR
 
+    generate_data()
+    metrics = make_figures()
+    update_metrics("p2", metrics)
     print(json.dumps(metrics["data_run"], indent=2))
     print(f"figures in {FIGURE_DIR}")
 

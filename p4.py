@@ -512,6 +512,9 @@ if __name__ == "__main__":
     import matplotlib
 
     matplotlib.use("Agg")
+    from common.io import update_metrics
+    from common.notebook import print_metrics
+
     generate_data()
-    print(train())
-    print(make_figures())
+    print_metrics(update_metrics("p4", train()).get("p4", {}))
+    print_metrics(update_metrics("p4", make_figures())["p4"])
