@@ -516,5 +516,5 @@ if __name__ == "__main__":
     from common.notebook import print_metrics
 
     generate_data()
-    print_metrics(update_metrics("p4", train()).get("p4", {}))
+    update_metrics("p4", train())
     print_metrics(update_metrics("p4", make_figures())["p4"])
