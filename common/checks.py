@@ -8,21 +8,25 @@ import numpy as np
 def check_shape(name: str, array, expected: tuple, *, allow_batch: bool = False) -> np.ndarray:
     """Return ``array`` as a float ndarray after checking its trailing shape.
 
-    ``expected`` lists the trailing dimensions; ``None`` matches any size. With
+    ``expected`` lists the trailing dimensions: an int is a required size, ``None`` or a
+    name such as ``"H"`` matches any size (the name is shown in the message). With
     ``allow_batch`` any number of leading (batch) dimensions may precede them.
     Raises ``ValueError`` naming the expected and the actual shape.
     """
     arr = np.asarray(array, dtype=float)
-    if arr.ndim == len(expected) and arr.shape == expected:
+    if arr.shape == expected:
         return arr  # the common case, checked cheaply
     n = len(expected)
     ok = arr.ndim >= n if allow_batch else arr.ndim == n
     if ok and n:
-        ok = all(e is None or e == s for e, s in zip(expected, arr.shape[arr.ndim - n:]))
+        ok = all(not isinstance(e, int) or e == s
+                 for e, s in zip(expected, arr.shape[arr.ndim - n:]))
     if not ok:
-        want = "(" + ", ".join("N" if e is None else str(e) for e in expected) + ")"
+        names = ", ".join("N" if e is None else str(e) for e in expected)
         if allow_batch:
-            want = "(..., " + want[1:]
+            want = f"(..., {names})"
+        else:
+            want = f"({names},)" if n == 1 else f"({names})"
         raise ValueError(f"{name}: expected shape {want}, got {tuple(arr.shape)}")
     return arr
 

@@ -22,11 +22,30 @@ def confidence_scale(dim: int, probability: float = CONFIDENCE) -> float:
     return float(np.sqrt(chi2.ppf(probability, dim)))
 
 
-def ellipse_axes(covariance: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
-    """Semi-axis lengths (dim,) and directions (columns, (dim, dim)) of the 95 % region."""
-    cov = np.asarray(covariance, dtype=float)[:dim, :dim]
+def ellipse_axes(covariance, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Semi-axis lengths (dim,) and directions (columns, (dim, dim)) of the 95 % region.
+
+    Uses the leading ``dim`` x ``dim`` block of a square ``covariance`` (so a full state
+    covariance draws its position part); raises ``ValueError`` if it is smaller, not
+    square, or not positive semi-definite.
+    """
+    cov = np.asarray(covariance, dtype=float)
+    if cov.ndim != 2 or cov.shape[0] != cov.shape[1] or cov.shape[0] < dim:
+        raise ValueError(f"covariance: expected a square matrix of size {dim} or more, "
+                         f"got shape {cov.shape}")
+    cov = cov[:dim, :dim]
     values, vectors = np.linalg.eigh(0.5 * (cov + cov.T))
+    if values.min() < -1e-9 * max(values.max(), 1e-300):
+        raise ValueError(f"covariance: expected positive semi-definite, got eigenvalues {values}")
     return confidence_scale(dim) * np.sqrt(np.clip(values, 0.0, None)), vectors
+
+
+def _centre(mean, dim: int) -> np.ndarray:
+    mean = np.asarray(mean, dtype=float)
+    if mean.ndim != 1 or mean.shape[0] < dim:
+        raise ValueError(f"mean: expected a vector of {dim} or more entries, got shape "
+                         f"{mean.shape}")
+    return mean[:dim]
 
 
 def draw_2d(ax, covariance, mean, **style):
@@ -34,8 +53,7 @@ def draw_2d(ax, covariance, mean, **style):
     radii, vectors = ellipse_axes(covariance, 2)
     angle = np.degrees(np.arctan2(vectors[1, 1], vectors[0, 1]))
     style = {"fill": False, "edgecolor": "tab:red", "linewidth": 0.8, "alpha": 0.7} | style
-    patch = Ellipse(np.asarray(mean, dtype=float)[:2], 2 * radii[1], 2 * radii[0], angle=angle,
-                    **style)
+    patch = Ellipse(_centre(mean, 2), 2 * radii[1], 2 * radii[0], angle=angle, **style)
     ax.add_patch(patch)
     return patch
 
@@ -46,7 +64,7 @@ def draw_3d(ax, covariance, mean, resolution: int = 16, **style):
     u, v = np.meshgrid(np.linspace(0, 2 * np.pi, resolution),
                        np.linspace(0, np.pi, resolution // 2))
     sphere = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)], axis=-1)
-    points = (sphere * radii) @ vectors.T + np.asarray(mean, dtype=float)[:3]
+    points = (sphere * radii) @ vectors.T + _centre(mean, 3)
     style = {"color": "tab:red", "linewidth": 0.4, "alpha": 0.35} | style
     return ax.plot_wireframe(points[..., 0], points[..., 1], points[..., 2], **style)
 

@@ -91,9 +91,9 @@ class StereoRandomFlip:
 
 def _check_sampler_inputs(img: torch.Tensor, disp: torch.Tensor) -> None:
     """ValueError unless img is (B, C, H, W) and disp (B or 1, 1, H, W), same dtype and device."""
-    _check_tensor_shape("img", img, (None, None, None, None))
+    _check_tensor_shape("img", img, ("B", "C", "H", "W"))
     _, _, height, width = img.shape
-    _check_tensor_shape("disp", disp, (None, 1, height, width))
+    _check_tensor_shape("disp", disp, ("B", 1, height, width))
     if disp.shape[0] not in (1, img.shape[0]) and img.shape[0] != 1:
         raise ValueError(
             f"disp: expected shape ({img.shape[0]} or 1, 1, {height}, {width}), "

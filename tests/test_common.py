@@ -117,3 +117,14 @@ def test_atomic_write_gets_the_usual_permissions(tmp_path):
     mask = os.umask(0)
     os.umask(mask)
     assert path.stat().st_mode & 0o777 == 0o666 & ~mask
+
+
+def test_draw_helpers_reject_bad_covariances():
+    fig, ax = plt.subplots()
+    with pytest.raises(ValueError, match="positive semi-definite"):
+        draw_2d(ax, np.diag([1.0, -1.0]), np.zeros(2))
+    with pytest.raises(ValueError, match="square matrix of size 2"):
+        draw_2d(ax, np.ones((1, 1)), np.zeros(2))
+    with pytest.raises(ValueError, match="vector of 2 or more"):
+        draw_2d(ax, np.eye(2), np.zeros(1))
+    plt.close(fig)

@@ -137,11 +137,11 @@ def _error(call):
 def test_bad_shapes_raise_value_errors_naming_expected_and_actual():
     img = torch.zeros(2, 3, 4, 5)
     message = _error(lambda: bilinear_sampler(torch.zeros(3, 4, 5), torch.zeros(1, 1, 4, 5)))
-    assert "img" in message and "expected shape (N, N, N, N)" in message and "(3, 4, 5)" in message
+    assert "img" in message and "expected shape (B, C, H, W)" in message and "(3, 4, 5)" in message
     message = _error(lambda: bilinear_sampler(img, torch.zeros(2, 1, 4, 6)))
-    assert "disp" in message and "(N, 1, 4, 5)" in message and "(2, 1, 4, 6)" in message
+    assert "disp" in message and "(B, 1, 4, 5)" in message and "(2, 1, 4, 6)" in message
     message = _error(lambda: bilinear_sampler(img, torch.zeros(2, 1, 3, 5)))
-    assert "(N, 1, 4, 5)" in message and "(2, 1, 3, 5)" in message
+    assert "(B, 1, 4, 5)" in message and "(2, 1, 3, 5)" in message
     message = _error(lambda: bilinear_sampler(img, torch.zeros(2, 3, 4, 5)))
     assert "(2, 3, 4, 5)" in message
     message = _error(lambda: bilinear_sampler(img, torch.zeros(4, 1, 4, 5)))

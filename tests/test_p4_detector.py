@@ -81,7 +81,7 @@ def test_cache_is_used_only_when_fresh(tmp_path):
     cache = tmp_path / "cache.npy"
     np.save(cache, np.zeros((1, 120, 160, 3), np.uint8))  # newer than the PNG
     assert not load_small_images([tmp_path / "a.png"], cache, progress=False).any()
-    write_png(tmp_path / "a.png", image)  # now the PNG is newer: decode it
+    write_png(tmp_path / "a.png", image, force=True)  # now the PNG is newer: decode it
     fresh = load_small_images([tmp_path / "a.png"], cache, progress=False)
     assert np.array_equal(fresh[0], downsample(image))
 

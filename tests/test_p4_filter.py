@@ -59,7 +59,7 @@ def test_shapes_and_jacobian():
     numeric = np.stack([(p4.Q4_solution.observation(x + eps * e) - p4.Q4_solution.observation(x))
                         / eps for e in np.eye(6)], axis=1)
     assert np.allclose(p4.Q4_solution.observation_state_jacobian(x), numeric)
-    with pytest.raises(ValueError, match=r"mu_0: expected shape \(6\)"):
+    with pytest.raises(ValueError, match=r"mu_0: expected shape \(6,\)"):
         FixedR().KF(z, np.zeros(5), process.INITIAL_COV, False)
 
 
