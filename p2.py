@@ -25,15 +25,10 @@ class Q2_solution:
         """``rng``: a ``numpy.random.Generator`` or a seed for :meth:`simulation`."""
         self.rng = np.random.default_rng(rng)
 
-    @staticmethod
-    def system_matrix() -> np.ndarray:
-        """A (6, 6) = [[I3, dt I3], [0, 0.8 I3]], dt = 0.1 s."""
-        return process.system_matrix()
-
-    @staticmethod
-    def process_noise_covariance() -> np.ndarray:
-        """Q (6, 6) = blockdiag(0 I3, 0.05 I3) (m²/s²; the noise enters the velocity)."""
-        return process.process_noise_covariance()
+    #: A (6, 6) = [[I3, dt I3], [0, 0.8 I3]], dt = 0.1 s.
+    system_matrix = staticmethod(process.system_matrix)
+    #: Q (6, 6) = blockdiag(0 I3, 0.05 I3) (m²/s²; the noise enters the velocity).
+    process_noise_covariance = staticmethod(process.process_noise_covariance)
 
     @staticmethod
     def observation_noise_covariance() -> np.ndarray:
