@@ -15,6 +15,7 @@ inverse.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,6 +92,14 @@ def solve_spd(S: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     return np.stack(x, axis=-2)
 
 
+@functools.lru_cache
+def _identity(n: int) -> np.ndarray:
+    """I_n, made once and read-only (a filter step is short enough for np.eye to show)."""
+    eye = np.eye(n)
+    eye.setflags(write=False)
+    return eye
+
+
 def predict(mean, cov, A, AT, Q):
     """Prediction x⁻ = A x, P⁻ = A P Aᵀ + Q for means (..., n) and covariances (..., n, n)."""
     return mean @ AT, A @ cov @ AT + Q
@@ -120,10 +129,11 @@ def update(model, mean, cov, z, missing, R, threshold, solve=np.linalg.solve):
     used = nis <= threshold
     if missing is not None:
         used &= ~missing
-    I_KH = np.eye(n) - gain @ H
+    I_KH = _identity(n) - gain @ H
     cov_post = I_KH @ cov @ np.swapaxes(I_KH, -1, -2) + gain @ R @ np.swapaxes(gain, -1, -2)
     mean_post = mean + (gain @ residual[..., None])[..., 0]
-    if not used.all():
+    # Without gating or missing rows every measurement is used: skip the selection.
+    if (missing is not None or threshold < np.inf) and not used.all():
         mean_post = np.where(used[..., None], mean_post, mean)
         cov_post = np.where(used[..., None, None], cov_post, cov)
     return mean_post, cov_post, z_hat, S, nis, used
