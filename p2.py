@@ -104,8 +104,6 @@ def generate_data(force: bool = False, fast: bool = False) -> None:
 
 def load_data(state_path=None, measurement_path=None):
     """The problem-2e data: ``(states (N, 6), measurements (N, m))``; a clear error if absent."""
-    from common.checks import check_shape
-
     default_states, default_measurements = data_paths()
     state_path = state_path or default_states
     measurement_path = measurement_path or default_measurements
@@ -134,8 +132,6 @@ def monte_carlo(model, runs: int, steps: int = 100, seed: int = MONTE_CARLO_SEED
 
     Returns ``(states (runs, steps-1, 6), result)`` with the FilterResult of t = 1..steps-1.
     """
-    from common.kalman import run_filter
-
     rng = np.random.default_rng(seed)
     x0 = process.sample_initial_states(rng, runs)
     states, observations = process.simulate(model, rng, steps, x0, batch=(runs,))

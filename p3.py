@@ -16,7 +16,7 @@ from common.camera import BASELINE, FOCAL, project, project_jacobian
 from common.checks import check_in_front, check_shape
 from common.kalman import run_filter
 from common.paths import DATA_DIR, FIGURE_DIR
-from p2 import PIXEL_VARIANCE, Q2_solution
+from p2 import PIXEL_VARIANCE, STATE_NAMES, Q2_solution, consistency
 
 #: Steps simulated for the data set and the Monte Carlo runs (t = 0..99).
 STEPS = 100
@@ -35,7 +35,6 @@ PARTICLES = 20_000
 FAST_MONTE_CARLO_RUNS = 100
 FAST_PARTICLE_RUNS = 4
 FAST_PARTICLES = 2_000
-STATE_NAMES = ("x", "y", "z", "vx", "vy", "vz")
 STATE_FILE = "Q3D_state.npy"
 MEASUREMENT_FILE = "Q3D_measurement.npy"
 
@@ -245,15 +244,6 @@ def posterior_std(covs: np.ndarray) -> np.ndarray:
 def per_axis(values) -> dict:
     """{"x": .., "y": .., "z": .., "vx": .., "vy": .., "vz": ..} of a (6,) array."""
     return {name: float(v) for name, v in zip(STATE_NAMES, values)}
-
-
-def consistency(states, result):
-    """NEES (n-D) and NIS (m-D) summaries (:func:`common.consistency.consistency_summary`)."""
-    from common.consistency import consistency_summary, normalized_squared
-
-    nees = normalized_squared(result.means - states, result.covs)
-    nis_dim = result.predicted_obs_means.shape[-1]
-    return consistency_summary(nees, states.shape[-1]), consistency_summary(result.nis, nis_dim)
 
 
 def _summary_metrics(summary: dict) -> dict:

@@ -1,5 +1,13 @@
 """Shared helpers of PSET 4: camera, process model, the filter loop, plotting, safe I/O."""
 
-from common.plotting import draw_2d, draw_3d
-
 __all__ = ["draw_2d", "draw_3d"]
+
+
+def __getattr__(name):
+    # draw_2d / draw_3d load matplotlib only when asked for, so that importing a
+    # helper such as common.checks (p1/problems.py does) stays light.
+    if name in __all__:
+        from common import plotting
+
+        return getattr(plotting, name)
+    raise AttributeError(f"module 'common' has no attribute {name!r}")
