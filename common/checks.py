@@ -14,9 +14,9 @@ def check_shape(name: str, array, expected: tuple, *, allow_batch: bool = False)
     Raises ``ValueError`` naming the expected and the actual shape.
     """
     arr = np.asarray(array, dtype=float)
-    if arr.shape == expected:
-        return arr  # the common case, checked cheaply
     n = len(expected)
+    if arr.shape[arr.ndim - n:] == expected and (allow_batch or arr.ndim == n):
+        return arr  # the common case, checked cheaply
     ok = arr.ndim >= n if allow_batch else arr.ndim == n
     if ok and n:
         ok = all(not isinstance(e, int) or e == s

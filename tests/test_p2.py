@@ -120,16 +120,47 @@ def test_ekf_equals_filterpy_step_by_step():
     np.testing.assert_allclose(covs, np.swapaxes(covs, -1, -2), atol=0)
 
 
-def test_batched_filter_equals_loop():
+@pytest.mark.parametrize("runs", [5, 40])  # LAPACK's batched solve, then the vectorised one
+def test_batched_filter_equals_loop(runs):
     rng = np.random.default_rng(12)
-    x0 = process.sample_initial_states(rng, 5)
-    _, observations = process.simulate(Q2, rng, 40, x0, batch=(5,))
-    batched = Q2().EKF(observations[:, 1:])
-    for b in range(5):
-        single = Q2().EKF(observations[b, 1:])
-        for got, expected in zip(batched, single):
-            # Only the summation order of the small matmuls differs between batch sizes.
-            np.testing.assert_allclose(got[b], expected, rtol=1e-10, atol=1e-12)
+    x0 = process.sample_initial_states(rng, runs)
+    _, observations = process.simulate(Q2, rng, 40, x0, batch=(runs,))
+    z = observations[:, 1:].copy()
+    z[::3, 7] = np.nan  # some trajectories miss a measurement at t = 8, the others do not
+    batched = run_filter(Q2, z, process.INITIAL_MEAN, process.INITIAL_COV)
+    for b in range(runs):
+        single = run_filter(Q2, z[b], process.INITIAL_MEAN, process.INITIAL_COV)
+        for name in ("means", "covs", "predicted_obs_means", "predicted_obs_covs", "nis",
+                     "accepted"):
+            # Only the summation order of the small products differs between the layouts.
+            np.testing.assert_allclose(getattr(batched, name)[b], getattr(single, name),
+                                       rtol=1e-10, atol=1e-12, err_msg=name)
+
+
+@pytest.mark.parametrize("runs", [None, 3, 50])  # one system, LAPACK's batch, the vectorised one
+def test_solve_spd_matches_lapack_and_rejects_indefinite(runs):
+    from common.kalman import solve_spd
+
+    rng = np.random.default_rng(15)
+    m, k = 3, 4
+    shape = () if runs is None else (runs,)
+    root = rng.standard_normal(shape + (m, m))
+    S = root @ np.swapaxes(root, -1, -2) + 0.1 * np.eye(m)
+    rhs = rng.standard_normal(shape + (m, k))
+    expected = np.linalg.solve(S, rhs)
+
+    def batch_last(x):
+        return x if runs is None else np.moveaxis(x, 0, -1)
+
+    # Well-conditioned systems (eigenvalues >= 0.1): agreement to rounding, ~1e-13.
+    np.testing.assert_allclose(solve_spd(batch_last(S), batch_last(rhs)), batch_last(expected),
+                               rtol=1e-9, atol=1e-11)
+    indefinite = S.copy()
+    indefinite[..., 0, 0] = -1.0
+    if runs is not None and runs <= 32:
+        return  # LAPACK's general solve does not test definiteness; the filter's S = H P Hᵀ + R
+    with pytest.raises(np.linalg.LinAlgError, match="positive definite"):
+        solve_spd(batch_last(indefinite), batch_last(rhs))
 
 
 def test_consistency_over_monte_carlo_runs():
