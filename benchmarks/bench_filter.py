@@ -2,7 +2,9 @@
 
 Both run in this process on the same simulated measurements; the table gives
 microseconds per filter step (one predict and one update of one trajectory) and the
-speed-up over filterpy. Needs filterpy (the ``dev`` extra) only when run.
+speed-up over filterpy. The batched filter returns views of its time-major storage;
+one row adds the copy to C order that a caller who needs contiguous arrays would make.
+Needs filterpy (the ``dev`` extra) only when run.
 """
 
 from __future__ import annotations
@@ -48,6 +50,9 @@ def run(fast: bool = False):
     ekf = Q2_solution()
 
     batched = _median_seconds(lambda: ekf.EKF(z), repeats) / (runs * steps)
+    # The batched results are views of time-major storage; copying them to C order is extra.
+    batched_copied = _median_seconds(
+        lambda: [np.ascontiguousarray(x) for x in ekf.EKF(z)], repeats) / (runs * steps)
     single = _median_seconds(lambda: ekf.EKF(z[0]), repeats * 4) / steps
     reference = _median_seconds(lambda: [_filterpy_run(z[b]) for b in range(subset)],
                                 repeats) / (subset * steps)
@@ -55,6 +60,7 @@ def run(fast: bool = False):
         "filterpy_us_per_step": 1e6 * reference,
         "batched_us_per_step": 1e6 * batched,
         "single_us_per_step": 1e6 * single,
+        "batched_copied_us_per_step": 1e6 * batched_copied,
         "batched_speedup": reference / batched,
         "single_speedup": reference / single,
         "batched_runs": runs,
@@ -62,6 +68,8 @@ def run(fast: bool = False):
     rows = [
         ("filterpy ExtendedKalmanFilter", f"{subset} trajectories", reference, 1.0),
         ("pset4 EKF, batched", f"{runs} trajectories", batched, reference / batched),
+        ("  + results copied to C order", f"{runs} trajectories", batched_copied,
+         reference / batched_copied),
         ("pset4 EKF, one trajectory", "1 trajectory", single, reference / single),
     ]
     lines = [f"EKF of problem 2, {steps} steps per trajectory (median of {repeats} repeats)",
