@@ -120,6 +120,18 @@ def test_ekf_equals_filterpy_step_by_step():
     np.testing.assert_allclose(covs, np.swapaxes(covs, -1, -2), atol=0)
 
 
+def test_covariance_stays_symmetric_over_a_long_run():
+    # The update's rank-m evaluation of the Joseph form must not amplify rounding
+    # asymmetry (an expansion P - K Mᵀ + (K S - M) Kᵀ does: ~2.5x per step, diverging by
+    # t = 50). Rounding alone keeps it near 1e-15 of the covariance's scale.
+    _, observations = Q2(16).simulation(200)
+    _, covs, _, _ = Q2().EKF(observations[1:])
+    scale = np.abs(covs).max(axis=(1, 2))
+    asymmetry = np.abs(covs - np.swapaxes(covs, 1, 2)).max(axis=(1, 2))
+    assert np.all(asymmetry <= 1e-12 * scale)
+    assert np.all(np.linalg.eigvalsh(covs[:, :3, :3]) > 0)
+
+
 @pytest.mark.parametrize("runs", [5, 40])  # LAPACK's batched solve, then the vectorised one
 def test_batched_filter_equals_loop(runs):
     rng = np.random.default_rng(12)
