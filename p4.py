@@ -8,10 +8,11 @@ set (``common.ball_detector.residual_covariance``, stored by ``pset4 train`` in
 ``data/Q4_observation_noise.json``).
 
 Outlier rejection (part d): a detection whose normalised innovation squared
-rᵀ S⁻¹ r (r = z - H x̂⁻, S = H P⁻ Hᵀ + R) exceeds chi2.ppf(``GATE_PROBABILITY``, 3)
-is rejected and the step keeps the prediction; a missing detection (a row of NaN)
-is a predict-only step too. Both are done by the shared loop
-``common.kalman.run_filter``.
+rᵀ S⁻¹ r (r = z - H x̂⁻, S = H P⁻ Hᵀ + R) exceeds a gate is rejected and the step
+keeps the prediction; a missing detection (a row of NaN) is a predict-only step too.
+Both are done by the shared loop ``common.kalman.run_filter``. The gate is calibrated
+by ``pset4 train`` on the detector's errors on the Q4A images (``calibrate_gate``),
+never on the sequences it is used on.
 
 Stages of ``pset4``: ``generate_data`` renders the images (``common.ball_render``),
 ``train`` trains the detector and writes data/Q4B_predictions.npy and
@@ -43,8 +44,10 @@ from common.ball_detector import (
     classical_detect_files,
     evaluate,
     load_checkpoint,
+    load_gate,
     load_noise,
     noise_model,
+    normalized_errors,
     residual_covariance,
     save_checkpoint,
     save_noise,
@@ -64,14 +67,16 @@ from common.kalman import gate_threshold, run_filter
 from common.paths import DATA_DIR
 from common.plotting import new_3d_axes, save_figure, set_equal_3d
 
-#: The gate: a detection is rejected when its NIS exceeds chi2.ppf(GATE_PROBABILITY, 3)
-#: (= 30.7). Were the detector's errors white and Gaussian with covariance R, a correct
-#: detection would be rejected once in 10⁶ frames; they are heavier-tailed (occluding
-#: stripes) and correlated, so on Q4B about 1 % of the frames exceed the usual
-#: chi2.ppf(0.9999, 3) = 21.1, and the gate sits further out. A blank frame's detection
-#: (the CNN sees no ball: tiny area, so z ~ 70 m) has an NIS in the thousands, far
-#: beyond any of these levels.
+#: The gate: a detection is rejected when its NIS exceeds GATE_MARGIN times the largest
+#: normalised error rᵀ R⁻¹ r of the detector on the 1,100 Q4A images (none of them from
+#: Q4B or Q4D), and at least chi2.ppf(GATE_PROBABILITY, 3) = 30.7, the level that
+#: Gaussian errors would exceed once in 10⁶ frames. The detector's errors are
+#: heavier-tailed than Gaussian (occluding stripes): the largest of 1,100 is about 65
+#: where a Gaussian's would be about 16, and a sequence of 1,000 more frames may go
+#: beyond it, hence the margin. A blank frame's detection (the CNN sees no ball: tiny
+#: area, so z ~ 70 m) has an NIS in the tens of thousands, far beyond either level.
 GATE_PROBABILITY = 0.999999
+GATE_MARGIN = 2.0
 #: Used, with a warning, only when no trained detector has stored its R yet: the
 #: residual variances of the accuracy goal (0.05 m in x, y; 0.10 m in z), m².
 DEFAULT_R = np.diag([0.05**2, 0.05**2, 0.10**2])
@@ -101,6 +106,31 @@ def observation_noise_from_detector() -> np.ndarray:
     return R
 
 
+def calibrate_gate(predictions, truth, R) -> dict:
+    """The NIS gate from detections (N, 3) of known positions ``truth`` (N, 3) m and R.
+
+    Returns ``{"nis": threshold, "max_normalized_error": ..., "images": N, "margin":
+    GATE_MARGIN, "chi2_floor": ..., "gaussian_largest": ...}`` (see ``GATE_MARGIN``).
+    """
+    largest = float(normalized_errors(predictions, truth, R).max())
+    floor = gate_threshold(3, GATE_PROBABILITY)
+    return {"nis": max(floor, GATE_MARGIN * largest), "max_normalized_error": largest,
+            "images": len(truth), "margin": GATE_MARGIN, "chi2_floor": floor,
+            # About where the largest of N Gaussian errors would lie, for comparison.
+            "gaussian_largest": gate_threshold(3, 1 - 1 / len(truth))}
+
+
+def gate_from_detector() -> float:
+    """The NIS gate stored by ``pset4 train``; the chi-square floor with a warning when absent."""
+    gate = load_gate(NOISE_PATH)
+    if gate is None:
+        floor = gate_threshold(3, GATE_PROBABILITY)
+        warnings.warn(f"no calibrated gate in {NOISE_PATH} (run `pset4 train`); using "
+                      f"chi2.ppf({GATE_PROBABILITY}, 3) = {floor:.1f}", stacklevel=2)
+        return floor
+    return float(gate["nis"])
+
+
 class Q4_solution:
     """The ball tracker: linear Kalman filter on 3D detections (model functions batch over x)."""
 
@@ -125,10 +155,15 @@ class Q4_solution:
         x = check_shape("x", x, (6,), allow_batch=True)
         return np.broadcast_to(np.eye(3, 6), x.shape[:-1] + (3, 6))
 
+    @staticmethod
+    def outlier_gate() -> float:
+        """The NIS above which a detection is rejected (``pset4 train`` calibrates it)."""
+        return gate_from_detector()
+
     def filter(self, observations, mu_0, sigma_0, remove_outliers: bool):
         """The ``common.kalman.FilterResult`` of observations (N, 3) of t = 1..N (see ``KF``)."""
-        gate = GATE_PROBABILITY if remove_outliers else None
-        return run_filter(self, observations, mu_0, sigma_0, gate_probability=gate)
+        gate = self.outlier_gate() if remove_outliers else None
+        return run_filter(self, observations, mu_0, sigma_0, gate=gate)
 
     def KF(self, observations, mu_0, sigma_0, remove_outliers):
         """Kalman filter over detections (N, 3) m of t = 1..N from x_0 ~ N(mu_0 (6,), sigma_0).
@@ -216,8 +251,11 @@ def train(force: bool = False, fast: bool = False) -> dict:
     test_pred, test_mse = evaluate(model, *test_set.tensors())
     test_truth = test_set.positions.numpy().astype(float)
     R = residual_covariance(test_pred, test_truth)
+    train_truth = train_set.positions.numpy().astype(float)
+    gate = calibrate_gate(np.concatenate([train_pred, test_pred]),
+                          np.concatenate([train_truth, test_truth]), R)
     save_noise(R, note="diagonal mean squared residual of the detector on the 100 test images",
-               model=path.name)
+               model=path.name, gate=gate)
     test_paths = dataset_layout()["test"][0]
     baseline = classical_detect_files(test_paths)
     baseline_error = baseline - test_truth
@@ -241,6 +279,7 @@ def train(force: bool = False, fast: bool = False) -> dict:
         "baseline_test_rmse_xyz": np.sqrt(np.nanmean(baseline_error**2, axis=0)),
         "baseline_test_missed": int(np.isnan(baseline).any(axis=1).sum()),
         "R_diagonal_m2": np.diag(R),
+        "gate_calibration": gate,
         "epochs": len(history["epoch"]),
         "training_seconds": history["seconds"][-1] if history["seconds"] else 0.0,
         "train_step_seconds": train_seconds,
@@ -313,7 +352,9 @@ def tracking_metrics(B: dict, D_plain: dict, D_gated: dict, blank: np.ndarray) -
     out["B_actual_to_predicted_std_ratio_xyz"] = (out["B_filtered_rmse_xyz"]
                                                   / out["B_predicted_std_xyz"])
     out["B_mean_nis"] = float(np.nanmean(B["nis"]))
-    out["B_frames_failing_gate"] = int(np.sum(B["nis"] > gate_threshold(3, GATE_PROBABILITY)))
+    gate = Q4_solution.outlier_gate()
+    out["B_frames_failing_gate"] = int(np.sum(B["nis"] > gate))
+    out["B_max_nis"] = float(np.nanmax(B["nis"]))
     out["B_detection_error_autocorrelation"] = {
         f"lag_{k}": v for k, v in autocorrelation(B["detections"][1:] - B["truth"][1:]).items()}
     rejected, is_blank = ~D_gated["accepted"], blank[1:]
@@ -322,8 +363,10 @@ def tracking_metrics(B: dict, D_plain: dict, D_gated: dict, blank: np.ndarray) -
     out["rejection_recall"] = hits / max(int(is_blank.sum()), 1)
     out["rejected_frames"] = int(rejected.sum())
     out["blank_frames"] = int(is_blank.sum())
-    out["gate_probability"] = GATE_PROBABILITY
-    out["gate_threshold_nis"] = gate_threshold(3, GATE_PROBABILITY)
+    out["gate_threshold_nis"] = gate
+    out["gate_chi2_floor"] = gate_threshold(3, GATE_PROBABILITY)
+    out["D_max_visible_nis"] = float(np.nanmax(D_gated["nis"][~is_blank]))
+    out["D_min_blank_nis"] = float(np.nanmin(D_gated["nis"][is_blank])) if is_blank.any() else None
     out["R_diagonal_m2"] = np.diag(Q4_solution.observation_noise_covariance())
     return out
 
@@ -495,7 +538,7 @@ def make_figures(fast: bool = False) -> dict:
     fig.tight_layout()
     save_figure(fig, "4c_no_rejection")
     fig = plt.figure(figsize=(16, 5))
-    _plot_tracks(fig, D_gated, f"Q4D with NIS gate (p = {GATE_PROBABILITY}): RMSE "
+    _plot_tracks(fig, D_gated, f"Q4D with NIS gate {metrics['gate_threshold_nis']:.0f}: RMSE "
                  f"{100 * metrics['D_with_rejection_filtered_rmse']:.1f} cm",
                  rejected=~D_gated["accepted"], zoom=True)
     fig.tight_layout()

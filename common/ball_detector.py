@@ -394,15 +394,25 @@ def residual_covariance(predictions, truth) -> np.ndarray:
     return np.diag(np.mean(residual**2, axis=0))
 
 
-def save_noise(R: np.ndarray, path: Path = NOISE_PATH, note: str = "", model: str = "") -> Path:
-    """Store the diagonal of R (3, 3) m² as JSON at ``path`` atomically.
+def normalized_errors(predictions, truth, R) -> np.ndarray:
+    """rᵀ R⁻¹ r (N,) of the residuals r = predictions - truth (N, 3) m; R (3, 3) m²."""
+    r = np.asarray(predictions, dtype=float) - np.asarray(truth, dtype=float)
+    return np.einsum("ni,ij,nj->n", r, np.linalg.inv(R), r)
 
-    ``model`` names the checkpoint whose residuals (and predictions) these are.
+
+def save_noise(R: np.ndarray, path: Path = NOISE_PATH, note: str = "", model: str = "",
+               gate: dict | None = None) -> Path:
+    """Store the diagonal of R (3, 3) m², and the NIS gate, as JSON at ``path`` atomically.
+
+    ``model`` names the checkpoint whose residuals (and predictions) these are; ``gate``
+    (``{"nis": threshold, ...}``) is the outlier gate calibrated on the same detector.
     """
     R = check_shape("R", R, (3, 3))
+    payload = {"R_diagonal_m2": np.diag(R).tolist(), "note": note, "model": model}
+    if gate is not None:
+        payload["gate"] = gate
     with atomic_path(path, force=True) as tmp:
-        tmp.write_text(json.dumps({"R_diagonal_m2": np.diag(R).tolist(), "note": note,
-                                   "model": model}, indent=2) + "\n")
+        tmp.write_text(json.dumps(payload, indent=2) + "\n")
     return Path(path)
 
 
@@ -418,6 +428,12 @@ def load_noise(path: Path = NOISE_PATH) -> np.ndarray | None:
     if not path.exists():
         return None
     return np.diag(json.loads(path.read_text())["R_diagonal_m2"])
+
+
+def load_gate(path: Path = NOISE_PATH) -> dict | None:
+    """The gate stored by ``save_noise`` (``{"nis": ..., ...}``), or None when there is none."""
+    path = Path(path)
+    return json.loads(path.read_text()).get("gate") if path.exists() else None
 
 
 # ----------------------------------------------------------------------------- baseline

@@ -177,13 +177,13 @@ def update(model, mean, cov, z, missing, R, threshold):
     return mean_post, cov_post, z_hat, S, nis, used
 
 
-def run_filter(model, observations, mean0, cov0, gate_probability: float | None = None):
+def run_filter(model, observations, mean0, cov0, gate: float | None = None):
     """Filter ``observations`` (N, m) or (B, N, m) from the prior N(mean0, cov0).
 
     ``mean0`` (n,) or (B, n) and ``cov0`` (n, n) or (B, n, n) describe the state at
-    t = 0; the observations are those of t = 1..N. With ``gate_probability`` (for
-    example 0.999) a measurement whose NIS exceeds the chi-square quantile of that
-    probability is rejected and the step keeps the prediction. Returns a
+    t = 0; the observations are those of t = 1..N. With a ``gate`` (for example
+    ``gate_threshold(m, 0.999)``) a measurement whose NIS exceeds it is rejected and
+    the step keeps the prediction. Returns a
     :class:`FilterResult`; with a batch its arrays are views of time-major storage.
     """
     A = np.asarray(model.system_matrix(), dtype=float)
@@ -194,7 +194,7 @@ def run_filter(model, observations, mean0, cov0, gate_probability: float | None 
     batch, steps = z.shape[:-2], z.shape[-2]
     mean = np.broadcast_to(check_shape("mean0", mean0, (n,), allow_batch=True), batch + (n,))
     cov = np.broadcast_to(check_shape("cov0", cov0, (n, n), allow_batch=True), batch + (n, n))
-    threshold = np.inf if gate_probability is None else gate_threshold(m, gate_probability)
+    threshold = np.inf if gate is None else float(gate)
     if batch:  # move the batch last
         z = np.ascontiguousarray(z.transpose(1, 2, 0))
         missing = missing.T

@@ -5,12 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
+from scipy.stats import chi2
 
 import p4
 from common import process
 from common.consistency import consistency_summary, normalized_squared
 
 R_TEST = np.diag([0.03**2, 0.02**2, 0.08**2])
+#: The chi-square gate of Gaussian errors, in place of the detector's calibrated one.
+GATE_TEST = chi2.ppf(p4.GATE_PROBABILITY, 3)
 
 
 class FixedR(p4.Q4_solution):
@@ -19,6 +22,10 @@ class FixedR(p4.Q4_solution):
     @staticmethod
     def observation_noise_covariance():
         return R_TEST.copy()
+
+    @staticmethod
+    def outlier_gate():
+        return GATE_TEST
 
 
 def simulate(rng, runs, steps):
@@ -111,6 +118,7 @@ def test_default_r_with_a_warning_when_no_detector(monkeypatch, tmp_path):
 def test_tracking_metrics_score_the_rejection_against_blank_frames(monkeypatch):
     monkeypatch.setattr(p4.Q4_solution, "observation_noise_covariance",
                         staticmethod(lambda: R_TEST.copy()))
+    monkeypatch.setattr(p4.Q4_solution, "outlier_gate", staticmethod(lambda: GATE_TEST))
     rng = np.random.default_rng(5)
     states, z = process.simulate(FixedR(), rng, 400, process.INITIAL_MEAN)
     truth = states[:, :3]
@@ -144,3 +152,29 @@ def test_figures_refuse_detections_of_another_model(monkeypatch):
     monkeypatch.setattr(p4, "noise_model", lambda: "Q4_detector_fast.pt")
     with pytest.raises(FileNotFoundError, match="pset4 train`"):
         p4.make_figures(fast=False)
+
+
+def test_gate_is_calibrated_on_the_detectors_largest_error():
+    rng = np.random.default_rng(7)
+    truth = rng.uniform(-1, 1, (500, 3))
+    residuals = rng.normal(size=(500, 3)) * np.sqrt(np.diag(R_TEST))
+    residuals[17] = [0.3, 0.0, 0.0]  # one heavy-tailed error: 100 standard deviations in x
+    gate = p4.calibrate_gate(truth + residuals, truth, R_TEST)
+    largest = 0.3**2 / R_TEST[0, 0]
+    assert gate["max_normalized_error"] == pytest.approx(largest)
+    assert gate["nis"] == pytest.approx(p4.GATE_MARGIN * largest)
+    # Without a heavy tail the chi-square level is the floor.
+    light = p4.calibrate_gate(truth + 0.1 * residuals, truth, R_TEST)
+    assert light["nis"] == pytest.approx(GATE_TEST)
+
+
+def test_stored_gate_is_used_and_its_absence_warned(monkeypatch, tmp_path):
+    from common.ball_detector import save_noise
+
+    path = tmp_path / "noise.json"
+    monkeypatch.setattr(p4, "NOISE_PATH", path)
+    with pytest.warns(UserWarning, match="pset4 train"):
+        assert p4.Q4_solution.outlier_gate() == pytest.approx(GATE_TEST)
+    save_noise(R_TEST, path, model="x.pt", gate={"nis": 123.0})
+    assert p4.Q4_solution.outlier_gate() == 123.0
+    np.testing.assert_allclose(p4.Q4_solution.observation_noise_covariance(), R_TEST)
