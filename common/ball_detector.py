@@ -44,7 +44,7 @@ from common.ball_render import (
 )
 from common.camera import CX, CY, FOCAL, HEIGHT, WIDTH
 from common.checks import check_shape
-from common.device import choose_device
+from common.device import choose_device, free_cpu_threads
 from common.io import atomic_path
 from common.paths import DATA_DIR
 
@@ -267,20 +267,6 @@ def random_flips(images: torch.Tensor, positions: torch.Tensor, generator: torch
     return images, positions
 
 
-def training_threads() -> int:
-    """CPU threads for training: the cores not busy with other work, at least 1.
-
-    Other work = the 1-minute load average less this process (about 1). Oversubscribing
-    a shared machine's cores slows torch's CPU kernels several fold. Results can differ
-    in the last bits between thread counts.
-    """
-    import os
-
-    cores = os.cpu_count() or 1
-    busy = max(0, int(os.getloadavg()[0] - 0.5)) if hasattr(os, "getloadavg") else 0
-    return max(1, min(torch.get_num_threads(), cores - busy))
-
-
 def evaluate(model: nn.Module, images: torch.Tensor, positions: torch.Tensor | None = None,
              batch_size: int = 128, device=None):
     """Predictions (N, 3) float32 numpy of uint8 ``images`` (N, 3, h, w); with
@@ -310,7 +296,7 @@ def train_detector(train_set: BallImageDataset, test_set: BallImageDataset | Non
     """
     device = choose_device() if device is None else torch.device(device)
     if device.type == "cpu":
-        torch.set_num_threads(training_threads())
+        torch.set_num_threads(free_cpu_threads())
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     images, positions = train_set.tensors()

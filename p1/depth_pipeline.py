@@ -15,12 +15,13 @@ import time
 import matplotlib.pyplot as plt
 import numpy as np
 
+from common.device import free_cpu_threads
 from common.plotting import save_figure
 from p1.depth_eval import EDGE_FRACTION, INTERIOR, evaluate
 from p1.depth_seed_study import load_study
 from p1.problems import generate_image_left
 from p1.synthetic import TEST_SEED, make_dataset
-from p1.train_depth import ABLATION_CHECKPOINT, SHIPPED_CHECKPOINT, choose_threads, load_checkpoint
+from p1.train_depth import ABLATION_CHECKPOINT, SHIPPED_CHECKPOINT, load_checkpoint
 
 #: Held-out pairs evaluated at figure time (the same 64 as at the end of training).
 HELD_OUT_PAIRS = 64
@@ -182,7 +183,7 @@ def make_figures(fast: bool) -> dict:
     import torch
 
     previous_threads = torch.get_num_threads()
-    torch.set_num_threads(choose_threads())
+    torch.set_num_threads(free_cpu_threads())
     try:
         return _make_figures(fast)
     finally:

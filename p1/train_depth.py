@@ -22,7 +22,6 @@ consistency term (``p1/depth_checkpoint_no_lr.pt``, fast: ``outputs/depth/``).
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, replace
@@ -32,7 +31,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.device import choose_device
+from common.device import choose_device, free_cpu_threads
 from common.io import atomic_path, keep_existing
 from common.paths import OUTPUT_DIR
 from p1.depth_eval import evaluate
@@ -80,22 +79,6 @@ def summary_path(checkpoint: Path) -> Path:
     return Path(checkpoint).with_suffix(".json")
 
 
-def choose_threads() -> int:
-    """Torch CPU threads: ``PSET4_THREADS`` if set, else the cores left idle by the load.
-
-    On a shared machine, more threads than free cores make each step several times slower
-    (the threads wait on each other), so a busy two-core machine gets one thread.
-    """
-    if os.environ.get("PSET4_THREADS"):
-        return max(1, int(os.environ["PSET4_THREADS"]))
-    cores = os.cpu_count() or 1
-    try:
-        load = os.getloadavg()[0]
-    except OSError:  # pragma: no cover - not on every platform
-        load = 0.0
-    return max(1, min(cores, int(round(cores - load))))
-
-
 def multiscale_loss(outputs: list, left: torch.Tensor, right: torch.Tensor,
                     config: TrainConfig) -> dict:
     """Mean over scales of :func:`monodepth_loss` with each disparity upsampled to (H, W).
@@ -139,7 +122,7 @@ def train(config: TrainConfig = DEFAULT, rig: StereoRig | None = None, device=No
     """
     rig = rig or StereoRig()
     device = device or choose_device()
-    threads = choose_threads()
+    threads = free_cpu_threads()
     torch.set_num_threads(threads)
     start = time.perf_counter()
     if data is None:

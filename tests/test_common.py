@@ -128,3 +128,30 @@ def test_draw_helpers_reject_bad_covariances():
     with pytest.raises(ValueError, match="vector of 2 or more"):
         draw_2d(ax, np.eye(2), np.zeros(1))
     plt.close(fig)
+
+
+def test_free_cpu_threads_leaves_the_cores_other_work_uses(monkeypatch):
+    import os
+    import time
+
+    from common import device
+
+    monkeypatch.delenv("PSET4_THREADS", raising=False)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    ticks = os.sysconf("SC_CLK_TCK")
+    # Four CPUs for 0.3 s: 1.2 s of CPU time, 0.6 s of it busy, none of it this process's.
+    readings = iter([(0, 0), (int(0.6 * ticks), int(1.2 * ticks))])
+    monkeypatch.setattr(device, "_busy_and_total_jiffies", lambda: next(readings))
+    monkeypatch.setattr(time, "sleep", lambda seconds: None)
+    monkeypatch.setattr(time, "process_time", lambda: 0.0)
+    assert device.free_cpu_threads() == 2  # two cores busy elsewhere, two left
+    monkeypatch.setenv("PSET4_THREADS", "3")
+    assert device.free_cpu_threads() == 3
+
+
+def test_free_cpu_threads_on_this_machine():
+    import os
+
+    from common.device import free_cpu_threads
+
+    assert 1 <= free_cpu_threads(0.05) <= os.cpu_count()
