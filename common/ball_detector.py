@@ -383,7 +383,7 @@ def residual_covariance(predictions, truth) -> np.ndarray:
 def normalized_errors(predictions, truth, R) -> np.ndarray:
     """rᵀ R⁻¹ r (N,) of the residuals r = predictions - truth (N, 3) m; R (3, 3) m²."""
     r = np.asarray(predictions, dtype=float) - np.asarray(truth, dtype=float)
-    return np.einsum("ni,ij,nj->n", r, np.linalg.inv(R), r)
+    return np.einsum("ni,in->n", r, np.linalg.solve(R, r.T))
 
 
 def save_noise(R: np.ndarray, path: Path = NOISE_PATH, note: str = "", model: str = "",
