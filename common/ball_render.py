@@ -32,7 +32,6 @@ depend on the number of worker processes, and reruns are byte-identical.
 
 from __future__ import annotations
 
-import os
 import struct
 import zlib
 from concurrent.futures import ProcessPoolExecutor
@@ -383,8 +382,12 @@ def generate_datasets(force: bool = False, data_dir: Path = DATA_DIR,
     A data set whose positions file and images all exist is kept unless ``force``.
     Writes, besides CONVENTIONS.md's files, the downsampled caches (``cache_path``)
     and Q4D_data/Q4D_blank.npy (the blank-frame mask, for the rejection's scores).
+    ``workers``: rendering processes, by default the free cores (``free_cpu_threads``).
     """
-    workers = workers or min(2, os.cpu_count() or 1)
+    if workers is None:
+        from common.device import free_cpu_threads
+
+        workers = free_cpu_threads()  # the images are the same for any number of workers
     layout = dataset_layout(data_dir)
     positions = {
         "train": sample_positions(np.random.default_rng([SEED, SET_TRAIN]), TRAIN_SIZE),
