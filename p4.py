@@ -11,7 +11,7 @@ Outlier rejection (part d): a detection whose normalised innovation squared
 rᵀ S⁻¹ r (r = z - H x̂⁻, S = H P⁻ Hᵀ + R) exceeds a gate is rejected and the step
 keeps the prediction; a missing detection (a row of NaN) is a predict-only step too.
 Both are done by the shared loop ``common.kalman.run_filter``. The gate is calibrated
-by ``pset4 train`` on the detector's errors on the Q4A images (``calibrate_gate``),
+by ``pset4 train`` on the detector's errors on the Q4A test images (``calibrate_gate``),
 never on the sequences it is used on.
 
 Stages of ``pset4``: ``generate_data`` renders the images (``common.ball_render``),
@@ -68,15 +68,17 @@ from common.paths import DATA_DIR
 from common.plotting import new_3d_axes, save_figure, set_equal_3d
 
 #: The gate: a detection is rejected when its NIS exceeds GATE_MARGIN times the largest
-#: normalised error rᵀ R⁻¹ r of the detector on the 1,100 Q4A images (none of them from
-#: Q4B or Q4D), and at least chi2.ppf(GATE_PROBABILITY, 3) = 30.7, the level that
-#: Gaussian errors would exceed once in 10⁶ frames. The detector's errors are
-#: heavier-tailed than Gaussian (occluding stripes): the largest of 1,100 is about 65
-#: where a Gaussian's would be about 16, and a sequence of 1,000 more frames may go
-#: beyond it, hence the margin. A blank frame's detection (the CNN sees no ball: tiny
-#: area, so z ~ 70 m) has an NIS in the tens of thousands, far beyond either level.
+#: normalised error rᵀ R⁻¹ r of the detector on the 100 test images of Q4A (held out
+#: from its training, like R, and from the sequences it filters), and at least
+#: chi2.ppf(GATE_PROBABILITY, 3) = 30.7, the level that Gaussian errors would exceed
+#: once in 10⁶ frames. The detector's errors are heavier-tailed than Gaussian (occluding
+#: stripes): the largest of the 100 is several times the 11.3 that Gaussian errors
+#: would reach, and the 1,000 frames of a sequence reach further into that tail (about
+#: twice as far here). A blank frame's detection (the CNN sees no ball: tiny area, so
+#: z ~ 70 m) has an NIS of 10⁵ or more. A gate an order of magnitude above the largest
+#: calibration error leaves a wide gap on both sides.
 GATE_PROBABILITY = 0.999999
-GATE_MARGIN = 2.0
+GATE_MARGIN = 10.0
 #: Used, with a warning, only when no trained detector has stored its R yet: the
 #: residual variances of the accuracy goal (0.05 m in x, y; 0.10 m in z), m².
 DEFAULT_R = np.diag([0.05**2, 0.05**2, 0.10**2])
@@ -163,7 +165,7 @@ class Q4_solution:
     def filter(self, observations, mu_0, sigma_0, remove_outliers: bool):
         """The ``common.kalman.FilterResult`` of observations (N, 3) of t = 1..N (see ``KF``)."""
         gate = self.outlier_gate() if remove_outliers else None
-        return run_filter(self, observations, mu_0, sigma_0, gate=gate)
+        return run_filter(self, observations, mu_0, sigma_0, nis_gate=gate)
 
     def KF(self, observations, mu_0, sigma_0, remove_outliers):
         """Kalman filter over detections (N, 3) m of t = 1..N from x_0 ~ N(mu_0 (6,), sigma_0).
@@ -230,8 +232,9 @@ def train(force: bool = False, fast: bool = False) -> dict:
     """``pset4 train``: train (or reuse) the detector, estimate R, write the predictions.
 
     A checkpoint trained with the same configuration is reused unless ``force``.
-    Writes data/Q4_observation_noise.json (R from the test residuals) and the (1000, 3)
-    float32 predictions of Q4B_data and Q4D_data (derived files, rewritten each time).
+    Writes data/Q4_observation_noise.json (R and the outlier gate, both from the test
+    residuals: ``residual_covariance``, ``calibrate_gate``) and the (1000, 3) float32
+    predictions of Q4B_data and Q4D_data (derived files, rewritten each time).
     Returns the metrics of part a (MSE in m², averaged over x, y, z).
     """
     config = FAST_CONFIG if fast else TrainConfig()
@@ -251,9 +254,7 @@ def train(force: bool = False, fast: bool = False) -> dict:
     test_pred, test_mse = evaluate(model, *test_set.tensors())
     test_truth = test_set.positions.numpy().astype(float)
     R = residual_covariance(test_pred, test_truth)
-    train_truth = train_set.positions.numpy().astype(float)
-    gate = calibrate_gate(np.concatenate([train_pred, test_pred]),
-                          np.concatenate([train_truth, test_truth]), R)
+    gate = calibrate_gate(test_pred, test_truth, R)
     save_noise(R, note="diagonal mean squared residual of the detector on the 100 test images",
                model=path.name, gate=gate)
     test_paths = dataset_layout()["test"][0]

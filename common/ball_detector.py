@@ -159,8 +159,10 @@ class BallNet(nn.Module):
 
     * Keypoint: a per-pixel map at the input resolution, c = sigmoid(f(image)) with f
       a 1 x 1 convolution plus a small 3 x 3 residual CNN, estimates how much of each
-      pixel the ball covers. The spatial softmax of log c, i.e. the weights c / sum c,
-      gives the expected pixel (u, v), sub-pixel accurate; sum c is the apparent area.
+      pixel the ball covers. The spatial softmax of log (c - floor)₊, i.e. the weights
+      (c - floor)₊ / sum (c - floor)₊, gives the expected pixel (u, v), sub-pixel
+      accurate; sum c is the apparent area. ``coverage_floor`` (0 for checkpoints that
+      predate it) keeps the background's faint coverage out of the keypoint.
     * Depth: log z = log 5 + a (log area - log area_5) + MLP(features), with a
       (initialised to -1/2: the area falls as 1/z²) and the MLP learned; the MLP
       reads the ray direction, the coverage's area and second moments, globally
@@ -170,9 +172,10 @@ class BallNet(nn.Module):
     * The 3D point is the back-projection x = (u - cx) z / f, y = (v - cy) z / f.
     """
 
-    def __init__(self, width: int = 16, input_size=DETECTOR_SIZE):
+    def __init__(self, width: int = 16, input_size=DETECTOR_SIZE, coverage_floor: float = 0.0):
         super().__init__()
         self.input_size = tuple(input_size)
+        self.coverage_floor = coverage_floor
         self.factor = WIDTH / input_size[0]
         # Coverage logits, initialised to "dark in green and blue" (the red ball).
         self.coverage = nn.Conv2d(3, 1, 1)
@@ -202,8 +205,13 @@ class BallNet(nn.Module):
         coverage = torch.sigmoid(self.coverage(images) + self.refine(images))[:, 0]
         area = coverage.sum(dim=(1, 2)) + 1e-3
         weights = coverage / area[:, None, None]  # = spatial softmax of log(coverage)
-        u = (weights.sum(dim=1) * self.u_grid).sum(dim=1)
-        v = (weights.sum(dim=2) * self.v_grid).sum(dim=1)
+        # The keypoint weighs only the coverage above a floor: the background's faint
+        # coverage, about 1 % of the mass, would pull (u, v) about 1 % of the way to the
+        # image centre.
+        mass = torch.relu(coverage - self.coverage_floor)
+        key = mass / (mass.sum(dim=(1, 2)) + 1e-3)[:, None, None]
+        u = (key.sum(dim=1) * self.u_grid).sum(dim=1)
+        v = (key.sum(dim=2) * self.v_grid).sum(dim=1)
         # Second moments of the coverage (input px²): with the area they tell a thin
         # occluding stripe (area lost, extent kept) from a farther ball.
         du = (self.u_grid - u[:, None]) / self.factor
@@ -247,6 +255,8 @@ class TrainConfig:
     seed: int = 0
     train_limit: int | None = None
     augment: bool = True
+    #: Coverage below this does not count for the keypoint (see ``BallNet.keypoints``).
+    coverage_floor: float = 0.1
 
 
 def random_flips(images: torch.Tensor, positions: torch.Tensor, generator: torch.Generator):
@@ -302,7 +312,8 @@ def train_detector(train_set: BallImageDataset, test_set: BallImageDataset | Non
     images, positions = train_set.tensors()
     if config.train_limit is not None:
         images, positions = images[:config.train_limit], positions[:config.train_limit]
-    model = BallNet(config.width, input_size=(images.shape[3], images.shape[2])).to(device)
+    model = BallNet(config.width, input_size=(images.shape[3], images.shape[2]),
+                    coverage_floor=config.coverage_floor).to(device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate,
                                   weight_decay=config.weight_decay)
     steps_per_epoch = -(-len(images) // config.batch_size)
@@ -354,8 +365,10 @@ def load_checkpoint(path: Path = CHECKPOINT_PATH) -> tuple[BallNet, dict]:
     if not path.exists():
         raise FileNotFoundError(f"{path} is missing; run `pset4 train` to train the detector")
     payload = torch.load(path, map_location="cpu", weights_only=False)
-    config = TrainConfig(**payload["config"])
-    model = BallNet(config.width, input_size=tuple(payload["input_size"]))
+    # Checkpoints from before the coverage floor was introduced were trained without one.
+    config = TrainConfig(**{"coverage_floor": 0.0, **payload["config"]})
+    model = BallNet(config.width, input_size=tuple(payload["input_size"]),
+                    coverage_floor=config.coverage_floor)
     model.load_state_dict(payload.pop("state_dict"))
     return model.eval(), payload
 

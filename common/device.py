@@ -17,15 +17,31 @@ def choose_device(preferred: str | None = None):
     return torch.device("cpu")
 
 
-def _busy_and_total_jiffies() -> tuple[int, int] | None:
-    """(busy, total) CPU time of the whole machine from /proc/stat, or None off Linux."""
+def _busy_and_total_jiffies(cpus) -> tuple[int, int] | None:
+    """(busy, total) CPU time of the CPUs ``cpus`` from /proc/stat, or None off Linux."""
+    busy = total = 0
     try:
         with open("/proc/stat") as f:
-            fields = [int(v) for v in f.readline().split()[1:]]
+            for line in f:
+                name, *values = line.split()
+                if not (name.startswith("cpu") and name[3:].isdigit() and int(name[3:]) in cpus):
+                    continue
+                # user nice system idle iowait irq softirq steal (guest time is in user).
+                fields = [int(v) for v in values[:8]]
+                total += sum(fields)
+                busy += sum(fields) - fields[3] - fields[4]
+    except (OSError, ValueError, IndexError):
+        return None
+    return (busy, total) if total else None
+
+
+def _cpu_quota() -> float | None:
+    """The cgroup v2 CPU quota in CPUs (``/sys/fs/cgroup/cpu.max``), or None if unlimited."""
+    try:
+        quota, period = open("/sys/fs/cgroup/cpu.max").read().split()
+        return None if quota == "max" else int(quota) / int(period)
     except (OSError, ValueError):
         return None
-    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
-    return sum(fields) - idle, sum(fields)
 
 
 def free_cpu_threads(sample_seconds: float = 0.3) -> int:
@@ -33,27 +49,27 @@ def free_cpu_threads(sample_seconds: float = 0.3) -> int:
 
     On a shared machine more threads than free cores make each step several times slower
     (the threads wait on each other). The other work is measured now, over
-    ``sample_seconds``, as the machine's busy CPU time less this process's own, so that
-    the stage that ran just before (the renderer's workers, say) does not count, as it
-    would in the load average.
+    ``sample_seconds``, as the busy time of this process's CPUs (its affinity mask) less
+    this process's own, so that the stage that ran just before (the renderer's workers,
+    say) does not count, as it would in the load average. Capped by a cgroup CPU quota.
     """
     import os
     import time
 
     if os.environ.get("PSET4_THREADS"):
         return max(1, int(os.environ["PSET4_THREADS"]))
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    cores = cores or 1
-    before, own_before = _busy_and_total_jiffies(), time.process_time()
+    cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    cores = len(cpus) if cpus else (os.cpu_count() or 1)
+    quota = _cpu_quota()
+    if quota is not None:
+        cores = max(1, min(cores, int(quota)))
+    before, own_before = (_busy_and_total_jiffies(cpus) if cpus else None), time.process_time()
     if before is None:
         return cores
     time.sleep(sample_seconds)
-    after, own_after = _busy_and_total_jiffies(), time.process_time()
-    total = after[1] - before[1]
-    if total <= 0:
+    after, own_after = _busy_and_total_jiffies(cpus), time.process_time()
+    if after is None or after[1] <= before[1]:
         return cores
-    ticks = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
-    own = (own_after - own_before) * ticks
-    machine_cores = total / (ticks * sample_seconds)  # the CPUs /proc/stat counts
-    busy_cores = max(0.0, (after[0] - before[0] - own) / total * machine_cores)
-    return max(1, min(cores, round(cores - busy_cores)))
+    own = (own_after - own_before) * os.sysconf("SC_CLK_TCK")
+    busy_fraction = max(0.0, after[0] - before[0] - own) / (after[1] - before[1])
+    return max(1, min(cores, round(cores - busy_fraction * len(cpus))))

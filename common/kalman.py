@@ -26,13 +26,13 @@ from common.checks import check_shape
 
 @dataclass(frozen=True)
 class FilterResult:
-    """Per-step output of :func:`run_filter`; leading dims (...,) are the batch.
+    """Per-step output of :func:`run_filter`; a leading (B,) is the batch, if any.
 
-    means (..., N, n) and covs (..., N, n, n): posterior after step t = 1..N.
-    predicted_obs_means (..., N, m), predicted_obs_covs (..., N, m, m): h(x̂⁻) and
-    S = H P⁻ Hᵀ + R before the update. nis (..., N): rᵀ S⁻¹ r of the innovation r
-    (NaN where the measurement is missing). accepted (..., N): whether the step
-    used its measurement.
+    means ([B,] N, n) and covs ([B,] N, n, n): posterior after step t = 1..N.
+    predicted_obs_means ([B,] N, m), predicted_obs_covs ([B,] N, m, m): h(x̂⁻) and
+    S = H P⁻ Hᵀ + R before the update. nis ([B,] N): rᵀ S⁻¹ r of the innovation r
+    (NaN where the measurement is missing). accepted ([B,] N): whether the step
+    used its measurement. With a batch the arrays are views of time-major storage.
     """
 
     means: np.ndarray
@@ -89,26 +89,26 @@ def _matvec(X, v):
 def solve_spd(S: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     """Solve S X = rhs for small symmetric positive-definite S (m, m) or (m, m, B).
 
-    rhs (m, k) or (m, k, B), like S. For many systems, a Cholesky factorisation and two
-    triangular solves written out over the (tiny) m and vectorised over the batch:
-    numpy's batched LAPACK solve costs about a microsecond per 2 x 2 system, which
-    would dominate the filter step. For a few, LAPACK has the lower call overhead.
-    Raises ``numpy.linalg.LinAlgError`` when a Cholesky factorisation meets an S that
-    is not positive definite.
+    rhs (m, k) or (m, k, B), like S. Both cases are Cholesky solves: LAPACK's for one
+    system (its cheapest call), and for a batch a Cholesky factorisation and two
+    triangular solves written out over the (tiny) m and vectorised over the batch
+    (numpy's batched LAPACK solve costs about a microsecond per 2 x 2 system, which
+    would dominate the filter step). Raises ``numpy.linalg.LinAlgError`` when an S is not
+    positive definite (or not finite), naming the first such trajectory.
     """
     if S.ndim == 2:
-        _, x, info = lapack.dposv(S, rhs)  # a Cholesky solve: LAPACK's cheapest call here
-        if info:
+        _, x, info = lapack.dposv(S, rhs)
+        if info or not np.isfinite(x).all():
             raise np.linalg.LinAlgError(f"S is not positive definite: {S.tolist()}")
         return x
-    if S.shape[-1] <= 32:
-        return np.linalg.solve(S.transpose(2, 0, 1), rhs.transpose(2, 0, 1)).transpose(1, 2, 0)
     m = S.shape[0]
     L = [[None] * m for _ in range(m)]
     for j in range(m):
         pivot = S[j, j] - sum(L[j][k] ** 2 for k in range(j))
-        if not (pivot > 0).all():
-            raise np.linalg.LinAlgError("S is not positive definite for every trajectory")
+        if not (pivot > 0).all():  # also catches NaN
+            first = int(np.flatnonzero(~(pivot > 0))[0])
+            raise np.linalg.LinAlgError(f"S is not positive definite for trajectory {first}: "
+                                        f"{S[..., first].tolist()}")
         L[j][j] = np.sqrt(pivot)
         for i in range(j + 1, m):
             L[i][j] = (S[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
@@ -138,12 +138,13 @@ def predict(mean, cov, A, Q):
 def update(model, mean, cov, z, missing, R, threshold):
     """One measurement update of N(mean (n[, B]), cov (n, n[, B])) with z (m[, B]).
 
-    ``missing`` (B,) or None marks absent measurements; R (m, m), or (m, m, 1) with a
-    batch. Returns ``(mean, cov, z_hat, S, nis, used)``: the posterior (the prediction
-    where the measurement is missing or its NIS exceeds ``threshold``), the predicted
-    measurement h(x⁻) (m[, B]) and its covariance S = H P⁻ Hᵀ + R (m, m[, B]), the NIS
-    rᵀ S⁻¹ r ([B]) and whether the measurement was used ([B]). The covariance update is
-    the Joseph form (I - K H) P (I - K H)ᵀ + K R Kᵀ, symmetric and positive for any gain.
+    ``missing`` (a bool, or (B,) with a batch) or None marks absent measurements; R (m, m),
+    or (m, m, 1) with a batch. Returns ``(mean, cov, z_hat, S, nis, used)``: the posterior
+    (the prediction where the measurement is missing or its NIS exceeds ``threshold``), the
+    predicted measurement h(x⁻) (m[, B]) and its covariance S = H P⁻ Hᵀ + R (m, m[, B]),
+    the NIS rᵀ S⁻¹ r ([B]) and whether the measurement was used ([B]). The update is
+    the Joseph form (I - K H) P (I - K H)ᵀ + K R Kᵀ, a covariance for any gain (symmetric
+    up to rounding: a test checks that the rounding does not grow).
     """
     batched = mean.ndim == 2
     states = mean.T if batched else mean  # the model takes states (..., n)
@@ -177,14 +178,14 @@ def update(model, mean, cov, z, missing, R, threshold):
     return mean_post, cov_post, z_hat, S, nis, used
 
 
-def run_filter(model, observations, mean0, cov0, gate: float | None = None):
+def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = None):
     """Filter ``observations`` (N, m) or (B, N, m) from the prior N(mean0, cov0).
 
     ``mean0`` (n,) or (B, n) and ``cov0`` (n, n) or (B, n, n) describe the state at
-    t = 0; the observations are those of t = 1..N. With a ``gate`` (for example
-    ``gate_threshold(m, 0.999)``) a measurement whose NIS exceeds it is rejected and
-    the step keeps the prediction. Returns a
-    :class:`FilterResult`; with a batch its arrays are views of time-major storage.
+    t = 0; the observations are those of t = 1..N. With ``nis_gate``, an NIS threshold
+    (for example ``gate_threshold(m, 0.999)``), a measurement whose NIS exceeds it is
+    rejected and the step keeps the prediction. Returns a :class:`FilterResult`; with
+    a batch its arrays are views of time-major storage (not C-contiguous).
     """
     A = np.asarray(model.system_matrix(), dtype=float)
     Q = np.asarray(model.process_noise_covariance(), dtype=float)
@@ -194,7 +195,10 @@ def run_filter(model, observations, mean0, cov0, gate: float | None = None):
     batch, steps = z.shape[:-2], z.shape[-2]
     mean = np.broadcast_to(check_shape("mean0", mean0, (n,), allow_batch=True), batch + (n,))
     cov = np.broadcast_to(check_shape("cov0", cov0, (n, n), allow_batch=True), batch + (n, n))
-    threshold = np.inf if gate is None else float(gate)
+    threshold = np.inf if nis_gate is None else float(nis_gate)
+    if not threshold >= 1:  # also catches NaN
+        raise ValueError(f"nis_gate: expected an NIS threshold >= 1 such as "
+                         f"gate_threshold({m}, 0.999), got {nis_gate}")
     if batch:  # move the batch last
         z = np.ascontiguousarray(z.transpose(1, 2, 0))
         missing = missing.T

@@ -354,19 +354,20 @@ estimate then needs several frames to come back, so the filtered RMSE is
 The filter predicts where the next detection should be and how uncertain it is:
 $hat(z) = H hat(x)^-$ with covariance $S = H P^- H^T + R$. A detection is rejected when its
 normalised innovation squared $r^T S^(-1) r$, $r = z - hat(z)$, exceeds a gate; then the
-step only predicts, as for a missing detection. The gate is calibrated on the detector's
-own errors on the #p4.gate_calibration.images images of `Q4A_data` (none from the
-sequences): their largest normalised error $r^T R^(-1) r$ is
-#num(p4.gate_calibration.max_normalized_error, d: 1), where Gaussian errors of
+step only predicts, as for a missing detection. The gate is calibrated like $R$, on the
+detector's errors on the #p4.gate_calibration.images test images of `Q4A_data` (held out
+from its training and from the sequences): their largest normalised error $r^T R^(-1) r$
+is #num(p4.gate_calibration.max_normalized_error, d: 1), where Gaussian errors of
 covariance $R$ would reach about #num(p4.gate_calibration.gaussian_largest, d: 1). The
 detector's errors are heavy-tailed (occluding stripes), so a chi-square level such as
 $chi^2_3(1 - 10^(-6)) = #num(p4.gate_chi2_floor, d: 1)$ would reject good detections. The
-gate is #num(p4.gate_calibration.margin, d: 0) times that largest error,
-#num(p4.gate_threshold_nis, d: 0), and never below the chi-square level. On the clean
-sequence the largest NIS is #num(p4.B_max_nis, d: 1) (#p4.B_frames_failing_gate frames
-above the gate); on `Q4D_data` the visible frames reach #num(p4.D_max_visible_nis, d: 1)
-while the blank frames' detections start at #num(p4.D_min_blank_nis, d: 0), so the two
-are far apart. Of the #p4.rejected_frames rejected frames,
+gate is #if p4.gate_threshold_nis > p4.gate_chi2_floor [#num(p4.gate_calibration.margin,
+d: 0) times that largest error] else [that chi-square level, which is larger than
+#num(p4.gate_calibration.margin, d: 0) times the largest error]: an NIS of
+#num(p4.gate_threshold_nis, d: 0). On the clean sequence the largest NIS is
+#num(p4.B_max_nis, d: 1) (#p4.B_frames_failing_gate frames above the gate); on `Q4D_data`
+the visible frames reach #num(p4.D_max_visible_nis, d: 1) while the blank frames'
+detections start at #num(p4.D_min_blank_nis, d: 0), so the two are far apart. Of the #p4.rejected_frames rejected frames,
 #calc.round(p4.rejection_precision * p4.rejected_frames) are blank frames: precision
 #num(p4.rejection_precision), recall #num(p4.rejection_recall) against the known blank
 frames. The filtered RMSE with rejection is #num(p4.D_with_rejection_filtered_rmse) m,

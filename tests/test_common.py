@@ -138,15 +138,18 @@ def test_free_cpu_threads_leaves_the_cores_other_work_uses(monkeypatch):
 
     monkeypatch.delenv("PSET4_THREADS", raising=False)
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
-    ticks = os.sysconf("SC_CLK_TCK")
-    # Four CPUs for 0.3 s: 1.2 s of CPU time, 0.6 s of it busy, none of it this process's.
-    readings = iter([(0, 0), (int(0.6 * ticks), int(1.2 * ticks))])
-    monkeypatch.setattr(device, "_busy_and_total_jiffies", lambda: next(readings))
+    monkeypatch.setattr(device, "_cpu_quota", lambda: None)
+    # Four CPUs: of 1,200 jiffies that passed, 600 were busy, none of them this process's.
+    readings = iter([(0, 0), (600, 1200)])
+    monkeypatch.setattr(device, "_busy_and_total_jiffies", lambda cpus: next(readings))
     monkeypatch.setattr(time, "sleep", lambda seconds: None)
     monkeypatch.setattr(time, "process_time", lambda: 0.0)
     assert device.free_cpu_threads() == 2  # two cores busy elsewhere, two left
-    monkeypatch.setenv("PSET4_THREADS", "3")
-    assert device.free_cpu_threads() == 3
+    readings = iter([(0, 0), (0, 1200)])
+    monkeypatch.setattr(device, "_cpu_quota", lambda: 3.0)
+    assert device.free_cpu_threads() == 3  # idle, but a quota of three CPUs
+    monkeypatch.setenv("PSET4_THREADS", "5")
+    assert device.free_cpu_threads() == 5
 
 
 def test_free_cpu_threads_on_this_machine():

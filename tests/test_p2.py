@@ -149,7 +149,7 @@ def test_batched_filter_equals_loop(runs):
                                        rtol=1e-10, atol=1e-12, err_msg=name)
 
 
-@pytest.mark.parametrize("runs", [None, 3, 50])  # one system, LAPACK's batch, the vectorised one
+@pytest.mark.parametrize("runs", [None, 3, 50])  # LAPACK's one system, then vectorised batches
 def test_solve_spd_matches_lapack_and_rejects_indefinite(runs):
     from common.kalman import solve_spd
 
@@ -168,11 +168,17 @@ def test_solve_spd_matches_lapack_and_rejects_indefinite(runs):
     np.testing.assert_allclose(solve_spd(batch_last(S), batch_last(rhs)), batch_last(expected),
                                rtol=1e-9, atol=1e-11)
     indefinite = S.copy()
-    indefinite[..., 0, 0] = -1.0
-    if runs is not None and runs <= 32:
-        return  # LAPACK's general solve does not test definiteness; the filter's S = H P Hᵀ + R
-    with pytest.raises(np.linalg.LinAlgError, match="positive definite"):
+    indefinite[(0, 0) if runs is None else (-1, 0, 0)] = -1.0  # the last trajectory's S
+    message = "positive definite" if runs is None else f"trajectory {runs - 1}"
+    with pytest.raises(np.linalg.LinAlgError, match=message):
         solve_spd(batch_last(indefinite), batch_last(rhs))
+
+
+@pytest.mark.parametrize("gate", [0.999, 0.0, np.nan])
+def test_a_gate_that_is_not_an_nis_threshold_raises(gate):
+    z = Q2(1).simulation(5)[1][1:]
+    with pytest.raises(ValueError, match="NIS threshold"):
+        run_filter(Q2, z, process.INITIAL_MEAN, process.INITIAL_COV, nis_gate=gate)
 
 
 def test_consistency_over_monte_carlo_runs():

@@ -59,6 +59,37 @@ def test_tiny_training_lowers_the_loss_and_round_trips(tiny_sets, tmp_path):
     assert info["config"]["epochs"] == 8 and info["history"] == history
 
 
+def test_coverage_floor_keeps_the_background_out_of_the_keypoint():
+    # A ball's worth of coverage at a known place plus a faint uniform background: with no
+    # floor the keypoint is pulled toward the image centre, with the floor it is not.
+    position = np.array([1.0, 0.6, 5.0])
+    image = torch.tensor(downsample(render_ball(position, image_seed(52, 0))))
+    images = image.permute(2, 0, 1)[None]
+    expected = project(position)
+    errors = {}
+    for floor in (0.0, 0.1):
+        net = BallNet(coverage_floor=floor).eval()
+        with torch.no_grad():
+            net.coverage.bias += 3.0  # lifts the background's coverage to ~1e-4 per pixel
+            u, v, _ = net.keypoints(1.0 - images.float() / 255.0)
+        errors[floor] = float(np.hypot(u.item() - expected[0], v.item() - expected[1]))
+    assert errors[0.1] < 0.5 < errors[0.0], errors
+
+
+def test_checkpoints_without_a_coverage_floor_load_without_one(tiny_sets, tmp_path):
+    train_set, _ = tiny_sets
+    config = TrainConfig(epochs=1, batch_size=16, coverage_floor=0.0)
+    model, history = train_detector(train_set, None, config, device="cpu", progress=False)
+    path = save_checkpoint(tmp_path / "old.pt", model, config, history)
+    payload = torch.load(path, weights_only=False)
+    del payload["config"]["coverage_floor"]  # as written before the floor existed
+    torch.save(payload, path)
+    loaded, _ = load_checkpoint(path)
+    assert loaded.coverage_floor == 0.0
+    images = train_set.tensors()[0][:4]
+    assert np.array_equal(evaluate(loaded, images), evaluate(model, images))
+
+
 def test_wrong_image_size_is_rejected(tmp_path):
     path = tmp_path / "img_000_train.png"
     Image.fromarray(np.full((240, 320, 3), 255, np.uint8)).save(path)
