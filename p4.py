@@ -228,6 +228,12 @@ def train_and_save(config: TrainConfig, progress: bool = True, path=CHECKPOINT_P
     return history
 
 
+def _pixel_rmse(predictions, truth) -> np.ndarray:
+    """RMS (u, v) pixel error (2,) of predicted positions (N, 3) m, missed ones (NaN) left out."""
+    errors = project(np.asarray(predictions, dtype=float)) - project(truth)
+    return np.sqrt(np.nanmean(errors**2, axis=0))
+
+
 def train(force: bool = False, fast: bool = False) -> dict:
     """``pset4 train``: train (or reuse) the detector, estimate R, write the predictions.
 
@@ -279,6 +285,9 @@ def train(force: bool = False, fast: bool = False) -> dict:
         "baseline_test_mse": float(np.nanmean(baseline_error**2)),
         "baseline_test_rmse_xyz": np.sqrt(np.nanmean(baseline_error**2, axis=0)),
         "baseline_test_missed": int(np.isnan(baseline).any(axis=1).sum()),
+        # Where each finds the ball in the image: RMS pixel error of the projection (u, v).
+        "detector_test_pixel_rmse_uv": _pixel_rmse(test_pred, test_truth),
+        "baseline_test_pixel_rmse_uv": _pixel_rmse(baseline, test_truth),
         "R_diagonal_m2": np.diag(R),
         "gate_calibration": gate,
         "epochs": len(history["epoch"]),

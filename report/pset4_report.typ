@@ -314,10 +314,14 @@ and back-projection through $K$ gives the 3D point (#p4.epochs epochs, on the
 The test RMSE per axis is #xyz(p4.detector_test_rmse_xyz) m (x, y, z): depth is the hard
 axis. The baseline (red-pixel segmentation, centroid and apparent radius, back-projected with
 the known radius) reaches #xyz(p4.baseline_test_rmse_xyz) m on these clean renderings; the
-CNN's test MSE is #ratio(p4.test_mse, p4.baseline_test_mse, d: 1) times the baseline's. The
-baseline is told what the CNN has to learn from 1000 examples (the ball's colour and
-radius), and on these clean synthetic renderings that knowledge wins; the CNN's errors come
-mostly from the partially occluded (striped) images.
+CNN's test MSE is #ratio(p4.test_mse, p4.baseline_test_mse, d: 1) times the baseline's. In
+the image both find the ball to a fraction of a pixel (RMS error in u, v: CNN
+#num(p4.detector_test_pixel_rmse_uv.at(0), d: 2), #num(p4.detector_test_pixel_rmse_uv.at(1), d: 2)
+px; baseline #num(p4.baseline_test_pixel_rmse_uv.at(0), d: 2),
+#num(p4.baseline_test_pixel_rmse_uv.at(1), d: 2) px), so most of the CNN's lateral error is
+its depth error seen along the ray, $x = (u - c_x) z \/ f$. The baseline is told what the
+CNN has to learn from 1000 examples, the ball's colour and radius, and on these clean
+synthetic renderings that knowledge wins, most of all in depth.
 
 #fig("4a_learning_curve", width: 65%, caption: [4a: training and test MSE per epoch.])
 #fig("4a_test_examples", width: 90%, caption: [4a: test images with the true (+) and the predicted (×) centre.])
@@ -331,9 +335,12 @@ $R = "diag"(#xyz(p4.R_diagonal_m2, d: 5))$ m². On `Q4B_data` the raw detections
 #num(p4.B_detection_rmse) m (3D) and the filtered estimate #num(p4.B_filtered_rmse) m
 (#num(p4.B_filtered_to_detection_ratio, d: 2) times). The filter's predicted standard
 deviation is #xyz(p4.B_predicted_std_xyz) m against an actual error of
-#xyz(p4.B_filtered_rmse_xyz) m: close, but somewhat optimistic, because the detector's
-errors are not white (autocorrelation at lag 1: #xyz(p4.B_detection_error_autocorrelation.lag_1, d: 2)),
-which a Kalman filter with white measurement noise cannot know.
+#xyz(p4.B_filtered_rmse_xyz) m. The detector's errors are nearly white (lag-1
+autocorrelation #xyz(p4.B_detection_error_autocorrelation.lag_1, d: 2)), so the optimism
+comes from $R$: estimated on the 100 test images, it is smaller than the errors on this
+sequence (raw RMSE #xyz(p4.B_detection_rmse_xyz) m, $sqrt("diag" R)$ =
+#xyz(p4.R_diagonal_m2.map(calc.sqrt)) m), and a constant $R$, as the problem asks, cannot
+follow errors that vary over the volume.
 
 #fig("4b_trajectory", caption: [4b: estimated trajectory with the detections and the ground truth.])
 
