@@ -37,8 +37,10 @@ def _busy_and_total_jiffies(cpus) -> tuple[int, int] | None:
 
 def _cpu_quota() -> float | None:
     """The cgroup v2 CPU quota in CPUs (``/sys/fs/cgroup/cpu.max``), or None if unlimited."""
+    from pathlib import Path
+
     try:
-        quota, period = open("/sys/fs/cgroup/cpu.max").read().split()
+        quota, period = Path("/sys/fs/cgroup/cpu.max").read_text().split()
         return None if quota == "max" else int(quota) / int(period)
     except (OSError, ValueError):
         return None
