@@ -173,7 +173,7 @@ def plot_predicted_measurements(ax, measurements, obs_means, obs_covs, every: in
     from common import plotting
 
     plotting.plot_image_measurements(ax, measurements, label="measurement", color="black", s=6)
-    ax.plot(obs_means[:, 0], obs_means[:, 1], color="tab:red", lw=0.8,
+    ax.plot(obs_means[:, 0], obs_means[:, 1], color="tab:blue", lw=0.9, zorder=3,
             label="predicted measurement")
     for t in range(0, len(obs_means), every):
         plotting.draw_2d(ax, obs_covs[t], obs_means[t])
@@ -233,9 +233,10 @@ def make_figures(fast: bool = False) -> dict:
     mc_states, mc_result = monte_carlo(Q2_solution, runs)
     nees, nis = consistency(mc_states, mc_result)
     fig, (ax_nees, ax_nis) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
-    plotting.plot_consistency(ax_nees, nees, "NEES")
-    plotting.plot_consistency(ax_nis, nis, "NIS")
-    ax_nis.set_xlabel("time step t")
+    times = process.DT * np.arange(1, len(nees["per_step"]) + 1)
+    plotting.plot_consistency(ax_nees, nees, "NEES", times)
+    plotting.plot_consistency(ax_nis, nis, "NIS", times)
+    ax_nis.set_xlabel("time (s)")
     fig.suptitle(f"Mono EKF consistency over {runs} Monte Carlo runs")
     plotting.save_figure(fig, "2_consistency")
 

@@ -102,8 +102,9 @@ def observation_noise_from_detector() -> np.ndarray:
     """R (3, 3) m² stored by ``pset4 train``; ``DEFAULT_R`` with a warning when absent."""
     R = load_noise(NOISE_PATH)
     if R is None:
+        diagonal = ", ".join(f"{v:.4g}" for v in np.diag(DEFAULT_R))
         warnings.warn(f"{NOISE_PATH} not found (run `pset4 train`); using the default R = "
-                      f"diag{tuple(np.diag(DEFAULT_R))} m²", stacklevel=2)
+                      f"diag({diagonal}) m²", stacklevel=2)
         return DEFAULT_R.copy()
     return R
 
@@ -291,6 +292,7 @@ def train(force: bool = False, fast: bool = False) -> dict:
         "R_diagonal_m2": np.diag(R),
         "gate_calibration": gate,
         "epochs": len(history["epoch"]),
+        "train_images": min(len(train_set), info["config"].get("train_limit") or len(train_set)),
         "training_seconds": history["seconds"][-1] if history["seconds"] else 0.0,
         "train_step_seconds": train_seconds,
         "training_device": history.get("device", "?"),
@@ -432,7 +434,7 @@ def show_test_examples(count: int = 6, start: int = 0, fast: bool = False):
     images = np.stack([read_png(paths[i]) for i in index])
     columns = min(count, 3)
     rows = -(-count // columns)
-    fig, axes = plt.subplots(rows, columns, figsize=(3.6 * columns, 3.8 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, columns, figsize=(3.6 * columns, 4.1 * rows), squeeze=False)
     plot_test_examples(axes.ravel()[:count], images, test_set.positions.numpy()[index],
                        predictions)
     fig.suptitle("Test images (crops) with the true centre and the CNN's estimate")
@@ -444,11 +446,12 @@ def _plot_tracks(fig, run: dict, title: str, rejected: np.ndarray | None = None,
                  blank: np.ndarray | None = None, zoom: bool = False):
     """3D view and x–z, y–z views of truth, detections and the filtered estimate.
 
-    ``zoom``: limit the views to the true trajectory (with equal metres in 3D) and say
-    how many detections lie outside; otherwise the axes span everything drawn.
+    ``zoom``: limit the views to the true trajectory and the estimate (with equal metres
+    in 3D) and say how many detections lie outside; otherwise the axes span everything.
     """
     truth, det, est = run["truth"], run["detections"], run["means"][:, :3]
-    lo, hi = truth.min(axis=0) - 0.3, truth.max(axis=0) + 0.3
+    lo = np.minimum(truth.min(axis=0), est.min(axis=0)) - 0.3
+    hi = np.maximum(truth.max(axis=0), est.max(axis=0)) + 0.3
     outside = ~np.all((det >= lo) & (det <= hi), axis=1)
     ax3 = new_3d_axes(fig, 131)
     ax3.plot(*truth.T, color="black", lw=1.0, label="ground truth")
@@ -475,11 +478,13 @@ def _plot_tracks(fig, run: dict, title: str, rejected: np.ndarray | None = None,
         if zoom:
             ax.set_xlim(lo[2], hi[2])
             ax.set_ylim(lo[k], hi[k])
-            far = det[outside]
+            far = np.flatnonzero(outside[1:]) + 1
             if len(far):
-                ax.text(0.02, 0.02, f"{len(far)} detections outside the axes, e.g. at "
-                        f"z = {far[0, 2]:.0f} m (blank frames)", transform=ax.transAxes,
-                        fontsize="x-small", color="tab:red")
+                note = f"{len(far)} detections outside the axes (e.g. z = {det[far[0], 2]:.0f} m)"
+                if rejected is not None:
+                    note += f", {int(rejected[far - 1].sum())} of them rejected"
+                ax.text(0.02, 0.02, note, transform=ax.transAxes, fontsize="x-small",
+                        color="tab:red")
         ax.set_xlabel("z (m, forward)")
         ax.set_ylabel(f"{name} (m, {'right' if k == 0 else 'down'})")
         if k == 1:
@@ -500,8 +505,8 @@ def plot_trajectory_b(run: dict, metrics: dict):
     ax3.plot(*est.T, color="tab:blue", lw=1.0, label="Kalman filter")
     set_equal_3d(ax3, truth, est)
     ax3.legend(fontsize="small", loc="upper left")
-    ax3.set_title(f"Q4B: RMSE detections {100 * metrics['B_detection_rmse']:.1f} cm, "
-                  f"filtered {100 * metrics['B_filtered_rmse']:.1f} cm (3D)", fontsize=10)
+    ax3.set_title(f"Q4B: RMSE detections {metrics['B_detection_rmse']:.3f} m, "
+                  f"filtered {metrics['B_filtered_rmse']:.3f} m (3D)", fontsize=10)
     times = np.arange(len(truth)) * process.DT
     std = np.sqrt(np.diagonal(run["covs"][:, :3, :3], axis1=1, axis2=2))
     for k, name in enumerate("xyz"):
@@ -549,7 +554,7 @@ def make_figures(fast: bool = False) -> dict:
     save_figure(fig, "4c_no_rejection")
     fig = plt.figure(figsize=(16, 5))
     _plot_tracks(fig, D_gated, f"Q4D with NIS gate {metrics['gate_threshold_nis']:.0f}: RMSE "
-                 f"{100 * metrics['D_with_rejection_filtered_rmse']:.1f} cm",
+                 f"{metrics['D_with_rejection_filtered_rmse']:.3f} m",
                  rejected=~D_gated["accepted"], zoom=True)
     fig.tight_layout()
     save_figure(fig, "4d_with_rejection")

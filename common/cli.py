@@ -100,7 +100,8 @@ ALL_STEPS = ["data", "train", "figures", "bench", "report", "zip"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pset4", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="pset4",
+                                     description=__doc__.splitlines()[0].replace("``", ""))
     sub = parser.add_subparsers(dest="command", required=True)
     commands = {
         "data": (cmd_data, "generate every data set (never overwrites without --force)"),

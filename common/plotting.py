@@ -86,7 +86,7 @@ def plot_trajectory_3d(ax, positions, label="true trajectory", **style):
     """Plot positions (N, 3) in metres as a line on a 3D ax, marking the start; return the line."""
     p = np.asarray(positions)
     (line,) = ax.plot(p[:, 0], p[:, 1], p[:, 2], label=label, **style)
-    ax.scatter(*p[0], color=line.get_color(), marker="o", s=30)
+    ax.scatter(*p[0], color=line.get_color(), marker="o", s=30, label="start (t = 0)")
     return line
 
 

@@ -16,6 +16,17 @@
 }
 #let pct(x, d: 1) = str(calc.round(100 * float(x), digits: d)) + " %"
 #let ratio(a, b, d: 2) = num(float(a) / float(b), d: d)
+// A large number rounded to an integer, with thousands separators (215,073).
+#let big(x) = {
+  let s = str(int(calc.round(float(x))))
+  let groups = ()
+  while s.len() > 3 {
+    groups.insert(0, s.slice(s.len() - 3))
+    s = s.slice(0, s.len() - 3)
+  }
+  groups.insert(0, s)
+  groups.join(",")
+}
 
 #set document(title: "PSET 4: solutions")
 #set page(paper: "us-letter", margin: (x: 1.8cm, y: 1.8cm), numbering: "1 / 1")
@@ -105,7 +116,7 @@ $"disp"_r$ outside the image too. The network fills these columns only by smooth
 what it learned elsewhere, hence the artifacts. The mirror holds for the rightmost columns of
 the right disparity: those points are not even in the input (left) image. The artifacts are
 bands about as wide as the largest disparity, on the left of the left disparity and on the
-right of the right disparity, as in Figure 3.
+right of the right disparity, as in the paper's Figure 3 (here @fig-paper-figure3).
 
 We can show this because we train a small Monodepth network ourselves, on synthetic road
 scenes where the true disparity is known (#dp.training.train_pairs training pairs of
@@ -130,7 +141,7 @@ effect is weak. Abs rel on the held-out pairs is #num(dp.plain.abs_rel) plain an
 on these simple scenes and with the zero padding at the borders, the consistency term does
 not help.
 
-#fig("1e_figure3", caption: [Figure 3 reproduced: input, predicted and true disparities.])
+#fig("1e_figure3", caption: [The paper's Figure 3 reproduced: input, predicted and true disparities.]) <fig-paper-figure3>
 #fig("1e_edge_error", caption: [1e measured: disparity error against the image column, with
   and without post-processing and the consistency term.])
 
@@ -267,7 +278,7 @@ prior), NIS mean #num(p3.stereo_nis.mean, d: 2) for dimension 3
 #fig("3_consistency", width: 80%, caption: [Stereo EKF: NEES and NIS averaged over
   #p3.stereo_nees.runs Monte Carlo runs, with their 95 % bands.])
 
-*How close to optimal?* A bootstrap particle filter with #p3.pf_particles particles
+*How close to optimal?* A bootstrap particle filter with #big(p3.pf_particles) particles
 approximates the minimum-mean-square-error estimate of this model. Its RMSE can only exceed
 the optimum's, so the ratio EKF / particle filter is a lower bound on how far the EKF is from
 optimal. On #p3.pf_runs of the trajectories it is #num(p3.ekf_over_pf_rmse_stereo.x, d: 2),
@@ -302,8 +313,11 @@ volume; in `Q4D_data` #p4.blank_frames of the frames are pure white (the ball oc
 
 A small CNN on the image downsampled to 160 × 120 predicts a per-pixel map of the ball; a
 spatial softmax over it gives the ball's image position, its apparent size gives the depth,
-and back-projection through $K$ gives the 3D point (#p4.epochs epochs, on the
-#p4.training_device, #calc.round(p4.training_seconds) s). Mean squared error over x, y, z:
+and back-projection through $K$ gives the 3D point (#p4.epochs epochs on
+#p4.train_images training images, on the #upper(p4.training_device),
+#calc.round(p4.training_seconds) s). Mean squared error over x, y, z, of the trained
+network on all the training and test images (the learning curve's training MSE is instead
+the average of each epoch's mini-batch losses, while the network was still learning):
 
 #align(center, table(columns: 3, align: (left, right, right),
   [], [*train*], [*test*],
@@ -320,7 +334,7 @@ the image both find the ball to a fraction of a pixel (RMS error in u, v: CNN
 px; baseline #num(p4.baseline_test_pixel_rmse_uv.at(0), d: 2),
 #num(p4.baseline_test_pixel_rmse_uv.at(1), d: 2) px), so most of the CNN's lateral error is
 its depth error seen along the ray, $x = (u - c_x) z \/ f$. The baseline is told what the
-CNN has to learn from 1000 examples, the ball's colour and radius, and on these clean
+CNN has to learn from #p4.train_images examples, the ball's colour and radius, and on these clean
 synthetic renderings that knowledge wins, most of all in depth.
 
 #fig("4a_learning_curve", width: 65%, caption: [4a: training and test MSE per epoch.])
@@ -335,12 +349,15 @@ $R = "diag"(#xyz(p4.R_diagonal_m2, d: 5))$ m². On `Q4B_data` the raw detections
 #num(p4.B_detection_rmse) m (3D) and the filtered estimate #num(p4.B_filtered_rmse) m
 (#num(p4.B_filtered_to_detection_ratio, d: 2) times). The filter's predicted standard
 deviation is #xyz(p4.B_predicted_std_xyz) m against an actual error of
-#xyz(p4.B_filtered_rmse_xyz) m. The detector's errors are nearly white (lag-1
-autocorrelation #xyz(p4.B_detection_error_autocorrelation.lag_1, d: 2)), so the optimism
-comes from $R$: estimated on the 100 test images, it is smaller than the errors on this
-sequence (raw RMSE #xyz(p4.B_detection_rmse_xyz) m, $sqrt("diag" R)$ =
+#xyz(p4.B_filtered_rmse_xyz) m. Two things make the filter optimistic. Its $R$, estimated
+on the 100 test images, is not the size of the errors on this sequence (raw RMSE
+#xyz(p4.B_detection_rmse_xyz) m against $sqrt("diag" R)$ =
 #xyz(p4.R_diagonal_m2.map(calc.sqrt)) m), and a constant $R$, as the problem asks, cannot
-follow errors that vary over the volume.
+follow errors that vary over the volume. And the errors are
+#let white = p4.B_detection_error_autocorrelation.lag_1.all(r => calc.abs(r) < 0.2)
+#if white [nearly white] else [correlated] in time (lag-1 autocorrelation
+#xyz(p4.B_detection_error_autocorrelation.lag_1, d: 2)), while a Kalman filter assumes
+white measurement noise.
 
 #fig("4b_trajectory", caption: [4b: estimated trajectory with the detections and the ground truth.])
 
@@ -350,7 +367,7 @@ On a blank frame the detector still answers, and far off: for a white image it p
 ball tens of metres away (the detections of `Q4D_data` have an RMSE of
 #num(p4.D_detection_rmse_all, d: 1) m over all frames). Used as a measurement with the
 small $R$ tuned for real detections, each such frame pulls the estimate a large part of the
-way there (the gain is large, since R is small) and corrupts the velocity, and the
+way there (the gain is large, since $R$ is small) and corrupts the velocity, and the
 estimate then needs several frames to come back, so the filtered RMSE is
 #num(p4.D_no_rejection_filtered_rmse, d: 1) m instead of #num(p4.B_filtered_rmse) m.
 
@@ -367,14 +384,14 @@ from its training and from the sequences): their largest normalised error $r^T R
 is #num(p4.gate_calibration.max_normalized_error, d: 1), where Gaussian errors of
 covariance $R$ would reach about #num(p4.gate_calibration.gaussian_largest, d: 1). The
 detector's errors are heavy-tailed (occluding stripes), so a chi-square level such as
-$chi^2_3(1 - 10^(-6)) = #num(p4.gate_chi2_floor, d: 1)$ would reject good detections. The
+#box[$chi^2_3(1 - 10^(-6)) = #num(p4.gate_chi2_floor, d: 1)$] would reject good detections. The
 gate is #if p4.gate_threshold_nis > p4.gate_chi2_floor [#num(p4.gate_calibration.margin,
 d: 0) times that largest error] else [that chi-square level, which is larger than
 #num(p4.gate_calibration.margin, d: 0) times the largest error]: an NIS of
 #num(p4.gate_threshold_nis, d: 0). On the clean sequence the largest NIS is
 #num(p4.B_max_nis, d: 1) (#p4.B_frames_failing_gate frames above the gate); on `Q4D_data`
 the visible frames reach #num(p4.D_max_visible_nis, d: 1) while the blank frames'
-detections start at #num(p4.D_min_blank_nis, d: 0), so the two are far apart. Of the #p4.rejected_frames rejected frames,
+detections start at #big(p4.D_min_blank_nis), so the two are far apart. Of the #p4.rejected_frames rejected frames,
 #calc.round(p4.rejection_precision * p4.rejected_frames) are blank frames: precision
 #num(p4.rejection_precision), recall #num(p4.rejection_recall) against the known blank
 frames. The filtered RMSE with rejection is #num(p4.D_with_rejection_filtered_rmse) m,
