@@ -158,11 +158,14 @@ def plot_consistency(ax, summary: dict, name: str, times=None):
     return line, band
 
 
-def save_figure(fig, name: str, directory: Path = FIGURE_DIR) -> Path:
-    """Save ``fig`` as ``directory/name.png`` (150 dpi), close it, and return the path."""
+def save_figure(fig, name: str, directory: Path = FIGURE_DIR, dpi: int = 150) -> Path:
+    """Save ``fig`` as ``directory/name.png`` (150 dpi), close it, and return the path.
+
+    Wide figures of photographs can take a lower ``dpi``: at 150 they are megabytes.
+    """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"{name}.png"
-    fig.savefig(path, dpi=150, bbox_inches="tight")
+    fig.savefig(path, dpi=dpi, bbox_inches="tight")
     plt.close(fig)
     return path

@@ -244,10 +244,12 @@ def make_figures(fast: bool) -> dict:
         rebuilt = view_synthesis(pair)
         metrics = synthesis_metrics(pair, rebuilt)
         print("  figure 1a (flip), 1c (shift), 1d (rebuilt views and disparities)", flush=True)
-        save_figure(figure_flip(pair), "1a_flip")
-        save_figure(figure_shift(pair), "1c_shift")
-        save_figure(figure_rebuilt_views(pair, rebuilt, metrics), "1d_rebuilt_views")
-        save_figure(figure_rebuilt_disparities(pair, rebuilt, metrics), "1d_rebuilt_disparities")
+        # Photographs 15-19 inches wide: 100 dpi is still above the report's resolution.
+        save_figure(figure_flip(pair), "1a_flip", dpi=100)
+        save_figure(figure_shift(pair), "1c_shift", dpi=100)
+        save_figure(figure_rebuilt_views(pair, rebuilt, metrics), "1d_rebuilt_views", dpi=100)
+        save_figure(figure_rebuilt_disparities(pair, rebuilt, metrics), "1d_rebuilt_disparities",
+                    dpi=100)
     return metrics
 
 
