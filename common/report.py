@@ -42,11 +42,19 @@ def outlier_code() -> str:
 def check_inputs(template: Path = TEMPLATE) -> None:
     """Raise ``FileNotFoundError`` naming the command that makes whatever is missing."""
     metrics = load_metrics(METRICS_PATH)
-    missing = [f"metrics section '{s}' (run `{cmd}`)" for s, cmd in SECTIONS.items()
-               if s not in metrics]
-    missing += [f"{FIGURE_DIR / name}.png (run `pset4 figures`)"
-                for name in figures_in_template(template)
-                if not (FIGURE_DIR / f"{name}.png").exists()]
+    by_command: dict[str, list[str]] = {}
+    for section, command in SECTIONS.items():
+        if section not in metrics:
+            by_command.setdefault(command, []).append(section)
+    missing = [f"metrics of {', '.join(sections)} (run `{command}`)"
+               for command, sections in by_command.items()]
+    figures = [name for name in figures_in_template(template)
+               if not (FIGURE_DIR / f"{name}.png").exists()]
+    if len(figures) > 3:
+        missing.append(f"{len(figures)} figures in {FIGURE_DIR}, such as {figures[0]}.png "
+                       "(run `pset4 figures`)")
+    else:
+        missing += [f"{FIGURE_DIR / name}.png (run `pset4 figures`)" for name in figures]
     if missing:
         raise FileNotFoundError("the report needs: " + "; ".join(missing))
 
