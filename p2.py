@@ -102,6 +102,11 @@ def generate_data(force: bool = False, fast: bool = False) -> None:
             print(f"  wrote {path}")
 
 
+def missing_inputs(fast: bool = False) -> list[str]:
+    """(path, command that makes it) of each input of ``make_figures`` that is missing."""
+    return [(path, "pset4 data") for path in data_paths() if not path.exists()]
+
+
 def load_data(state_path=None, measurement_path=None):
     """The problem-2e data: ``(states (N, 6), measurements (N, m))``; a clear error if absent."""
     default_states, default_measurements = data_paths()

@@ -157,6 +157,14 @@ def generate_data(force: bool = False, fast: bool = False, directory=DATA_DIR) -
             print(f"  wrote {path} {array.shape}", flush=True)
 
 
+def missing_inputs(fast: bool = False, directory=DATA_DIR) -> list[str]:
+    """(path, command that makes it) of each input of ``make_figures`` that is missing."""
+    from pathlib import Path
+
+    paths = (Path(directory) / STATE_FILE, Path(directory) / MEASUREMENT_FILE)
+    return [(path, "pset4 data") for path in paths if not path.exists()]
+
+
 def load_data(directory=DATA_DIR) -> tuple[np.ndarray, np.ndarray]:
     """Read ``(states (99, 6), measurements (99, 3))`` of 3d; raise if ``pset4 data`` is due."""
     from pathlib import Path

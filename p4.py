@@ -304,6 +304,15 @@ def train(force: bool = False, fast: bool = False) -> dict:
 # ----------------------------------------------------------------------------- evaluation
 
 
+def missing_inputs(fast: bool = False) -> list[str]:
+    """(path, command that makes it) of each input of ``make_figures`` that is missing."""
+    train = f"pset4 train{' --fast' if fast else ''}"
+    needed = [(dataset_layout()[name][1], "pset4 data") for name in ("B", "D")]
+    needed += [(blank_mask_path(), "pset4 data"), (checkpoint_path(fast), train)]
+    needed += [(path, train) for path in PREDICTION_PATHS.values()]
+    return [(path, command) for path, command in needed if not path.exists()]
+
+
 def load_trajectory_inputs(name: str):
     """(truth (1000, 3) m, detections (1000, 3) m) of data set "B" or "D"; row 0 is t = 0."""
     _, positions_path, _ = dataset_layout()[name]

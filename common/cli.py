@@ -37,6 +37,14 @@ def _stage_functions(function: str):
             yield name, getattr(module, function)
 
 
+def _common_parent(paths):
+    """The deepest folder that holds every one of ``paths``."""
+    import os
+    from pathlib import Path
+
+    return Path(os.path.commonpath([Path(p).parent for p in paths]))
+
+
 def _say(message: str) -> None:
     print(f"[pset4] {message}", flush=True)
 
@@ -59,6 +67,18 @@ def cmd_figures(args) -> None:
     from common.io import update_metrics
     from common.paths import FIGURE_DIR, METRICS_PATH
 
+    # Check every stage's inputs first, so that a missing file stops before anything is written.
+    missing: dict[str, list] = {}
+    for _, check in _stage_functions("missing_inputs"):
+        for path, command in check(args.fast):
+            missing.setdefault(command, []).append(path)
+    if missing:
+        needs = []
+        for command, paths in missing.items():
+            folder = _common_parent(paths)
+            names = ", ".join(str(p.relative_to(folder)) for p in paths)
+            needs.append(f"run `{command}` for {names} (in {folder})")
+        raise FileNotFoundError("pset4 figures needs files that are missing: " + "; ".join(needs))
     for name, make in _stage_functions("make_figures"):
         _say(f"figures and metrics: {name}")
         update_metrics(name, make(fast=args.fast))

@@ -28,7 +28,7 @@ from p1.problems import (
     generate_image_left,
     generate_image_right,
 )
-from p1.stereo_pair import load_pair, write_data
+from p1.stereo_pair import DATA_PATH, load_pair, write_data
 
 #: Colour map of disparities and of error maps.
 DISPARITY_CMAP = "magma"
@@ -232,6 +232,11 @@ def figure_rebuilt_disparities(pair, rebuilt, metrics):
     fig.suptitle("1d  Disparities warped like the views (the left-right consistency check); "
                  f"image width W = {width} px, grey: unknown", fontsize=11)
     return fig
+
+
+def missing_inputs(fast: bool = False) -> list[str]:
+    """(path, command that makes it) of each input of ``make_figures`` that is missing."""
+    return [] if DATA_PATH.exists() else [(DATA_PATH, "pset4 data")]
 
 
 def make_figures(fast: bool) -> dict:

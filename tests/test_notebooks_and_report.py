@@ -75,3 +75,12 @@ def test_report_refuses_without_metrics(tmp_path, monkeypatch):
     result = pset4("report")
     assert result.returncode == 2
     assert "pset4 figures" in result.stdout
+
+
+def test_figures_check_every_input_before_writing_anything(tmp_path, monkeypatch):
+    monkeypatch.setenv("PSET4_ROOT", str(tmp_path))
+    result = pset4("figures")
+    assert result.returncode == 2
+    assert "run `pset4 data` for Q2E_state.npy" in result.stdout
+    assert "run `pset4 train` for Q4_detector.pt" in result.stdout
+    assert not (tmp_path / "outputs").exists()  # no figure, no metrics: nothing half done
