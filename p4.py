@@ -308,7 +308,11 @@ def missing_inputs(fast: bool = False) -> list[str]:
     """(path, command that makes it) of each input of ``make_figures`` that is missing."""
     train = f"pset4 train{' --fast' if fast else ''}"
     needed = [(dataset_layout()[name][1], "pset4 data") for name in ("B", "D")]
-    needed += [(blank_mask_path(), "pset4 data"), (checkpoint_path(fast), train)]
+    # The checkpoint that `train` writes, unless the other one is there to fall back on.
+    detector = checkpoint_path(fast)
+    if not detector.exists():
+        detector = FAST_CHECKPOINT_PATH if fast else CHECKPOINT_PATH
+    needed += [(blank_mask_path(), "pset4 data"), (detector, train)]
     needed += [(path, train) for path in PREDICTION_PATHS.values()]
     return [(path, command) for path, command in needed if not path.exists()]
 

@@ -79,6 +79,7 @@ def test_report_refuses_without_metrics(tmp_path, monkeypatch):
 
 def test_figures_check_every_input_before_writing_anything(tmp_path, monkeypatch):
     monkeypatch.setenv("PSET4_ROOT", str(tmp_path))
+    monkeypatch.delenv("PSET4_FAST", raising=False)
     result = pset4("figures")
     assert result.returncode == 2
     assert "run `pset4 data` for Q2E_state.npy" in result.stdout
