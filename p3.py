@@ -169,11 +169,11 @@ def load_data(directory=DATA_DIR) -> tuple[np.ndarray, np.ndarray]:
     """Read ``(states (99, 6), measurements (99, 3))`` of 3d; raise if ``pset4 data`` is due."""
     from pathlib import Path
 
-    directory = Path(directory)
-    paths = (directory / STATE_FILE, directory / MEASUREMENT_FILE)
-    missing = [str(p) for p in paths if not p.exists()]
+    missing = missing_inputs(directory=directory)
     if missing:
-        raise FileNotFoundError(f"{', '.join(missing)} missing: run `pset4 data` first")
+        raise FileNotFoundError(f"{', '.join(str(p) for p, _ in missing)} missing: "
+                                "run `pset4 data` first")
+    paths = (Path(directory) / STATE_FILE, Path(directory) / MEASUREMENT_FILE)
     states = check_shape("Q3D states", np.load(paths[0]), (None, 6))
     measurements = check_shape("Q3D measurements", np.load(paths[1]), (len(states), 3))
     return states, measurements
