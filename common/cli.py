@@ -199,13 +199,14 @@ def main(argv=None) -> int:
     import matplotlib
 
     matplotlib.use("Agg")
+    from common.errors import UserError
     from common.paths import fast_mode
 
     args = build_parser().parse_args(argv)
     args.fast = args.fast or fast_mode()
     try:
         args.function(args)
-    except (FileExistsError, FileNotFoundError) as error:
+    except (UserError, FileExistsError, FileNotFoundError) as error:
         _say(f"error: {error}")
         return 2
     return 0

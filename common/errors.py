@@ -1,0 +1,37 @@
+"""A user's mistake, as opposed to a bug: one line that names the file and the fix.
+
+The ``pset4`` command prints a :class:`UserError` as that one line (no traceback) and
+exits non-zero. Loaders raise the subclass that fits, so that callers who catch the
+built-in exceptions (``FileNotFoundError``, ``ValueError``) keep working.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class UserError(Exception):
+    """Something the user can fix: ``message`` about ``path``, fixed by running ``command``."""
+
+    def __init__(self, message: str, *, path=None, command: str | None = None):
+        self.message = message
+        self.path = None if path is None else Path(path)
+        self.command = command
+        super().__init__(str(self))
+
+    def __str__(self) -> str:
+        where = f"{self.path}: " if self.path is not None else ""
+        fix = f" (run `{self.command}`)" if self.command else ""
+        return f"{where}{self.message}{fix}"
+
+
+class MissingInputError(UserError, FileNotFoundError):
+    """An input file that does not exist."""
+
+
+class BadInputError(UserError, ValueError):
+    """An input file that exists but cannot be used: corrupt, wrong shape, dtype or values."""
+
+
+class UnwritableError(UserError, PermissionError):
+    """A place the command must write to but cannot."""
