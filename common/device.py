@@ -17,6 +17,26 @@ def choose_device(preferred: str | None = None):
     return torch.device("cpu")
 
 
+def threads_value(value: str | None) -> int | None:
+    """``PSET4_THREADS`` as a thread count >= 1, or None when unset or blank (choose freely).
+
+    Raises ``BadEnvironmentError`` for anything else (``abc``, ``0``, ``-1``, ``1.5``):
+    silently running with another count than the one asked for would hide the mistake.
+    """
+    from common.errors import BadEnvironmentError
+
+    if value is None or not value.strip():
+        return None
+    try:
+        threads = int(value.strip())
+    except ValueError:
+        threads = 0
+    if threads < 1:
+        raise BadEnvironmentError(f"PSET4_THREADS={value!r} is not a whole number of threads "
+                                  ">= 1: set it to 1, 2, ... or unset it to use the free cores")
+    return threads
+
+
 def _busy_and_total_jiffies(cpus) -> tuple[int, int] | None:
     """(busy, total) CPU time of the CPUs ``cpus`` from /proc/stat, or None off Linux."""
     busy = total = 0
@@ -49,6 +69,8 @@ def _cpu_quota() -> float | None:
 def free_cpu_threads(sample_seconds: float = 0.3) -> int:
     """Torch CPU threads to use: ``PSET4_THREADS`` if set, else the cores other work leaves.
 
+    A ``PSET4_THREADS`` that is not a whole number >= 1 raises ``BadEnvironmentError``.
+
     On a shared machine more threads than free cores make each step several times slower
     (the threads wait on each other). The other work is measured now, over
     ``sample_seconds``, as the busy time of this process's CPUs (its affinity mask) less
@@ -58,8 +80,9 @@ def free_cpu_threads(sample_seconds: float = 0.3) -> int:
     import os
     import time
 
-    if os.environ.get("PSET4_THREADS"):
-        return max(1, int(os.environ["PSET4_THREADS"]))
+    chosen = threads_value(os.environ.get("PSET4_THREADS"))
+    if chosen is not None:
+        return chosen
     cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     cores = len(cpus) if cpus else (os.cpu_count() or 1)
     quota = _cpu_quota()

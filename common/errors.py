@@ -35,3 +35,20 @@ class BadInputError(UserError, ValueError):
 
 class UnwritableError(UserError, PermissionError):
     """A place the command must write to but cannot."""
+
+
+class BadEnvironmentError(UserError, ValueError):
+    """An environment variable of the project (``PSET4_ROOT``, ``PSET4_THREADS``,
+    ``PSET4_FAST``) set to a value that cannot be used; the message says which values can."""
+
+
+class UserErrors(UserError):
+    """Several user errors found together (every input is checked before one is reported).
+
+    ``errors`` keeps them in the order found; the text is ``summary`` followed by each
+    one, separated by "; ", on one line.
+    """
+
+    def __init__(self, summary: str, errors):
+        self.errors = list(errors)
+        super().__init__(summary + ": " + "; ".join(str(e) for e in self.errors))

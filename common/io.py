@@ -1,21 +1,32 @@
-"""Safe file output: atomic writes that never overwrite a user's file without ``force``."""
+"""Safe file output and validated input.
+
+Every write goes through :func:`atomic_path`: the data goes to a temporary file beside the
+target, named ``.<name>.<pid>-<start>.<random>.tmp`` after the writing process (its pid
+and its start time, so that a reused pid is not mistaken for it), and is renamed onto the
+target when complete. A crash leaves the old file or none, never a half-written one; a
+``kill -9`` leaves the temporary, which :func:`sweep_stale_temporaries` removes once its
+writer is gone (never while it runs: concurrent runs in one root keep their files).
+"""
 
 from __future__ import annotations
 
+import errno
+import filecmp
 import json
 import os
-import tempfile
+import re
+import secrets
+import time
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
-from common.errors import BadInputError, MissingInputError
-from common.paths import METRICS_PATH
+from common.errors import BadInputError, MissingInputError, UnwritableError, UserError
 
 
-class ExistsError(FileExistsError):
-    """Raised when a file exists and ``force`` was not given."""
+class ExistsError(UserError, FileExistsError):
+    """Raised when a file exists and ``force`` was not given (a user error: pass --force)."""
 
 
 def refuse_overwrite(path: Path, force: bool) -> None:
@@ -24,30 +35,189 @@ def refuse_overwrite(path: Path, force: bool) -> None:
         raise ExistsError(f"{path} exists; not overwriting it (pass --force to regenerate)")
 
 
+#: A temporary of :func:`atomic_path`: ``.<name>.<pid>-<start ticks>.<8 hex>.tmp``.
+TEMP_PATTERN = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)-(?P<start>\d+)\.[0-9a-f]{8}\.tmp$")
+#: A temporary of the earlier ``tempfile.mkstemp`` naming, which does not say its writer.
+LEGACY_TEMP_PATTERN = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp$")
+#: Age (s) after which a temporary of the earlier naming counts as stale.
+LEGACY_TEMP_AGE = 3600.0
+
+
+def process_start_ticks(pid: int) -> int | None:
+    """Start time of process ``pid`` in clock ticks after boot (/proc/<pid>/stat field 22).
+
+    None where /proc is unavailable (not Linux) or the process does not exist.
+    """
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        return int(stat[stat.rindex(")") + 2:].split()[19])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _process_is_zombie(pid: int) -> bool:
+    """True when ``pid`` has exited but is not reaped yet (state Z or X in /proc)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        return stat[stat.rindex(")") + 2] in "ZX"
+    except (OSError, ValueError, IndexError):
+        return False
+
+
+def writer_is_alive(pid: int, start: int) -> bool:
+    """Whether the process that named a temporary (``pid``, start ticks ``start``) still runs.
+
+    ``start`` 0 means unknown (no /proc when it was written): the pid alone decides. A pid
+    that exists under another start time was reused by a new process: the writer is gone.
+    A process of another user counts as alive (its pid exists; we may not signal it).
+    """
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass
+    except OverflowError:
+        return False
+    if _process_is_zombie(pid):
+        return False
+    now = process_start_ticks(pid)
+    return not (start and now is not None and now != start)
+
+
+def _temp_name(name: str) -> str:
+    """A fresh temporary name for ``name`` that says which process writes it."""
+    pid = os.getpid()
+    return f".{name}.{pid}-{process_start_ticks(pid) or 0}.{secrets.token_hex(4)}.tmp"
+
+
+def _unwritable(path: Path, error: OSError, what: str) -> UnwritableError:
+    reason = error.strerror or str(error)
+    if isinstance(error, (FileExistsError, NotADirectoryError)):
+        reason = "a file is in the way of a folder"
+    return UnwritableError(f"cannot {what} ({reason}); make it a writable folder or point "
+                           "PSET4_ROOT at one", path=path)
+
+
+def _create_temp(path: Path) -> Path:
+    """Create the folder of ``path`` and an empty temporary beside it; ``UnwritableError``
+    (naming the place) when either cannot be made."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise _unwritable(path.parent, error, "create this folder") from None
+    for _ in range(100):
+        tmp = path.parent / _temp_name(path.name)
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))  # umask applies
+            return tmp
+        except FileExistsError:
+            continue
+        except OSError as error:
+            raise _unwritable(path.parent, error, "write in this folder") from None
+    raise FileExistsError(f"no free temporary name beside {path}")
+
+
 @contextmanager
 def atomic_path(path: Path, force: bool = False):
     """Yield a temporary path beside ``path``; on success rename it onto ``path``.
 
-    A crash leaves either the old file or none, never a half-written one.
+    A crash or an exception leaves either the old file or none, never a half-written one,
+    and removes the temporary (a ``kill -9`` leaves it; see :func:`sweep_stale_temporaries`).
+    Without ``force`` an existing ``path`` is refused (``ExistsError``) before anything is
+    written, and a file that another process puts there while this one writes is not
+    replaced: identical bytes are accepted as done, different ones raise ``ExistsError``.
+    The folder or temporary that cannot be created raises ``UnwritableError``.
     """
     path = Path(path)
     refuse_overwrite(path, force)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
+    tmp = _create_temp(path)
     try:
-        yield Path(tmp)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes the file private; use the usual mode
-        os.replace(tmp, path)
+        yield tmp
+        if force:
+            os.replace(tmp, path)
+        else:
+            _link_without_overwriting(tmp, path)
     finally:
-        if os.path.exists(tmp):
+        if os.path.lexists(tmp):
             os.unlink(tmp)
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def _link_without_overwriting(tmp: Path, path: Path) -> None:
+    """Put ``tmp`` at ``path`` unless a file is there; identical bytes there count as done."""
+    try:
+        os.link(tmp, path)
+    except FileExistsError:
+        if not filecmp.cmp(tmp, path, shallow=False):
+            raise ExistsError(f"{path} appeared while this run wrote it, with other content; "
+                              "not overwriting it (pass --force to regenerate)") from None
+    except OSError as error:  # a file system without hard links
+        if error.errno not in (errno.EPERM, errno.EOPNOTSUPP, errno.EXDEV, errno.EMLINK):
+            raise
+        refuse_overwrite(path, force=False)
+        os.replace(tmp, path)
+
+
+def sweep_stale_temporaries(*folders: Path, legacy_age: float = LEGACY_TEMP_AGE) -> list[Path]:
+    """Remove the temporaries of :func:`atomic_path` whose writer is gone; return them.
+
+    Looks in ``folders`` and their subfolders (a missing folder is skipped, nothing is
+    created, links are not followed). A temporary is stale when the process named in it
+    no longer runs (or its pid now belongs to a process started later). One of the earlier
+    naming (``.<name>.XXXXXXXX.tmp``, no writer recorded) is stale once ``legacy_age``
+    seconds old. Live writers' temporaries, e.g. of a concurrent run, are kept.
+    """
+    removed = []
+    now = time.time()
+    for folder in folders:
+        for directory, _, names in os.walk(folder):
+            for name in names:
+                if not name.endswith(".tmp"):
+                    continue
+                path = Path(directory) / name
+                match = TEMP_PATTERN.match(name)
+                try:
+                    if match:
+                        stale = not writer_is_alive(int(match["pid"]), int(match["start"]))
+                    else:
+                        stale = (LEGACY_TEMP_PATTERN.match(name) is not None
+                                 and now - path.lstat().st_mtime > legacy_age)
+                    if stale and path.is_file() and not path.is_symlink():
+                        path.unlink()
+                        removed.append(path)
+                except FileNotFoundError:  # its writer finished (or another sweep) meanwhile
+                    continue
+                except OSError:  # not ours to remove (a read-only folder): leave it
+                    continue
+    return removed
+
+
+def check_writable(folder: Path, *, command: str | None = None) -> None:
+    """Raise ``UnwritableError`` unless files can be written in ``folder`` (made if missing).
+
+    Tries it: creates and removes a temporary in ``folder``, or in its deepest existing
+    ancestor when it does not exist yet (nothing else is created). A file where a folder
+    of the path should be, a read-only folder or file system, all fail here, before a
+    command has written anything.
+    """
+    folder = Path(folder)
+    probe = folder
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        raise UnwritableError(f"cannot write in {folder}: {probe} is a file, not a folder; "
+                              "move it away", path=probe, command=command)
+    try:
+        tmp = probe / _temp_name("write-check")
+        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        os.unlink(tmp)
+    except OSError as error:
+        place = folder if probe == folder else f"{folder} (in {probe})"
+        raise UnwritableError(f"cannot write in {place}: {error.strerror or error}; make it "
+                              "writable or point PSET4_ROOT at a writable folder",
+                              path=probe, command=command) from None
 
 
 def save_npy(path: Path, array: np.ndarray, force: bool = False) -> Path:
@@ -57,14 +227,53 @@ def save_npy(path: Path, array: np.ndarray, force: bool = False) -> Path:
     return Path(path)
 
 
-def load_metrics(path: Path = METRICS_PATH) -> dict:
-    """The metrics written so far (an empty dict when there are none)."""
-    path = Path(path)
-    return json.loads(path.read_text()) if path.exists() else {}
+def _metrics_fix(path: Path) -> str:
+    return (f"it holds the numbers of earlier runs, so it is not replaced: repair it, or move "
+            f"it aside (mv {path} {path}.bad) and rerun the commands that write it "
+            "(pset4 figures, pset4 train, pset4 bench)")
 
 
-def update_metrics(section: str, values: dict, path: Path = METRICS_PATH) -> dict:
-    """Merge ``values`` into ``metrics[section]`` and rewrite the file atomically."""
+def load_metrics(path: Path | None = None) -> dict:
+    """The metrics written so far: {section: {name: value}} (an empty dict when there are none).
+
+    ``path`` defaults to ``outputs/metrics.json`` (``common.paths.METRICS_PATH``). A file
+    that is not a JSON object of objects raises ``BadInputError`` saying how to fix it:
+    the user's metrics are never silently dropped.
+    """
+    path = Path(path) if path is not None else _metrics_path()
+    if not path.exists():
+        return {}
+    try:
+        metrics = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise BadInputError(f"not valid JSON ({error}); {_metrics_fix(path)}",
+                            path=path) from None
+    except OSError as error:
+        raise BadInputError(f"cannot be read ({error.strerror or error})", path=path) from None
+    if not isinstance(metrics, dict):
+        raise BadInputError(f"expected a JSON object, got {type(metrics).__name__}; "
+                            f"{_metrics_fix(path)}", path=path)
+    bad = [key for key, value in metrics.items() if not isinstance(value, dict)]
+    if bad:
+        raise BadInputError(f"expected an object per section, got "
+                            f"{type(metrics[bad[0]]).__name__} for {bad[0]!r}; "
+                            f"{_metrics_fix(path)}", path=path)
+    return metrics
+
+
+def _metrics_path() -> Path:
+    """``common.paths.METRICS_PATH`` read now (tests and notebooks may point it elsewhere)."""
+    from common import paths
+
+    return paths.METRICS_PATH
+
+
+def update_metrics(section: str, values: dict, path: Path | None = None) -> dict:
+    """Merge ``values`` into ``metrics[section]`` and rewrite the file atomically.
+
+    Raises ``BadInputError`` (and writes nothing) when the existing file is corrupt.
+    """
+    path = Path(path) if path is not None else _metrics_path()
     metrics = load_metrics(path)
     metrics.setdefault(section, {}).update(jsonable(values))
     with atomic_path(path, force=True) as tmp:
@@ -152,3 +361,29 @@ def load_json(path: Path, *, command: str, what: str = "file") -> dict:
         raise BadInputError(f"expected a JSON object, got {type(value).__name__}", path=path,
                             command=command)
     return value
+
+
+#: The first bytes of every PNG file, and its last chunk (an empty IEND with its CRC).
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+
+
+def check_png(path: Path, *, command: str) -> Path:
+    """Raise ``MissingInputError`` / ``BadInputError`` (naming ``command``) unless ``path`` is
+    a complete PNG: the signature at the start and the IEND chunk at the end, so a file
+    truncated by a killed writer is caught without decoding it."""
+    path = Path(path)
+    if not path.exists():
+        raise MissingInputError("figure is missing", path=path, command=command)
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(len(PNG_SIGNATURE))
+            fh.seek(max(0, path.stat().st_size - len(PNG_END)))
+            tail = fh.read()
+    except OSError as error:
+        raise BadInputError(f"cannot be read ({error.strerror or error})", path=path,
+                            command=command) from None
+    if head != PNG_SIGNATURE or tail != PNG_END:
+        raise BadInputError("not a complete PNG file (truncated or corrupt)", path=path,
+                            command=command)
+    return path

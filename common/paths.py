@@ -1,20 +1,95 @@
-"""Where the project reads and writes: data under ``data/``, results under ``outputs/``."""
+"""Where the project reads and writes: data under ``data/``, results under ``outputs/``.
+
+Three environment variables configure a run, and each is checked here (a bad value is a
+:class:`~common.errors.BadEnvironmentError`, which the ``pset4`` command prints as one
+line): ``PSET4_ROOT`` (the folder holding data/ and outputs/; ``~`` and ``$VARS`` are
+expanded), ``PSET4_FAST`` (the small configuration) and ``PSET4_THREADS`` (torch's CPU
+threads, read by :func:`common.device.free_cpu_threads`).
+"""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
+from common.errors import BadEnvironmentError
+
 #: The repository: the folder holding p2.py, p1/, common/ and report/.
 CODE_ROOT = Path(__file__).resolve().parents[1]
+
+#: Values of ``PSET4_FAST`` (lower case, stripped) that mean on and off; unset is off.
+FAST_ON = {"1", "true", "yes", "on"}
+FAST_OFF = {"", "0", "false", "no", "off"}
+
+
+def work_root(value: str | None) -> Path:
+    """The folder of data/ and outputs/ named by a ``PSET4_ROOT`` value (None: unset).
+
+    Unset means the repository. ``~`` and environment variables are expanded and a relative
+    path is made absolute (against the current folder). Raises ``BadEnvironmentError`` for
+    an empty value (it would silently mean the current folder) and for a path that exists
+    but is not a folder; a folder that does not exist yet is fine (it is created on write).
+    """
+    if value is None:
+        return CODE_ROOT
+    text = value.strip()
+    if not text:
+        raise BadEnvironmentError("PSET4_ROOT is set but empty: unset it (data/ and outputs/ "
+                                  "then live in the repository) or name a folder")
+    root = Path(os.path.abspath(os.path.expandvars(os.path.expanduser(text))))
+    if root.exists() and not root.is_dir():
+        raise BadEnvironmentError(f"PSET4_ROOT={value!r} is {root}, which is a file, not a "
+                                  "folder: name a folder (it is created if missing)")
+    return root
+
+
+def fast_value(value: str | None) -> bool:
+    """``PSET4_FAST`` as a bool: 1/true/yes/on or 0/false/no/off (any case), unset = off.
+
+    Raises ``BadEnvironmentError`` for anything else (``PSET4_FAST=fast`` must not
+    silently run the full configuration).
+    """
+    text = (value or "").strip().lower()
+    if text in FAST_ON:
+        return True
+    if text in FAST_OFF:
+        return False
+    raise BadEnvironmentError(f"PSET4_FAST={value!r} is neither on (1, true, yes, on) nor off "
+                              "(0, false, no, off, or unset)")
+
+
+def fast_mode() -> bool:
+    """True when ``PSET4_FAST`` is on: the small configuration used by CI and the notebooks' tests.
+
+    Raises ``BadEnvironmentError`` for a value that is neither on nor off.
+    """
+    return fast_value(os.environ.get("PSET4_FAST"))
+
+
+def check_environment(environ=None) -> None:
+    """Check ``PSET4_ROOT``, ``PSET4_FAST`` and ``PSET4_THREADS`` of ``environ`` (default
+    ``os.environ``) together; raise one ``UserErrors`` listing every bad value."""
+    from common.device import threads_value
+    from common.errors import UserError, UserErrors
+
+    environ = os.environ if environ is None else environ
+    problems = []
+    for check, name in ((work_root, "PSET4_ROOT"), (fast_value, "PSET4_FAST"),
+                        (threads_value, "PSET4_THREADS")):
+        try:
+            check(environ.get(name))
+        except UserError as error:
+            problems.append(error)
+    if len(problems) == 1:
+        raise problems[0]
+    if problems:
+        raise UserErrors("bad environment values", problems)
+
+
 #: Where data/ and outputs/ live: the repository, unless ``PSET4_ROOT`` names another folder.
-WORK_ROOT = Path(os.environ.get("PSET4_ROOT", CODE_ROOT))
+#: A bad ``PSET4_ROOT`` stops the import with a ``BadEnvironmentError`` saying why.
+WORK_ROOT = work_root(os.environ.get("PSET4_ROOT"))
 DATA_DIR = WORK_ROOT / "data"
 OUTPUT_DIR = WORK_ROOT / "outputs"
 FIGURE_DIR = OUTPUT_DIR / "figures"
 METRICS_PATH = OUTPUT_DIR / "metrics.json"
-
-
-def fast_mode() -> bool:
-    """True when ``PSET4_FAST=1``: the small configuration used by CI and the notebooks' tests."""
-    return os.environ.get("PSET4_FAST", "0").strip().lower() in {"1", "true", "yes"}

@@ -159,13 +159,20 @@ def plot_consistency(ax, summary: dict, name: str, times=None):
 
 
 def save_figure(fig, name: str, directory: Path = FIGURE_DIR, dpi: int = 150) -> Path:
-    """Save ``fig`` as ``directory/name.png`` (150 dpi), close it, and return the path.
+    """Save ``fig`` as ``directory/name.png`` (150 dpi) atomically, close it, return the path.
 
-    Wide figures of photographs can take a lower ``dpi``: at 150 they are megabytes.
+    The PNG is written to a temporary beside it and renamed when complete
+    (:func:`common.io.atomic_path`): an exception or a kill during ``savefig`` leaves the
+    previous figure or none, never a truncated one under the final name. The figure is
+    closed either way. Wide figures of photographs can take a lower ``dpi``: at 150 they
+    are megabytes.
     """
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    path = directory / f"{name}.png"
-    fig.savefig(path, dpi=dpi, bbox_inches="tight")
-    plt.close(fig)
+    from common.io import atomic_path
+
+    path = Path(directory) / f"{name}.png"
+    try:
+        with atomic_path(path, force=True) as tmp:
+            fig.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight")
+    finally:
+        plt.close(fig)
     return path

@@ -11,11 +11,13 @@ is quoted under ``seed_study``.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
 
 from common.device import free_cpu_threads
+from common.errors import BadInputError, MissingInputError, UserError
 from common.plotting import save_figure
 from p1.depth_eval import EDGE_FRACTION, INTERIOR, evaluate
 from p1.depth_seed_study import load_study
@@ -176,6 +178,106 @@ def _numbers(result: dict) -> dict:
     """The metrics of an evaluation without the arrays and the per-column profiles."""
     return {"plain": result["plain"], "post_processed": result["post_processed"],
             "right": result["right"], "edge_px": result["edges"]}
+
+
+#: What remakes each input of this stage (the checkpoints ship with the repository).
+CHECKPOINT_COMMANDS = {SHIPPED_CHECKPOINT: "pset4 train-depth --force",
+                       ABLATION_CHECKPOINT: "pset4 train-depth-ablation --force"}
+STUDY_COMMAND = "python -m p1.depth_seed_study"
+#: The entries of each seed-study row that ``make_figures`` quotes (nested keys).
+STUDY_KEYS = (("seed",), ("lr_weight",), ("plain", "abs_rel"), ("post_processed", "abs_rel"),
+              ("edge_px", "left_plain", "edge"), ("edge_px", "left_plain", "opposite_edge"),
+              ("edge_px", "left_plain", "interior"), ("edge_px", "left_post_processed", "edge"),
+              ("edge_px", "right_plain", "edge"))
+
+
+def missing_inputs(fast: bool = False) -> list[tuple]:
+    """(path, command that makes it) of each required input of ``make_figures`` that is
+    missing: the shipped checkpoint (the ablation and the seed study are optional)."""
+    return [] if SHIPPED_CHECKPOINT.exists() else [(SHIPPED_CHECKPOINT,
+                                                    CHECKPOINT_COMMANDS[SHIPPED_CHECKPOINT])]
+
+
+def read_checkpoint(path: Path):
+    """``load_checkpoint(path)`` on the CPU, with a ``common.errors`` kind naming the file
+    and the command that remakes it when it is missing, corrupt or of another format."""
+    import pickle
+
+    command = CHECKPOINT_COMMANDS.get(Path(path), "pset4 train-depth --force")
+    if not Path(path).exists():
+        raise MissingInputError("checkpoint is missing (restore it from the repository, or "
+                                "retrain it)", path=path, command=command)
+    try:
+        return load_checkpoint(path, device="cpu")
+    except (RuntimeError, OSError, EOFError, KeyError, TypeError, ValueError, AttributeError,
+            pickle.UnpicklingError) as error:
+        # torch's own text can advise weights_only=False, which would run a planted file.
+        raise BadInputError(f"not a readable depth checkpoint ({type(error).__name__}: "
+                            "truncated, corrupt or not written by pset4 train-depth); restore "
+                            f"the shipped one with `git checkout -- {_shown(path)}` or retrain "
+                            "it", path=path, command=command) from None
+
+
+def _shown(path: Path) -> str:
+    """``path`` relative to the repository when inside it (as git wants it)."""
+    from common.paths import CODE_ROOT
+
+    try:
+        return str(Path(path).resolve().relative_to(CODE_ROOT))
+    except ValueError:
+        return str(path)
+
+
+def check_study(rows, path: Path) -> None:
+    """Raise ``BadInputError`` unless ``rows`` is a list of seed-study rows (``STUDY_KEYS``
+    present, numbers where numbers are quoted)."""
+    if not isinstance(rows, list):
+        raise BadInputError(f"expected a JSON list of rows, got {type(rows).__name__}",
+                            path=path, command=STUDY_COMMAND)
+    for i, row in enumerate(rows):
+        for keys in STUDY_KEYS:
+            value = row
+            for key in keys:
+                value = value.get(key) if isinstance(value, dict) else None
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise BadInputError(f"row {i}: expected a number at {'.'.join(keys)}, got "
+                                    f"{value!r}", path=path, command=STUDY_COMMAND)
+
+
+def validate_inputs(fast: bool = False) -> None:
+    """Read and check every input of ``make_figures``: the shipped checkpoint, the ablation
+    (if present, and trained on the same rig) and the seed study JSON (if present)."""
+    import json
+
+    from common.errors import UserErrors
+    from p1.depth_seed_study import STUDY_PATH
+
+    problems = []
+    rigs = {}
+    for path in (SHIPPED_CHECKPOINT, ABLATION_CHECKPOINT):
+        if path == ABLATION_CHECKPOINT and not path.exists():
+            continue
+        try:
+            rigs[path] = read_checkpoint(path)[2]
+        except UserError as error:
+            problems.append(error)
+    if len(rigs) == 2 and rigs[SHIPPED_CHECKPOINT] != rigs[ABLATION_CHECKPOINT]:
+        problems.append(BadInputError(
+            f"trained on another rig than {SHIPPED_CHECKPOINT.name}: "
+            f"{rigs[ABLATION_CHECKPOINT]} != {rigs[SHIPPED_CHECKPOINT]}",
+            path=ABLATION_CHECKPOINT, command=CHECKPOINT_COMMANDS[ABLATION_CHECKPOINT]))
+    if STUDY_PATH.exists():
+        try:
+            check_study(json.loads(STUDY_PATH.read_text()), STUDY_PATH)
+        except (UnicodeDecodeError, json.JSONDecodeError) as error:
+            problems.append(BadInputError(f"not a readable JSON file ({error})",
+                                          path=STUDY_PATH, command=STUDY_COMMAND))
+        except UserError as error:
+            problems.append(error)
+    if len(problems) == 1:
+        raise problems[0]
+    if problems:
+        raise UserErrors("the problem-1e inputs are unusable", problems)
 
 
 def make_figures(fast: bool) -> dict:

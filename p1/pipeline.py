@@ -17,10 +17,14 @@ with known disparity, beside the L1 of no warping at all on the same pixels.
 
 from __future__ import annotations
 
+import zipfile
+from pathlib import Path
+
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
+from common.errors import BadInputError, MissingInputError
 from common.plotting import save_figure
 from p1.problems import (
     StereoRandomFlip,
@@ -234,9 +238,69 @@ def figure_rebuilt_disparities(pair, rebuilt, metrics):
     return fig
 
 
-def missing_inputs(fast: bool = False) -> list[str]:
+def missing_inputs(fast: bool = False) -> list[tuple]:
     """(path, command that makes it) of each input of ``make_figures`` that is missing."""
     return [] if DATA_PATH.exists() else [(DATA_PATH, "pset4 data")]
+
+
+#: The arrays of ``p1/data.npz`` and the channels of each: (B, C, H, W).
+PAIR_CHANNELS = {"left_image": 3, "right_image": 3, "disparities": 2}
+
+
+def check_pair(arrays: dict, path: Path = DATA_PATH, command: str = "pset4 data --force"):
+    """Raise ``BadInputError`` (naming ``path`` and ``command``) unless ``arrays`` is a pair.
+
+    A pair: ``left_image``, ``right_image`` (B, 3, H, W) finite real values in [0, 1];
+    ``disparities`` (B, 2, H, W) fractions of W, >= 0 or NaN (unknown), never inf.
+    """
+    missing = sorted(set(PAIR_CHANNELS) - set(arrays))
+    if missing:
+        raise BadInputError(f"expected the arrays {', '.join(PAIR_CHANNELS)}, "
+                            f"{', '.join(missing)} missing", path=path, command=command)
+    shape = None
+    for name, channels in PAIR_CHANNELS.items():
+        array = np.asarray(arrays[name])
+        if array.dtype.kind != "f" or array.ndim != 4 or array.shape[1] != channels:
+            raise BadInputError(f"{name}: expected real (B, {channels}, H, W), got "
+                                f"{array.dtype} {array.shape}", path=path, command=command)
+        if shape is not None and (array.shape[0], *array.shape[2:]) != shape:
+            raise BadInputError(f"{name}: expected B, H, W = {shape} like left_image, got "
+                                f"{array.shape}", path=path, command=command)
+        shape = (array.shape[0], *array.shape[2:])
+        values = array[np.isfinite(array)]
+        if name == "disparities":
+            bad = np.isinf(array).any() or (values < 0).any()
+            expected = "values >= 0 or NaN"
+        else:
+            bad = values.size != array.size or (values < 0).any() or (values > 1).any()
+            expected = "finite values in [0, 1]"
+        if bad:
+            raise BadInputError(f"{name}: expected {expected}, got values in "
+                                f"[{np.nanmin(array)}, {np.nanmax(array)}]", path=path,
+                                command=command)
+
+
+def read_pair(path: Path = DATA_PATH) -> dict[str, np.ndarray]:
+    """The checked arrays of ``p1/data.npz``: ``MissingInputError`` if it is absent,
+    ``BadInputError`` (run ``pset4 data --force``) if it is corrupt or not a pair."""
+    path = Path(path)
+    if not path.exists():
+        raise MissingInputError("the stereo pair is missing", path=path, command="pset4 data")
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            arrays = {name: archive[name] for name in archive.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, AttributeError) \
+            as error:
+        raise BadInputError(f"not a readable .npz file ({error})", path=path,
+                            command="pset4 data --force") from None
+    check_pair(arrays, path)
+    return arrays
+
+
+def validate_inputs(fast: bool = False) -> None:
+    """Read and check every input of ``make_figures`` (``p1/data.npz``); raise the
+    ``common.errors`` kind that fits, naming the file and the command that fixes it."""
+    read_pair(DATA_PATH)
 
 
 def make_figures(fast: bool) -> dict:
@@ -244,7 +308,7 @@ def make_figures(fast: bool) -> dict:
 
     ``fast`` changes nothing: everything runs on one 741 x 500 pair in a few seconds.
     """
-    pair = pair_tensors(load_pair())
+    pair = pair_tensors(read_pair() if DATA_PATH.exists() else load_pair())
     with torch.no_grad():
         rebuilt = view_synthesis(pair)
         metrics = synthesis_metrics(pair, rebuilt)
