@@ -4,8 +4,18 @@ Each problem is a *stage* module that may define any of
 ``generate_data(force: bool, fast: bool) -> None`` (``pset4 data``),
 ``train(force: bool, fast: bool) -> dict`` (``pset4 train``; returns metrics) and
 ``make_figures(fast: bool) -> dict`` (``pset4 figures``; returns metrics).
+A stage may also define ``missing_inputs(fast) -> [(path, command)]`` and
+``validate_inputs(fast: bool = False) -> None``, which reads and checks every input of its
+``make_figures`` and raises a :class:`common.errors.UserError` kind: ``pset4 figures`` runs
+every stage's checks, and reports every problem together, before it writes anything.
 Metrics go to ``outputs/metrics.json`` under the stage's name. Benchmarks are
 modules of ``benchmarks/`` with ``run(fast: bool) -> (table: str, numbers: dict)``.
+
+Every command first checks the environment (``PSET4_ROOT``, ``PSET4_FAST``,
+``PSET4_THREADS``), removes the temporaries that killed runs left in data/ and outputs/
+(never those of a run still going), and checks that the folders it writes are writable and
+that ``outputs/metrics.json`` is readable. A user's mistake is printed as one line naming
+the file and the command that fixes it, exit status 2; a bug keeps its traceback.
 """
 
 from __future__ import annotations
@@ -30,8 +40,11 @@ BENCHMARKS = [
 ]
 
 
-def _stage_functions(function: str):
+def _stage_functions(function: str, only=None):
+    """(stage name, ``module.function``) of each stage (or of those in ``only``) that has it."""
     for name, module_name in STAGES.items():
+        if only and name not in only:
+            continue
         module = importlib.import_module(module_name)
         if hasattr(module, function):
             yield name, getattr(module, function)
@@ -49,45 +62,129 @@ def _say(message: str) -> None:
     print(f"[pset4] {message}", flush=True)
 
 
+def _paths():
+    """:mod:`common.paths`, read at call time (tests point its folders elsewhere)."""
+    from common import paths
+
+    return paths
+
+
+def _p1_folder():
+    """Where ``pset4 data`` writes ``p1/data.npz`` (and train-depth the checkpoints)."""
+    return _paths().CODE_ROOT / "p1"
+
+
+def _raise_all(command: str, problems: list) -> None:
+    """Raise the one problem, or a ``UserErrors`` of all of them; nothing if none."""
+    from common.errors import UserErrors
+
+    unique = list({str(p): p for p in problems}.values())
+    if len(unique) == 1:
+        raise unique[0]
+    if unique:
+        raise UserErrors(f"{command} cannot start, {len(unique)} problems", unique)
+
+
+def preflight_problems(writes=(), metrics: bool = True) -> list:
+    """The user errors that stop a command before it writes: each folder of ``writes`` that
+    cannot be written (tried, see ``check_writable``), and an unreadable metrics.json."""
+    from common.errors import UserError
+    from common.io import check_writable, load_metrics
+
+    problems = []
+    for folder in dict.fromkeys(writes):
+        try:
+            check_writable(folder)
+        except UserError as error:
+            problems.append(error)
+    if metrics:
+        try:
+            load_metrics()
+        except UserError as error:
+            problems.append(error)
+    return problems
+
+
+def missing_problem(command: str, fast: bool, only=None):
+    """One ``MissingInputError`` naming every missing input by the command that makes it
+    (from each stage's ``missing_inputs``), or None when nothing is missing."""
+    from common.errors import MissingInputError
+
+    missing: dict[str, list] = {}
+    for _, check in _stage_functions("missing_inputs", only):
+        for path, making in check(fast):
+            missing.setdefault(making, []).append(path)
+    if not missing:
+        return None
+    needs = []
+    for making, paths in missing.items():
+        folder = _common_parent(paths)
+        names = ", ".join(str(p.relative_to(folder)) for p in paths)
+        needs.append(f"run `{making}` for {names} (in {folder})")
+    return MissingInputError(f"{command} needs files that are missing: " + "; ".join(needs))
+
+
+def validation_problems(fast: bool, only=None) -> list:
+    """The user errors that each stage's ``validate_inputs(fast)`` raises (every stage runs)."""
+    from common.errors import UserError, UserErrors
+
+    problems = []
+    for _, validate in _stage_functions("validate_inputs", only):
+        try:
+            validate(fast=fast)
+        except UserErrors as errors:
+            problems.extend(errors.errors)
+        except UserError as error:
+            problems.append(error)
+    return problems
+
+
 def cmd_data(args) -> None:
-    for name, generate in _stage_functions("generate_data"):
+    paths = _paths()
+    writes = [paths.DATA_DIR] + ([_p1_folder()] if _selected("p1", args) else [])
+    _raise_all("pset4 data", preflight_problems(writes, metrics=False))
+    for name, generate in _stage_functions("generate_data", args.only):
         _say(f"data: {name}")
         generate(force=args.force, fast=args.fast)
+
+
+def _selected(stage: str, args) -> bool:
+    return not args.only or stage in args.only
 
 
 def cmd_train(args) -> None:
     from common.io import update_metrics
 
-    for name, train in _stage_functions("train"):
+    paths = _paths()
+    # Check before training (minutes) that its checkpoints, predictions and metrics can be saved.
+    _raise_all("pset4 train", preflight_problems([paths.DATA_DIR, paths.OUTPUT_DIR]))
+    for name, train in _stage_functions("train", args.only):
         _say(f"train: {name}")
         update_metrics(name, train(force=args.force, fast=args.fast))
 
 
 def cmd_figures(args) -> None:
     from common.io import update_metrics
-    from common.paths import FIGURE_DIR, METRICS_PATH
 
-    # Check every stage's inputs first, so that a missing file stops before anything is written.
-    missing: dict[str, list] = {}
-    for _, check in _stage_functions("missing_inputs"):
-        for path, command in check(args.fast):
-            missing.setdefault(command, []).append(path)
-    if missing:
-        needs = []
-        for command, paths in missing.items():
-            folder = _common_parent(paths)
-            names = ", ".join(str(p.relative_to(folder)) for p in paths)
-            needs.append(f"run `{command}` for {names} (in {folder})")
-        raise FileNotFoundError("pset4 figures needs files that are missing: " + "; ".join(needs))
-    for name, make in _stage_functions("make_figures"):
+    paths = _paths()
+    # Read and check every stage's inputs first: a problem stops before anything is written.
+    problems = preflight_problems([paths.OUTPUT_DIR, paths.FIGURE_DIR])
+    missing = missing_problem("pset4 figures", args.fast, args.only)
+    if missing is not None:
+        problems.append(missing)
+    else:
+        problems += validation_problems(args.fast, args.only)
+    _raise_all("pset4 figures", problems)
+    for name, make in _stage_functions("make_figures", args.only):
         _say(f"figures and metrics: {name}")
         update_metrics(name, make(fast=args.fast))
-    _say(f"figures in {FIGURE_DIR}, metrics in {METRICS_PATH}")
+    _say(f"figures in {paths.FIGURE_DIR}, metrics in {paths.METRICS_PATH}")
 
 
 def cmd_bench(args) -> None:
     from common.io import update_metrics
 
+    _raise_all("pset4 bench", preflight_problems([_paths().OUTPUT_DIR]))
     for module_name in BENCHMARKS:
         _say(f"benchmark: {module_name}")
         table, numbers = importlib.import_module(module_name).run(fast=args.fast)
@@ -98,12 +195,14 @@ def cmd_bench(args) -> None:
 def cmd_zip(args) -> None:
     from common.autograder import build_zip
 
+    _raise_all("pset4 zip", preflight_problems([_paths().OUTPUT_DIR], metrics=False))
     _say(f"autograder archive: {build_zip()}")
 
 
 def cmd_report(args) -> None:
     from common.report import build_report
 
+    _raise_all("pset4 report", preflight_problems([_paths().OUTPUT_DIR]))
     _say(f"report: {build_report()}")
 
 
@@ -111,9 +210,16 @@ def cmd_report(args) -> None:
 EXTRA_COMMANDS: dict = {
     "report": (cmd_report, "build outputs/pset4_report.pdf with every figure and written answer"),
     "zip": (cmd_zip, "write outputs/autograder.zip with the code for the course's autograder"),
-    "train-depth": (lambda args: importlib.import_module("p1.train_depth").train_depth_command(args), "train the problem-1 disparity network on synthetic stereo (keeps p1/depth_checkpoint.pt unless --force; --fast writes outputs/depth/)"),  # noqa: E501
-    "train-depth-ablation": (lambda args: importlib.import_module("p1.train_depth").train_ablation_command(args), "the same without the left-right consistency term (p1/depth_checkpoint_no_lr.pt)"),  # noqa: E501
+    "train-depth": (lambda args: _train_depth("train_depth_command", args), "train the problem-1 disparity network on synthetic stereo (keeps p1/depth_checkpoint.pt unless --force; --fast writes outputs/depth/)"),  # noqa: E501
+    "train-depth-ablation": (lambda args: _train_depth("train_ablation_command", args), "the same without the left-right consistency term (p1/depth_checkpoint_no_lr.pt)"),  # noqa: E501
 }
+
+
+def _train_depth(function: str, args) -> None:
+    """Run ``p1.train_depth.<function>(args)`` once its folders are known to be writable."""
+    _raise_all("pset4 train-depth",
+               preflight_problems([_p1_folder(), _paths().OUTPUT_DIR], metrics=False))
+    getattr(importlib.import_module("p1.train_depth"), function)(args)
 
 #: The steps of ``pset4 all``, in order.
 ALL_STEPS = ["data", "train", "figures", "bench", "report", "zip"]
@@ -137,13 +243,30 @@ def build_parser() -> argparse.ArgumentParser:
                        help="small configuration (as PSET4_FAST=1), for CI and quick checks")
         p.add_argument("--force", action="store_true",
                        help="regenerate or retrain even where results exist")
-        p.set_defaults(function=function)
+        if name in ("data", "train", "figures"):
+            p.add_argument("--only", type=_stage_list, default=None, metavar="STAGE[,STAGE]",
+                           help="only these stages: " + ", ".join(STAGES))
+        p.set_defaults(function=function, only=None)
     return parser
+
+
+def _stage_list(text: str) -> list[str]:
+    """``--only p2,p3`` -> ["p2", "p3"]; an unknown stage is a usage error."""
+    names = [name.strip() for name in text.split(",") if name.strip()]
+    unknown = [name for name in names if name not in STAGES]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"unknown stage {', '.join(unknown) or repr(text)}; "
+                                         f"the stages are {', '.join(STAGES)}")
+    return names
 
 
 def cmd_all(args) -> None:
     commands = {"data": cmd_data, "train": cmd_train, "figures": cmd_figures, "bench": cmd_bench}
     commands.update({name: function for name, (function, _) in EXTRA_COMMANDS.items()})
+    paths = _paths()
+    # Every folder that some step writes, checked before the first step writes anything.
+    _raise_all("pset4 all", preflight_problems(
+        [paths.DATA_DIR, _p1_folder(), paths.OUTPUT_DIR, paths.FIGURE_DIR]))
     begin = time.perf_counter()
     for step in ALL_STEPS:
         start = time.perf_counter()
@@ -195,19 +318,81 @@ def summary() -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    import matplotlib
+#: errno values of an ``OSError`` that come from the user's files or machine, not from a bug.
+USER_ERRNOS = {"EACCES", "EPERM", "EROFS", "ENOSPC", "EDQUOT", "ENOTDIR", "EISDIR"}
 
-    matplotlib.use("Agg")
+
+def user_error_text(error: BaseException) -> str | None:
+    """The one line to print when ``error`` is a user's mistake, or None when it is a bug.
+
+    User errors: every :class:`~common.errors.UserError`; a ``FileNotFoundError`` or
+    ``FileExistsError`` raised with only a message (the stages' own "run `...`" errors);
+    an ``OSError`` about a file of the user that cannot be written (permissions, read-only
+    or full file system, a file in the way of a folder). Anything else keeps its traceback.
+    """
+    import errno
+
     from common.errors import UserError
-    from common.paths import fast_mode
 
+    if isinstance(error, UserError):
+        return str(error)
+    if isinstance(error, (FileNotFoundError, FileExistsError)) and error.errno is None:
+        return str(error)
+    if isinstance(error, OSError) and error.filename is not None and \
+            errno.errorcode.get(error.errno) in USER_ERRNOS:
+        return (f"{error.filename}: {error.strerror}; make it writable, free space, or point "
+                "PSET4_ROOT at another folder")
+    return None
+
+
+def quiet_progress_bars(stream=None, interval_s: float = 60.0) -> bool:
+    """Off a terminal (a log file, CI, nohup), make tqdm redraw a bar at most every
+    ``interval_s`` seconds, so a log holds a few lines per bar, not one per update.
+
+    Sets tqdm's default through ``TQDM_MININTERVAL`` (unless the user set it), which every
+    bar of this process and of its worker processes reads; a terminal (``stream``, default
+    stderr, where tqdm writes) and notebooks keep live bars. Returns whether it did.
+    """
+    import os
+
+    stream = sys.stderr if stream is None else stream
+    if getattr(stream, "isatty", lambda: False)():
+        return False
+    os.environ.setdefault("TQDM_MININTERVAL", f"{interval_s:g}")
+    return True
+
+
+def sweep(folders=None) -> list:
+    """Remove the stale temporaries of killed runs under data/, outputs/ and p1/; say so."""
+    from common.io import sweep_stale_temporaries
+
+    paths = _paths()
+    folders = folders or (paths.DATA_DIR, paths.OUTPUT_DIR, _p1_folder())
+    removed = sweep_stale_temporaries(*folders)
+    if removed:
+        _say(f"removed {len(removed)} temporary file(s) left by killed runs, such as "
+             f"{removed[0]}")
+    return removed
+
+
+def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    args.fast = args.fast or fast_mode()
+    quiet_progress_bars()
     try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from common.paths import check_environment, fast_mode  # a bad PSET4_ROOT stops here
+
+        check_environment()
+        args.fast = args.fast or fast_mode()
+        sweep()
         args.function(args)
-    except (UserError, FileExistsError, FileNotFoundError) as error:
-        _say(f"error: {error}")
+    except Exception as error:
+        text = user_error_text(error)
+        if text is None:
+            raise
+        _say(f"error: {text}")
         return 2
     return 0
 
