@@ -11,19 +11,29 @@ import numpy as np
 
 from common import process
 from common.camera import project, project_jacobian
-from common.checks import check_in_front, check_shape
+from common.checks import check_finite_result, check_in_front, check_shape
 from common.kalman import run_filter
 
 #: Mono pixel noise: R = diag(5, 5) px².
 PIXEL_VARIANCE = 5.0
+#: The priors of x_0 = (p0, 0): the starter's P0 = blockdiag(0.01 I3, 0 I3) is the default;
+#: the handout's blockdiag(0.1 I3, 0 I3) is ``EKF(observations, sigma_0=HANDOUT_INITIAL_COV)``.
+STARTER_INITIAL_COV = process.STARTER_INITIAL_COV
+HANDOUT_INITIAL_COV = process.HANDOUT_INITIAL_COV
 
 
 class Q2_solution:
     """The monocular fly tracker; the model functions accept x of shape (6,) or (..., 6)."""
 
-    def __init__(self, rng: np.random.Generator | int | None = None):
-        """``rng``: a ``numpy.random.Generator`` or a seed for :meth:`simulation`."""
-        self.rng = np.random.default_rng(rng)
+    def __init__(self, rng: np.random.Generator | np.random.RandomState | int | None = None):
+        """``rng`` of :meth:`simulation`: None (the default) draws from numpy's global
+        generator, as the course's starter does after ``np.random.seed``; a
+        ``numpy.random.Generator`` or ``RandomState`` is used as given; an int seeds a
+        new ``numpy.random.default_rng``."""
+        if rng is None or isinstance(rng, (np.random.Generator, np.random.RandomState)):
+            self.rng = rng
+        else:
+            self.rng = np.random.default_rng(rng)
 
     #: A (6, 6) = [[I3, dt I3], [0, 0.8 I3]], dt = 0.1 s.
     system_matrix = staticmethod(process.system_matrix)
@@ -40,7 +50,7 @@ class Q2_solution:
         """h(x) = (u, v) pixels, shape (..., 2), for states x (..., 6) with z > 0."""
         x = check_shape("x", x, (6,), allow_batch=True)
         check_in_front("x", x)
-        return project(x[..., :3])
+        return check_finite_result("x", project(x[..., :3]), x)
 
     @staticmethod
     def observation_state_jacobian(x) -> np.ndarray:
@@ -49,31 +59,36 @@ class Q2_solution:
         check_in_front("x", x)
         H = np.zeros(x.shape[:-1] + (2, 6))
         H[..., :3] = project_jacobian(x[..., :3])
-        return H
+        return check_finite_result("x", H, x)
 
     def simulation(self, T: int = 100) -> tuple[np.ndarray, np.ndarray]:
-        """Simulate T steps from rest at p0: ``(states (T, 6), observations (T, m))``, t = 0..T-1.
+        """Simulate T >= 1 steps from rest at p0: ``(states (T, 6), observations (T, m))``.
 
-        Uses ``self.rng``, seeded by the constructor.
+        Rows are t = 0..T-1; x_0 = (p0, 0) is not sampled. The starter's recipe
+        (:func:`common.process.starter_simulate`): only ``multivariate_normal``, w_t before
+        v_t, from ``self.rng`` (numpy's global generator when None, so
+        ``np.random.seed(402); Q2_solution().simulation()`` is the course's Q2E run).
         """
-        return process.simulate(self, self.rng, T, process.INITIAL_MEAN)
+        return process.starter_simulate(self, T, self.rng, process.INITIAL_MEAN)
 
-    def EKF(self, observations):
+    def EKF(self, observations, sigma_0=None):
         """Extended Kalman filter over observations (N, m) or (B, N, m) of t = 1..N.
 
-        Starts from x_0 ~ N(p0 at rest, P0). Returns ``(state_means (N, 6), state_covs
-        (N, 6, 6), predicted_obs_means (N, m), predicted_obs_covs (N, m, m))`` with the
-        batch dimension in front when given; the initial state is not included. A row
-        of NaN is a missing measurement (predict only).
+        Starts from x_0 ~ N((p0, 0), sigma_0); ``sigma_0`` (6, 6) defaults to the starter's
+        ``STARTER_INITIAL_COV`` (pass ``HANDOUT_INITIAL_COV`` for the handout's 0.1).
+        Returns ``(state_means (N, 6), state_covs (N, 6, 6), predicted_obs_means (N, m),
+        predicted_obs_covs (N, m, m))`` with the batch dimension in front when given; the
+        initial state is not included. A row of NaN is a missing measurement (predict only).
         """
-        result = run_filter(self, observations, process.INITIAL_MEAN, process.INITIAL_COV)
+        cov0 = process.DEFAULT_INITIAL_COV if sigma_0 is None else sigma_0
+        result = run_filter(self, observations, process.INITIAL_MEAN, cov0)
         return result.means, result.covs, result.predicted_obs_means, result.predicted_obs_covs
 
 
 # --- The stage of the ``pset4`` command: data, figures and the numbers of 2f -------------
 
-#: Seed of the simulation behind data/Q2E_*.npy (and of figure 2c, the same trajectory).
-DATA_SEED = 2
+#: ``np.random.seed`` of the course's data/Q2E_*.npy (and of figure 2c, the same trajectory).
+DATA_SEED = 402
 #: Seed and size of the Monte Carlo consistency study.
 MONTE_CARLO_SEED = 20
 MONTE_CARLO_RUNS = 200
@@ -87,15 +102,26 @@ def data_paths():
     return DATA_DIR / "Q2E_state.npy", DATA_DIR / "Q2E_measurement.npy"
 
 
-def generate_data(force: bool = False, fast: bool = False) -> None:
-    """Write data/Q2E_state.npy and data/Q2E_measurement.npy from a seeded simulation.
+def course_simulation(model_class=None, seed: int = DATA_SEED, T: int = 100):
+    """``np.random.seed(seed); model_class().simulation(T)`` without touching the global state.
 
-    Rows are t = 1..99 (t = 0 is the known start). Re-running gives identical bytes;
-    existing files are kept unless ``force``.
+    A ``RandomState(seed)`` draws exactly what the seeded global generator would.
+    Returns ``(states (T, 6), observations (T, m))``, t = 0..T-1.
+    """
+    model_class = Q2_solution if model_class is None else model_class
+    return model_class(np.random.RandomState(seed)).simulation(T)
+
+
+def generate_data(force: bool = False, fast: bool = False) -> None:
+    """Write data/Q2E_state.npy and data/Q2E_measurement.npy: the course's own files.
+
+    They are the starter's simulation after ``np.random.seed(DATA_SEED)`` (402), rows
+    t = 1..99 (t = 0 is the known start). Re-running gives identical bytes; existing files
+    are kept unless ``force``.
     """
     from common.io import keep_existing, save_npy
 
-    states, observations = Q2_solution(DATA_SEED).simulation(100)
+    states, observations = course_simulation(Q2_solution, DATA_SEED, 100)
     for path, rows in zip(data_paths(), (states[1:], observations[1:])):
         if not keep_existing(path, force):
             save_npy(path, rows, force=True)
@@ -108,19 +134,35 @@ def missing_inputs(fast: bool = False) -> list[str]:
 
 
 def load_data(state_path=None, measurement_path=None):
-    """The problem-2e data: ``(states (N, 6), measurements (N, m))``; a clear error if absent."""
+    """The problem-2e data: ``(states (N, 6), measurements (N, 2))`` float64, rows t = 1..N.
+
+    Both files are checked (real-valued, finite, the shapes, N >= 1 rows in both):
+    ``common.errors.MissingInputError`` or ``BadInputError`` naming the file and
+    ``pset4 data`` otherwise.
+    """
+    from common.io import load_array
+
     default_states, default_measurements = data_paths()
     state_path = state_path or default_states
     measurement_path = measurement_path or default_measurements
-    for path in (state_path, measurement_path):
-        if not path.exists():
-            raise FileNotFoundError(f"{path} is missing: run `pset4 data` to generate it")
-    states = check_shape(str(state_path), np.load(state_path), (None, 6))
-    measurements = np.load(measurement_path)
-    if measurements.shape[0] != states.shape[0]:
-        raise ValueError(f"{measurement_path}: expected {states.shape[0]} rows like the states, "
-                         f"got shape {measurements.shape}")
+    states = load_array(state_path, (None, 6), command="pset4 data --force",
+                        what="Q2E state file")
+    measurements = load_array(measurement_path, (len(states), 2), command="pset4 data --force",
+                              what="Q2E measurement file")
+    if len(states) == 0:
+        from common.errors import BadInputError
+
+        raise BadInputError("expected at least one row (t = 1..N), got 0", path=state_path,
+                            command="pset4 data --force")
     return states, measurements
+
+
+def validate_inputs(fast: bool = False) -> None:
+    """Read and check every input of :func:`make_figures` (the Q2E files); write nothing.
+
+    Raises the ``common.errors.UserError`` subclass that fits (missing or bad file).
+    """
+    load_data()
 
 
 def per_axis_errors(states, means, covs) -> dict:
@@ -132,16 +174,41 @@ def per_axis_errors(states, means, covs) -> dict:
     return {"rmse": dict(zip(STATE_NAMES, rmse)), "mean_std": dict(zip(STATE_NAMES, mean_std))}
 
 
-def monte_carlo(model, runs: int, steps: int = 100, seed: int = MONTE_CARLO_SEED):
-    """Simulate ``runs`` trajectories (x0 ~ N(p0, P0)) and filter them in one batched call.
+def monte_carlo(model, runs: int, steps: int = 100, seed: int = MONTE_CARLO_SEED,
+                sigma_0=None):
+    """Simulate ``runs`` trajectories (x0 ~ N(p0, sigma_0)) and filter them in one batched call.
 
-    Returns ``(states (runs, steps-1, 6), result)`` with the FilterResult of t = 1..steps-1.
+    The filter assumes the prior the states were drawn from; ``sigma_0`` defaults to the
+    starter's P0. Returns ``(states (runs, steps-1, 6), result)`` with the FilterResult of
+    t = 1..steps-1.
     """
+    cov0 = process.DEFAULT_INITIAL_COV if sigma_0 is None else sigma_0
     rng = np.random.default_rng(seed)
-    x0 = process.sample_initial_states(rng, runs)
+    x0 = process.sample_initial_states(rng, runs, process.INITIAL_MEAN, cov0)
     states, observations = process.simulate(model, rng, steps, x0, batch=(runs,))
-    result = run_filter(model, observations[:, 1:], process.INITIAL_MEAN, process.INITIAL_COV)
+    result = run_filter(model, observations[:, 1:], process.INITIAL_MEAN, cov0)
     return states[:, 1:], result
+
+
+def prior_comparison(model, states, measurements) -> dict:
+    """The starter's P0 (0.01 I3) against the handout's (0.1 I3) on one data set.
+
+    ``states`` (N, 6), ``measurements`` (N, m) of t = 1..N. Returns the max and RMS over
+    t of the distance (m) between the two filters' position means, and each filter's
+    position RMSE (m, over t and the three axes) against the true states.
+    """
+    starter = run_filter(model, measurements, process.INITIAL_MEAN, STARTER_INITIAL_COV)
+    handout = run_filter(model, measurements, process.INITIAL_MEAN, HANDOUT_INITIAL_COV)
+    gap = np.linalg.norm(starter.means[:, :3] - handout.means[:, :3], axis=-1)
+
+    def position_rmse(means):
+        return float(np.sqrt(np.mean((means[:, :3] - states[:, :3]) ** 2)))
+
+    return {"max_position_difference_m": float(gap.max()),
+            "rms_position_difference_m": float(np.sqrt(np.mean(gap**2))),
+            "position_rmse_starter_m": position_rmse(starter.means),
+            "position_rmse_handout_m": position_rmse(handout.means),
+            "sigma_0_starter": 0.01, "sigma_0_handout": 0.1}
 
 
 def consistency(states, result) -> tuple[dict, dict]:
@@ -211,10 +278,10 @@ def make_figures(fast: bool = False) -> dict:
 
     from common import plotting
 
-    states_sim, observations_sim = Q2_solution(DATA_SEED).simulation(100)
+    states, measurements = load_data()  # checked before anything is written
+    states_sim, observations_sim = course_simulation(Q2_solution, DATA_SEED, 100)
     plotting.save_figure(plot_simulation(states_sim, observations_sim), "2c_simulation")
 
-    states, measurements = load_data()
     means, covs, obs_means, obs_covs = Q2_solution().EKF(measurements)
     fig, ax = plt.subplots(figsize=(8, 6))
     plotting.setup_image_axes(ax, "2e: predicted measurements (95 % ellipses) over measurements")
@@ -247,6 +314,7 @@ def make_figures(fast: bool = False) -> dict:
 
     return {
         "data_run": per_axis_errors(states, means, covs),
+        "prior_comparison": prior_comparison(Q2_solution(), states, measurements),
         "monte_carlo": per_axis_errors(mc_states, mc_result.means, mc_result.covs) | {"runs": runs},
         "nees": {k: v for k, v in nees.items() if k != "per_step"},
         "nis": {k: v for k, v in nis.items() if k != "per_step"},
@@ -261,6 +329,7 @@ def main() -> None:
     from common.paths import FIGURE_DIR
 
     generate_data()
+    validate_inputs()
     metrics = make_figures()
     update_metrics("p2", metrics)
     print(json.dumps(metrics["data_run"], indent=2))

@@ -13,15 +13,23 @@ import numpy as np
 
 from common import process
 from common.camera import BASELINE, FOCAL, project, project_jacobian
-from common.checks import check_in_front, check_shape
+from common.checks import check_finite_result, check_in_front, check_shape
 from common.kalman import run_filter
 from common.paths import DATA_DIR, FIGURE_DIR
-from p2 import PIXEL_VARIANCE, STATE_NAMES, Q2_solution, consistency
+from p2 import (
+    PIXEL_VARIANCE,
+    STATE_NAMES,
+    Q2_solution,
+    consistency,
+    course_simulation,
+    prior_comparison,
+)
 
 #: Steps simulated for the data set and the Monte Carlo runs (t = 0..99).
 STEPS = 100
-#: Seeds: the committed-format data set, the Monte Carlo trajectories, the particle filter.
-DATA_SEED = 3004
+#: Seeds: ``np.random.seed`` of the course's data set Q3D, the Monte Carlo trajectories,
+#: the particle filter.
+DATA_SEED = 315
 MONTE_CARLO_SEED = 3100
 PARTICLE_SEED = 3200
 #: Full configuration: EKF Monte Carlo runs; particle-filter runs (a subset) and particles.
@@ -112,7 +120,7 @@ class Q3_solution(Q2_solution):
         """h(x) = (u_L, v_L, d_L) = (f x/z + c_x, f y/z + c_y, f b/z) px, shape (..., 3)."""
         x = check_shape("x", x, (6,), allow_batch=True)
         check_in_front("x", x)
-        return stereo_project(x[..., :3])
+        return check_finite_result("x", stereo_project(x[..., :3]), x)
 
     @staticmethod
     def observation_state_jacobian(x) -> np.ndarray:
@@ -121,18 +129,19 @@ class Q3_solution(Q2_solution):
         check_in_front("x", x)
         H = np.zeros(x.shape[:-1] + (3, 6))
         H[..., :3] = stereo_project_jacobian(x[..., :3])
-        return H
+        return check_finite_result("x", H, x)
 
 
 # --------------------------------------------------------------------------- data
 
 
 def simulate_data_set(seed: int = DATA_SEED) -> tuple[np.ndarray, np.ndarray]:
-    """The data set of 3d: ``Q3_solution(seed).simulation(100)`` without row t = 0.
+    """The course's data set of 3d: ``np.random.seed(seed); Q3_solution().simulation(100)``
+    without row t = 0 (the global generator is left alone: a ``RandomState(seed)`` draws).
 
     Returns ``(states (99, 6), measurements (99, 3))`` for t = 1..99.
     """
-    states, measurements = Q3_solution(seed).simulation(STEPS)
+    states, measurements = course_simulation(Q3_solution, seed, STEPS)
     return states[1:], measurements[1:]
 
 
@@ -166,24 +175,42 @@ def missing_inputs(fast: bool = False, directory=DATA_DIR) -> list[str]:
 
 
 def load_data(directory=DATA_DIR) -> tuple[np.ndarray, np.ndarray]:
-    """Read ``(states (99, 6), measurements (99, 3))`` of 3d; raise if ``pset4 data`` is due."""
+    """Read ``(states (N, 6), measurements (N, 3))`` float64 of 3d (the course's N = 99).
+
+    Both files are checked (real-valued, finite, the shapes, N >= 1 rows in both):
+    ``common.errors.MissingInputError`` or ``BadInputError`` naming the file and the
+    command that remakes it otherwise.
+    """
     from pathlib import Path
 
-    missing = missing_inputs(directory=directory)
-    if missing:
-        raise FileNotFoundError(f"{', '.join(str(p) for p, _ in missing)} missing: "
-                                "run `pset4 data` first")
+    from common.errors import BadInputError
+    from common.io import load_array
+
     paths = (Path(directory) / STATE_FILE, Path(directory) / MEASUREMENT_FILE)
-    states = check_shape("Q3D states", np.load(paths[0]), (None, 6))
-    measurements = check_shape("Q3D measurements", np.load(paths[1]), (len(states), 3))
+    command = "pset4 data --force"
+    states = load_array(paths[0], (None, 6), command=command, what="Q3D state file")
+    measurements = load_array(paths[1], (len(states), 3), command=command,
+                              what="Q3D measurement file")
+    if len(states) == 0:
+        raise BadInputError("expected at least one row (t = 1..N), got 0", path=paths[0],
+                            command=command)
     return states, measurements
+
+
+def validate_inputs(fast: bool = False, directory=DATA_DIR) -> None:
+    """Read and check every input of :func:`make_figures` (the Q3D files); write nothing.
+
+    Raises the ``common.errors.UserError`` subclass that fits (missing or bad file).
+    """
+    load_data(directory)
 
 
 # --------------------------------------------------------------------------- Monte Carlo
 
 
 def simulate_runs(runs: int, seed: int = MONTE_CARLO_SEED, steps: int = STEPS):
-    """Simulate ``runs`` stereo trajectories from x_0 ~ N(INITIAL_MEAN, INITIAL_COV).
+    """Simulate ``runs`` stereo trajectories from x_0 ~ N(INITIAL_MEAN, DEFAULT_INITIAL_COV),
+    the prior the filters assume.
 
     Returns ``(states (runs, steps-1, 6), measurements (runs, steps-1, 3))`` of t = 1..steps-1.
     The mono problem's measurements of the same runs are ``measurements[..., :2]`` (the
@@ -200,7 +227,7 @@ def run_ekfs(measurements):
 
     Both are :class:`common.kalman.FilterResult`; mono sees only (u_L, v_L).
     """
-    mean0, cov0 = process.INITIAL_MEAN, process.INITIAL_COV
+    mean0, cov0 = process.INITIAL_MEAN, process.DEFAULT_INITIAL_COV
     stereo = run_filter(Q3_solution(), measurements, mean0, cov0)
     mono = run_filter(Q2_solution(), measurements[..., :2], mean0, cov0)
     return mono, stereo
@@ -216,7 +243,7 @@ def run_particle_filters(measurements, particles: int, seed: int = PARTICLE_SEED
     """
     from common.particle import bootstrap_filter
 
-    mean0, cov0 = process.INITIAL_MEAN, process.INITIAL_COV
+    mean0, cov0 = process.INITIAL_MEAN, process.DEFAULT_INITIAL_COV
     seeds = np.random.SeedSequence([seed, replica]).spawn(2)
     mono = bootstrap_filter(Q2_solution(), measurements[..., :2], mean0, cov0, particles,
                             seed=seeds[0], support=in_front, progress=progress)
@@ -472,6 +499,7 @@ def make_figures(fast: bool = False, data_dir=DATA_DIR, figure_dir=FIGURE_DIR) -
                 "3d_predicted_measurements", figure_dir)
     save_figure(figure_estimated_positions(states, stereo.means, stereo.covs),
                 "3d_estimated_positions", figure_dir)
+    priors = prior_comparison(Q3_solution(), states, measurements)
 
     print(f"  p3: Monte Carlo, {runs} trajectories, mono and stereo EKF", flush=True)
     mc_states, mc_meas = simulate_runs(runs)
@@ -510,6 +538,7 @@ def make_figures(fast: bool = False, data_dir=DATA_DIR, figure_dir=FIGURE_DIR) -
         "mono_rms_std": per_axis(np.sqrt(np.mean(mono_var, axis=(0, 1)))),
         "stereo_nees": _summary_metrics(nees),
         "stereo_nis": _summary_metrics(nis),
+        "prior_comparison": priors,
         **pf_metrics,
     }
 
@@ -524,6 +553,7 @@ if __name__ == "__main__":
     from common.io import update_metrics
 
     generate_data(force=False)
+    validate_inputs()
     numbers = make_figures(fast="--fast" in sys.argv)
     update_metrics("p3", numbers)
     print(json.dumps(numbers, indent=2))

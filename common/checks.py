@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
+#: Relative tolerances of :func:`check_covariance`: |C - Cᵀ| <= SYMMETRY_TOL * max|C| and
+#: the smallest eigenvalue >= -PSD_TOL * the largest |eigenvalue|.
+SYMMETRY_TOL = 1e-9
+PSD_TOL = 1e-9
+
 
 def check_shape(name: str, array, expected: tuple, *, allow_batch: bool = False) -> np.ndarray:
     """Return ``array`` as a float ndarray after checking its trailing shape.
@@ -11,9 +16,14 @@ def check_shape(name: str, array, expected: tuple, *, allow_batch: bool = False)
     ``expected`` lists the trailing dimensions: an int is a required size, ``None`` or a
     name such as ``"H"`` matches any size (the name is shown in the message). With
     ``allow_batch`` any number of leading (batch) dimensions may precede them.
-    Raises ``ValueError`` naming the expected and the actual shape.
+    Raises ``ValueError`` naming the expected and the actual shape (and for values that
+    are not numbers, the type).
     """
-    arr = np.asarray(array, dtype=float)
+    try:
+        arr = np.asarray(array, dtype=float)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{name}: expected an array of real numbers, got "
+                         f"{type(array).__name__} ({error})") from None
     n = len(expected)
     if arr.shape[arr.ndim - n:] == expected and (allow_batch or arr.ndim == n):
         return arr  # the common case, checked cheaply
@@ -31,10 +41,73 @@ def check_shape(name: str, array, expected: tuple, *, allow_batch: bool = False)
     return arr
 
 
+def check_finite(name: str, array: np.ndarray) -> np.ndarray:
+    """Raise ``ValueError`` naming the first non-finite entry of ``array``; return it."""
+    finite = np.isfinite(array)
+    if not finite.all():
+        index = tuple(int(i) for i in np.argwhere(~finite)[0])
+        raise ValueError(f"{name}: expected finite values, got {array[index]} at index {index}")
+    return array
+
+
+def check_covariance(name: str, cov, n: int, *, allow_batch: bool = False) -> np.ndarray:
+    """Check a covariance (n, n) (or (..., n, n) with ``allow_batch``); return it as floats.
+
+    It must be finite, symmetric within ``SYMMETRY_TOL`` relative to its largest entry and
+    positive semi-definite: its smallest eigenvalue >= -``PSD_TOL`` times its largest
+    |eigenvalue|. Raises ``ValueError`` naming ``name``, what was expected and what was got.
+    """
+    cov = check_finite(name, check_shape(name, cov, (n, n), allow_batch=allow_batch))
+    if cov.size == 0:
+        return cov
+    scale = np.abs(cov).max(axis=(-2, -1))
+    asymmetry = np.abs(cov - np.swapaxes(cov, -1, -2)).max(axis=(-2, -1))
+    bad = asymmetry > SYMMETRY_TOL * scale
+    if bad.any():
+        index = tuple(int(i) for i in np.argwhere(np.atleast_1d(bad))[0]) if bad.ndim else ()
+        where = f" at batch index {index}" if index else ""
+        raise ValueError(f"{name}: expected a symmetric matrix (|C - Cᵀ| <= {SYMMETRY_TOL:g} "
+                         f"max|C|), got |C - Cᵀ| = {np.max(asymmetry):.3g} with max|C| = "
+                         f"{np.max(scale):.3g}{where}")
+    values = np.linalg.eigvalsh(cov)
+    lowest = values[..., 0]
+    bad = lowest < -PSD_TOL * np.abs(values).max(axis=-1)
+    if bad.any():
+        index = tuple(int(i) for i in np.argwhere(np.atleast_1d(bad))[0]) if bad.ndim else ()
+        where = f" at batch index {index}" if index else ""
+        raise ValueError(f"{name}: expected a positive semi-definite matrix (eigenvalues >= 0), "
+                         f"got smallest eigenvalue {np.min(lowest):.3g}{where}")
+    return cov
+
+
 def check_in_front(name: str, points: np.ndarray) -> None:
-    """Raise ``ValueError`` unless every point (..., 3+) has depth z > 0 (camera frame)."""
+    """Raise ``ValueError`` unless every point (..., 3+) is finite with depth z > 0.
+
+    Camera frame (z forward, metres); NaN or inf in x, y or z is refused too.
+    """
+    position = points[..., :3]
+    if position.size and not np.isfinite(position).all():
+        index = tuple(int(i) for i in np.argwhere(~np.isfinite(position))[0])
+        raise ValueError(f"{name}: expected finite positions (x, y, z), got "
+                         f"{position[index]} at index {index}")
+    if position.size == 0:
+        return
     nearest = points[..., 2].min()
     if not nearest > 0:  # also catches NaN
         raise ValueError(
             f"{name}: expected every point in front of the camera (z > 0), got z = {nearest:.4g}"
         )
+
+
+def check_finite_result(name: str, values: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Refuse a non-finite h(x) or Jacobian (a point too close to the plane z = 0).
+
+    ``values`` (..., k[, l]) computed from ``points`` (..., 3+); returns ``values``.
+    """
+    if not np.isfinite(values).all():
+        bad = ~np.isfinite(values).reshape(points.shape[:-1] + (-1,)).all(axis=-1)
+        index = tuple(int(i) for i in np.argwhere(np.atleast_1d(bad))[0]) if bad.ndim else ()
+        depth = points[index][2] if index or points.ndim == 1 else points[..., 2].min()
+        raise ValueError(f"{name}: expected a point far enough in front of the camera for a "
+                         f"finite result, got depth z = {depth:.4g}, which overflows")
+    return values

@@ -15,13 +15,29 @@ step only predicts. Updates use the Joseph form and linear solves, never an inve
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import lapack
 from scipy.stats import chi2
 
-from common.checks import check_shape
+from common.checks import check_covariance, check_finite, check_shape
+
+
+class FilterDivergenceError(np.linalg.LinAlgError):
+    """The filter cannot go on: S not positive definite, a non-finite value, or a state
+    estimate outside the model's domain (e.g. behind the camera).
+
+    ``step`` is the time t = 1..N of the failing step (None inside :func:`solve_spd`),
+    ``trajectory`` the index in the batch (0 for one trajectory, None when unknown).
+    A ``numpy.linalg.LinAlgError``, so also a ``ValueError``.
+    """
+
+    def __init__(self, message: str, *, step: int | None = None,
+                 trajectory: int | None = None):
+        super().__init__(message)
+        self.step, self.trajectory = step, trajectory
 
 
 @dataclass(frozen=True)
@@ -54,9 +70,16 @@ def check_observations(observations, dim: int) -> tuple[np.ndarray, np.ndarray]:
     A row that is entirely NaN is missing. Any other non-finite value (inf, a
     partly-NaN row) raises ``ValueError``.
     """
-    z = np.asarray(observations, dtype=float)
+    try:
+        z = np.asarray(observations, dtype=float)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"observations: expected an array of real numbers, got "
+                         f"{type(observations).__name__} ({error})") from None
     if z.ndim not in (2, 3) or z.shape[-1] != dim:
         raise ValueError(f"observations: expected shape (N, {dim}) or (B, N, {dim}), got {z.shape}")
+    if z.ndim == 3 and z.shape[0] == 0:
+        raise ValueError(f"observations: expected a batch of at least one trajectory "
+                         f"(B >= 1 in (B, N, {dim})), got shape {z.shape}")
     nan = np.isnan(z)
     missing = nan.all(axis=-1)
     bad = ~np.isfinite(z) & ~missing[..., None]
@@ -99,7 +122,8 @@ def solve_spd(S: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     if S.ndim == 2:
         _, x, info = lapack.dposv(S, rhs)
         if info or not np.isfinite(x).all():
-            raise np.linalg.LinAlgError(f"S is not positive definite: {S.tolist()}")
+            raise FilterDivergenceError(f"S is not positive definite: {S.tolist()}",
+                                        trajectory=0)
         return x
     m = S.shape[0]
     L = [[None] * m for _ in range(m)]
@@ -107,8 +131,8 @@ def solve_spd(S: np.ndarray, rhs: np.ndarray) -> np.ndarray:
         pivot = S[j, j] - sum(L[j][k] ** 2 for k in range(j))
         if not (pivot > 0).all():  # also catches NaN
             first = int(np.flatnonzero(~(pivot > 0))[0])
-            raise np.linalg.LinAlgError(f"S is not positive definite for trajectory {first}: "
-                                        f"{S[..., first].tolist()}")
+            raise FilterDivergenceError(f"S is not positive definite for trajectory {first}: "
+                                        f"{S[..., first].tolist()}", trajectory=first)
         L[j][j] = np.sqrt(pivot)
         for i in range(j + 1, m):
             L[i][j] = (S[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
@@ -148,8 +172,14 @@ def update(model, mean, cov, z, missing, R, threshold):
     """
     batched = mean.ndim == 2
     states = mean.T if batched else mean  # the model takes states (..., n)
-    z_hat = model.observation(states)
-    H = model.observation_state_jacobian(states)
+    try:
+        z_hat = model.observation(states)
+        H = model.observation_state_jacobian(states)
+    except ValueError as error:
+        first = _failing_state(model, states)
+        raise FilterDivergenceError(
+            f"the predicted state x̂⁻ = {_column(mean, first, batched)} is outside the "
+            f"model's domain ({error})", trajectory=first) from None
     if batched:
         z_hat, H = z_hat.T, np.ascontiguousarray(H.transpose(1, 2, 0))
     PHt = _matmul(cov, H.swapaxes(0, 1))
@@ -157,8 +187,17 @@ def update(model, mean, cov, z, missing, R, threshold):
     residual = z - z_hat
     if missing is not None:
         residual = np.where(missing, 0.0, residual)
-    # One solve gives the gain K = P Hᵀ S⁻¹ = (S⁻¹ H P)ᵀ and S⁻¹ r for the NIS.
-    solved = solve_spd(S, np.concatenate([PHt.swapaxes(0, 1), residual[:, None]], axis=1))
+    # One solve gives the gain K = P Hᵀ S⁻¹ = (S⁻¹ H P)ᵀ and S⁻¹ r for the NIS. A
+    # non-finite S or residual is told apart from an S that is not positive definite:
+    # checked before a batched solve, after a failed single one (LAPACK's solve checks it).
+    if batched:
+        _check_finite_innovation(mean, z_hat, S, residual, batched)
+    rhs = np.concatenate([PHt.swapaxes(0, 1), residual[:, None]], axis=1)
+    try:
+        solved = solve_spd(S, rhs)
+    except FilterDivergenceError:
+        _check_finite_innovation(mean, z_hat, S, residual, batched)
+        raise
     gain, S_inv_residual = solved[:, :-1].swapaxes(0, 1), solved[:, -1]
     nis = (residual * S_inv_residual).sum(axis=0)
     used = nis <= threshold
@@ -170,12 +209,86 @@ def update(model, mean, cov, z, missing, R, threshold):
     X = np.subtract(cov, KHP, out=KHP)
     cov_post = _matmul(_matmul(gain, R) - _matmul(X, H.swapaxes(0, 1)), gain.swapaxes(0, 1))
     cov_post += X
+    # Symmetrise: rounding leaves an asymmetry that later steps amplify when R is tiny
+    # (R = 1e-12 I broke S's positive-definiteness after ~360 steps). Mirroring the upper
+    # triangle costs a fifteenth of averaging with the transpose (batch-last arrays).
+    lower, upper = _triangles(cov_post.shape[0])
+    cov_post[lower] = cov_post[upper]
+    # A non-finite posterior is caught by the next step's checks (or, after the last
+    # step, by run_filter's), which name this step as the one that produced it.
     mean_post = mean + _matvec(gain, residual)
     # Without gating or missing rows every measurement is used: skip the selection.
     if (missing is not None or threshold < np.inf) and not used.all():
         mean_post = np.where(used, mean_post, mean)
         cov_post = np.where(used, cov_post, cov)
     return mean_post, cov_post, z_hat, S, nis, used
+
+
+def _check_finite_innovation(mean, z_hat, S, residual, batched: bool) -> None:
+    """Raise :class:`FilterDivergenceError` if h(x̂⁻), the residual or S is not finite."""
+    if np.isfinite(S).all() and np.isfinite(residual).all():
+        return
+    first = _first_non_finite(batched, S, residual)
+    raise FilterDivergenceError(
+        f"a non-finite predicted measurement or its covariance: h(x̂⁻) = "
+        f"{_column(z_hat, first, batched)}, S = {_column(S, first, batched)} at x̂⁻ = "
+        f"{_column(mean, first, batched)}", trajectory=first)
+
+
+@functools.cache
+def _triangles(n: int) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """Index pairs of the strict lower triangle of an n x n matrix and of its mirror image."""
+    rows, cols = np.tril_indices(n, -1)
+    return (rows, cols), (cols, rows)
+
+
+def _column(x: np.ndarray, trajectory: int | None, batched: bool) -> list:
+    """Trajectory ``trajectory`` of a batch-last array (all of an unbatched one), rounded."""
+    if batched and trajectory is not None:
+        x = x[..., trajectory]
+    return np.round(x, 6).tolist()
+
+
+def _failing_state(model, states: np.ndarray) -> int | None:
+    """Index of the first state of (B, n) where the model's h or H raises (0 for one state)."""
+    if states.ndim == 1:
+        return 0
+    for b, state in enumerate(states):
+        try:
+            model.observation(state)
+            model.observation_state_jacobian(state)
+        except ValueError:
+            return b
+    return None
+
+
+def _first_non_finite(batched: bool, *arrays) -> int:
+    """First trajectory (the last axis of batch-last arrays) where any array is non-finite."""
+    if not batched:
+        return 0
+    for x in arrays:
+        bad = ~np.isfinite(x).reshape(-1, x.shape[-1]).all(axis=0)
+        if bad.any():
+            return int(np.flatnonzero(bad)[0])
+    return 0
+
+
+def check_model(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A (n, n), Q (n, n) and R (m, m) of ``model``, checked: finite, Q and R covariances.
+
+    Raises ``ValueError`` naming the matrix, the expected and the actual value.
+    """
+    A = check_finite("system_matrix()", np.asarray(model.system_matrix(), dtype=float))
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        raise ValueError(f"system_matrix(): expected a square matrix (n, n), got shape {A.shape}")
+    n = A.shape[0]
+    Q = check_covariance("process_noise_covariance()", model.process_noise_covariance(), n)
+    R = np.asarray(model.observation_noise_covariance(), dtype=float)
+    if R.ndim != 2 or R.shape[0] != R.shape[1] or R.shape[0] == 0:
+        raise ValueError(f"observation_noise_covariance(): expected a square matrix (m, m), "
+                         f"got shape {R.shape}")
+    R = check_covariance("observation_noise_covariance()", R, R.shape[0])
+    return A, Q, R
 
 
 def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = None):
@@ -186,15 +299,26 @@ def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = Non
     (for example ``gate_threshold(m, 0.999)``), a measurement whose NIS exceeds it is
     rejected and the step keeps the prediction. Returns a :class:`FilterResult`; with
     a batch its arrays are views of time-major storage (not C-contiguous).
+
+    The inputs are checked first (``ValueError`` naming the argument, the expected and the
+    actual value): observations as in :func:`check_observations`; ``mean0`` finite;
+    ``cov0``, Q and R finite, symmetric and positive semi-definite (:func:`check_covariance`).
+    A filter that cannot go on raises :class:`FilterDivergenceError` naming the step t,
+    the trajectory and what went wrong.
     """
-    A = np.asarray(model.system_matrix(), dtype=float)
-    Q = np.asarray(model.process_noise_covariance(), dtype=float)
-    R = np.asarray(model.observation_noise_covariance(), dtype=float)
+    A, Q, R = check_model(model)
     n, m = A.shape[0], R.shape[0]
     z, missing = check_observations(observations, m)
     batch, steps = z.shape[:-2], z.shape[-2]
-    mean = np.broadcast_to(check_shape("mean0", mean0, (n,), allow_batch=True), batch + (n,))
-    cov = np.broadcast_to(check_shape("cov0", cov0, (n, n), allow_batch=True), batch + (n, n))
+    mean0 = check_finite("mean0", check_shape("mean0", mean0, (n,), allow_batch=True))
+    cov0 = check_covariance("cov0", cov0, n, allow_batch=True)
+    try:
+        mean = np.broadcast_to(mean0, batch + (n,))
+        cov = np.broadcast_to(cov0, batch + (n, n))
+    except ValueError:
+        raise ValueError(f"mean0, cov0: expected shapes ({n},) and ({n}, {n}), or a batch "
+                         f"{batch} like the observations, got {mean0.shape} and "
+                         f"{cov0.shape}") from None
     threshold = np.inf if nis_gate is None else float(nis_gate)
     if not threshold >= 1:  # also catches NaN
         raise ValueError(f"nis_gate: expected an NIS threshold >= 1 such as "
@@ -215,12 +339,28 @@ def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = Non
         """A batch-last array (..., B) as (B, ...); nothing to do for one trajectory."""
         return x.transpose((x.ndim - 1,) + tuple(range(x.ndim - 1))) if batch else x
 
+    last_prior = None  # x̂⁻ of the previous step, for the message of a divergence
     for t in range(steps):
+        last_posterior = mean
         mean, cov = predict(mean, cov, A, Q)
-        mean, cov, z_hat, S, nis[t], accepted[t] = update(
-            model, mean, cov, z[t], None if missing is None else missing[t], R, threshold)
+        prior = mean
+        try:
+            mean, cov, z_hat, S, nis[t], accepted[t] = update(
+                model, mean, cov, z[t], None if missing is None else missing[t], R, threshold)
+        except FilterDivergenceError as error:
+            raise _diverged(error, t, steps, last_prior, last_posterior, nis, batch) from None
+        last_prior = prior
         means[t], covs[t] = batch_first(mean), batch_first(cov)
         obs_means[t], obs_covs[t] = batch_first(z_hat), batch_first(S)
+    if steps and not (np.isfinite(means[-1]).all() and np.isfinite(covs[-1]).all()):
+        first = _first_non_finite(bool(batch), *(np.moveaxis(x, 0, -1) for x in
+                                                 (means[-1], covs[-1]))) if batch else 0
+        pick = (lambda x: x[first]) if batch else (lambda x: x)
+        raise FilterDivergenceError(
+            f"filter diverged at step t = {steps} of 1..{steps}"
+            f"{f' (trajectory {first} of {batch[0]})' if batch else ''}: the update gave a "
+            f"non-finite posterior, mean {np.round(pick(means[-1]), 4).tolist()}",
+            step=steps, trajectory=first)
     if missing is not None:
         nis[missing] = np.nan
     outputs = (means, covs, obs_means, obs_covs, nis, accepted)
@@ -228,3 +368,26 @@ def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = Non
         return FilterResult(*outputs)
     # A copy to batch-major order would cost about a third of the filter: return views.
     return FilterResult(*(x.swapaxes(0, 1) for x in outputs))
+
+
+def _diverged(error: FilterDivergenceError, t: int, steps: int, last_prior, last_posterior,
+              nis, batch) -> FilterDivergenceError:
+    """``error`` at loop index ``t`` as a divergence at step t + 1 of 1..``steps``.
+
+    Names the trajectory and, after the first step, what the previous update did: it
+    moved the estimate from ``last_prior`` (x̂⁻ of step t) to ``last_posterior`` (x̂ of
+    step t), batch-last arrays (n, B) or (n,).
+    """
+    b = error.trajectory
+    if batch:
+        where = f"trajectory {b} of {batch[0]}" if b is not None else "a trajectory"
+    else:
+        where = "the one trajectory"
+    message = f"filter diverged at step t = {t + 1} of 1..{steps} ({where}): {error}"
+    if t > 0 and (b is not None or not batch):
+        pick = (lambda x: x[..., b]) if batch else (lambda x: x)
+        score = nis[t - 1][b] if batch else nis[t - 1]
+        message += (f"; the update at step t = {t} (NIS {float(score):.3g}) had moved the state "
+                    f"estimate from {np.round(pick(last_prior), 4).tolist()} to "
+                    f"{np.round(pick(last_posterior), 4).tolist()}")
+    return FilterDivergenceError(message, step=t + 1, trajectory=b)

@@ -92,10 +92,11 @@ def test_simulation_is_seeded():
     assert not np.array_equal(a[1], Q2(8).simulation(50)[1])
 
 
-def filterpy_ekf(observations, model=Q2):
+def filterpy_ekf(observations, model=Q2, cov0=None):
+    """filterpy's EKF from x_0 ~ N((p0, 0), cov0); cov0 defaults to the starter's 0.01 I3."""
     ekf = ExtendedKalmanFilter(dim_x=6, dim_z=model.observation_noise_covariance().shape[0])
     ekf.x = process.INITIAL_MEAN.copy()
-    ekf.P = process.INITIAL_COV.copy()
+    ekf.P = np.diag([0.01] * 3 + [0.0] * 3) if cov0 is None else cov0.copy()
     ekf.F = model.system_matrix()
     ekf.Q = model.process_noise_covariance()
     ekf.R = model.observation_noise_covariance()
@@ -120,6 +121,32 @@ def test_ekf_equals_filterpy_step_by_step():
     np.testing.assert_allclose(covs, np.swapaxes(covs, -1, -2), atol=0)
 
 
+def test_ekf_defaults_to_the_starters_prior_and_takes_the_handouts():
+    # The starter's EKF hard-codes sigma_0 = blockdiag(0.01 I3, 0); the handout says 0.1.
+    _, observations = Q2(17).simulation(30)
+    handout = np.diag([0.1] * 3 + [0.0] * 3)
+    means, covs, _, _ = Q2().EKF(observations[1:])
+    ref_means, ref_covs = filterpy_ekf(observations[1:])
+    np.testing.assert_allclose(means, ref_means, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(covs, ref_covs, rtol=1e-8, atol=1e-12)
+    means, covs, _, _ = Q2().EKF(observations[1:], sigma_0=p2.HANDOUT_INITIAL_COV)
+    ref_means, ref_covs = filterpy_ekf(observations[1:], cov0=handout)
+    np.testing.assert_allclose(means, ref_means, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(covs, ref_covs, rtol=1e-8, atol=1e-12)
+    np.testing.assert_array_equal(p2.HANDOUT_INITIAL_COV, handout)
+
+
+def test_monte_carlo_draws_x0_from_the_prior_the_filter_assumes():
+    # x_0 ~ N((p0, 0), sigma_0): the first state of each run minus its one process step.
+    for cov0, variance in ((None, 0.01), (p2.HANDOUT_INITIAL_COV, 0.1)):
+        states, _ = p2.monte_carlo(Q2, runs=400, steps=3, seed=4, sigma_0=cov0)
+        # x_1 = A x_0 + w with w only in the velocity and v_0 = 0: p_1 = p_0 exactly.
+        p0 = states[:, 0, :3]
+        deviation = p0 - process.INITIAL_MEAN[:3]
+        statistic, dof = np.sum(deviation**2) / variance, deviation.size
+        assert chi2.ppf(0.001, dof) < statistic < chi2.ppf(0.999, dof), (variance, statistic)
+
+
 def test_covariance_stays_symmetric_over_a_long_run():
     # The update's rank-m evaluation of the Joseph form must not amplify rounding
     # asymmetry (an expansion P - K Mᵀ + (K S - M) Kᵀ does: ~2.5x per step, diverging by
@@ -139,9 +166,9 @@ def test_batched_filter_equals_loop(runs):
     _, observations = process.simulate(Q2, rng, 40, x0, batch=(runs,))
     z = observations[:, 1:].copy()
     z[::3, 7] = np.nan  # some trajectories miss a measurement at t = 8, the others do not
-    batched = run_filter(Q2, z, process.INITIAL_MEAN, process.INITIAL_COV)
+    batched = run_filter(Q2, z, process.INITIAL_MEAN, process.HANDOUT_INITIAL_COV)
     for b in range(runs):
-        single = run_filter(Q2, z[b], process.INITIAL_MEAN, process.INITIAL_COV)
+        single = run_filter(Q2, z[b], process.INITIAL_MEAN, process.HANDOUT_INITIAL_COV)
         for name in ("means", "covs", "predicted_obs_means", "predicted_obs_covs", "nis",
                      "accepted"):
             # Only the summation order of the small products differs between the layouts.

@@ -111,7 +111,7 @@ def test_ekf_equals_filterpy_step_by_step():
     assert obs_means.shape == (39, 3) and obs_covs.shape == (39, 3, 3)
     ekf = ExtendedKalmanFilter(dim_x=6, dim_z=3)
     ekf.x = process.INITIAL_MEAN.copy()
-    ekf.P = process.INITIAL_COV.copy()
+    ekf.P = np.diag([0.01] * 3 + [0.0] * 3)  # the starter's sigma_0, the EKF's default
     ekf.F = process.system_matrix()
     ekf.Q = process.process_noise_covariance()
     R = EXPECTED_R
@@ -127,8 +127,8 @@ def test_ekf_equals_filterpy_step_by_step():
 
 
 def test_stereo_ekf_is_consistent_over_monte_carlo_runs(tmp_path):
-    states, z = p3.simulate_runs(120, seed=77)
-    result = run_filter(Q3_solution(), z, process.INITIAL_MEAN, process.INITIAL_COV)
+    states, z = p3.simulate_runs(120, seed=77)  # x_0 drawn from the prior the filter assumes
+    result = run_filter(Q3_solution(), z, process.INITIAL_MEAN, process.DEFAULT_INITIAL_COV)
     nees = consistency_summary(normalized_squared(result.means - states, result.covs), 6)
     nis = consistency_summary(result.nis, 3)
     assert abs(nees["mean"] - 6) < 0.6, nees["mean"]
@@ -221,7 +221,13 @@ def test_generate_data_is_deterministic_and_keeps_existing_files(tmp_path, capsy
     states, z = np.load(state_path), np.load(meas_path)
     assert states.shape == (99, 6) and z.shape == (99, 3)
     assert states.dtype == np.float64 and z.dtype == np.float64
-    expected_states, expected_z = Q3_solution(p3.DATA_SEED).simulation(100)
+    # The course's recipe: the global generator seeded with 315, then the starter's call.
+    state = np.random.get_state()  # noqa: NPY002 (the starter seeds the legacy global)
+    try:
+        np.random.seed(315)  # noqa: NPY002
+        expected_states, expected_z = Q3_solution().simulation(100)
+    finally:
+        np.random.set_state(state)  # noqa: NPY002
     np.testing.assert_array_equal(states, expected_states[1:])
     np.testing.assert_array_equal(z, expected_z[1:])
     first = (state_path.read_bytes(), meas_path.read_bytes())
