@@ -131,13 +131,22 @@ def atomic_path(path: Path, force: bool = False):
     """
     path = Path(path)
     refuse_overwrite(path, force)
-    tmp = _create_temp(path)
-    try:
+    with scratch_path(path) as tmp:
         yield tmp
         if force:
             os.replace(tmp, path)
         else:
             _link_without_overwriting(tmp, path)
+
+
+@contextmanager
+def scratch_path(path: Path):
+    """Yield an empty temporary file beside ``path`` (named after this process, like those
+    of :func:`atomic_path`) and remove it afterwards, whatever happens; a ``kill -9`` leaves
+    it to :func:`sweep_stale_temporaries`. For files a step needs only while it runs."""
+    tmp = _create_temp(Path(path))
+    try:
+        yield tmp
     finally:
         if os.path.lexists(tmp):
             os.unlink(tmp)

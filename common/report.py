@@ -10,8 +10,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from common.io import atomic_path, load_metrics
-from common.paths import CODE_ROOT, FIGURE_DIR, METRICS_PATH, OUTPUT_DIR
+from common.io import atomic_path, check_png, load_metrics, scratch_path
+from common.paths import CODE_ROOT, OUTPUT_DIR
 
 TEMPLATE = CODE_ROOT / "report" / "pset4_report.typ"
 REPORT_PATH = OUTPUT_DIR / "pset4_report.pdf"
@@ -40,23 +40,38 @@ def outlier_code() -> str:
 
 
 def check_inputs(template: Path = TEMPLATE) -> None:
-    """Raise ``FileNotFoundError`` naming the command that makes whatever is missing."""
-    metrics = load_metrics(METRICS_PATH)
+    """Read and check every input of the report before anything is written.
+
+    Raises ``MissingInputError`` (a ``FileNotFoundError``) naming the command that makes
+    whatever is missing, ``BadInputError`` for a corrupt metrics.json (see
+    :func:`common.io.load_metrics`) or a figure that is not a complete PNG (a killed writer
+    of an earlier version), and ``MissingInputError`` for a template that is gone.
+    """
+    from common import paths
+    from common.errors import MissingInputError
+
+    if not Path(template).exists():
+        raise MissingInputError("report template is missing (restore it from the repository)",
+                                path=template)
+    metrics = load_metrics(paths.METRICS_PATH)
     by_command: dict[str, list[str]] = {}
     for section, command in SECTIONS.items():
         if section not in metrics:
             by_command.setdefault(command, []).append(section)
     missing = [f"metrics of {', '.join(sections)} (run `{command}`)"
                for command, sections in by_command.items()]
-    figures = [name for name in figures_in_template(template)
-               if not (FIGURE_DIR / f"{name}.png").exists()]
+    figure_dir = paths.FIGURE_DIR
+    names = figures_in_template(template)
+    figures = [name for name in names if not (figure_dir / f"{name}.png").exists()]
     if len(figures) > 3:
-        missing.append(f"{len(figures)} figures in {FIGURE_DIR}, such as {figures[0]}.png "
+        missing.append(f"{len(figures)} figures in {figure_dir}, such as {figures[0]}.png "
                        "(run `pset4 figures`)")
     else:
-        missing += [f"{FIGURE_DIR / name}.png (run `pset4 figures`)" for name in figures]
+        missing += [f"{figure_dir / name}.png (run `pset4 figures`)" for name in figures]
     if missing:
-        raise FileNotFoundError("the report needs: " + "; ".join(missing))
+        raise MissingInputError("the report needs: " + "; ".join(missing))
+    for name in names:
+        check_png(figure_dir / f"{name}.png", command="pset4 figures")
 
 
 def build_report(output: Path = REPORT_PATH, template: Path = TEMPLATE) -> Path:
@@ -64,13 +79,12 @@ def build_report(output: Path = REPORT_PATH, template: Path = TEMPLATE) -> Path:
     import typst
 
     check_inputs(template)
-    source = OUTPUT_DIR / template.name
-    shutil.copyfile(template, source)
-    try:
+    # The copy is a temporary of this process (removed after; swept if a kill leaves it), so
+    # that two reports built at once in one root do not delete each other's source.
+    with scratch_path(OUTPUT_DIR / template.name) as source:
+        shutil.copyfile(template, source)
         with atomic_path(output, force=True) as tmp:
             typst.compile(str(source), output=str(tmp), root=str(OUTPUT_DIR),
                           sys_inputs={"outlier_code": outlier_code()})
-    finally:
-        source.unlink()
     return Path(output)
 
