@@ -8,8 +8,9 @@ from pathlib import Path
 from common.io import atomic_path
 from common.paths import CODE_ROOT, OUTPUT_DIR
 
-#: Top-level modules and the packages whose Python files go in the archive.
-MODULES = ("p2.py", "p3.py", "p4.py")
+#: Top-level modules and the packages whose Python files go in the archive
+#: (``plot_helper`` is what the starter's scripts import the plot helpers from).
+MODULES = ("p2.py", "p3.py", "p4.py", "plot_helper.py")
 PACKAGES = ("p1", "common")
 
 

@@ -9,18 +9,19 @@ from common.autograder import build_zip
 
 def test_zip_content_is_exactly_the_code(tmp_path):
     names = zipfile.ZipFile(build_zip(tmp_path / "a.zip")).namelist()
-    assert {"p2.py", "p3.py", "p4.py", "p1/problems.py", "common/__init__.py"} <= set(names)
+    top_level = {"p2.py", "p3.py", "p4.py", "plot_helper.py"}
+    assert top_level | {"p1/problems.py", "common/__init__.py"} <= set(names)
     for name in names:
         top = name.split("/")[0]
         assert name.endswith(".py"), name
-        assert top in {"p1", "common"} or name in {"p2.py", "p3.py", "p4.py"}, name
+        assert top in {"p1", "common"} or name in top_level, name
         assert "__pycache__" not in name
     assert len(names) == len(set(names))
 
 
 def test_zip_modules_import_in_isolation(tmp_path):
     zipfile.ZipFile(build_zip(tmp_path / "a.zip")).extractall(tmp_path / "unzipped")
-    modules = ["p1.problems", "p2", "p3", "p4", "common"]
+    modules = ["p1.problems", "p2", "p3", "p4", "common", "plot_helper"]
     script = (
         "import importlib, sys, pathlib\n"
         f"root = pathlib.Path({str(tmp_path / 'unzipped')!r}).resolve()\n"
@@ -33,6 +34,8 @@ def test_zip_modules_import_in_isolation(tmp_path):
         "from p4 import Q4_solution\n"
         "from p1.problems import StereoRandomFlip, bilinear_sampler\n"
         "from common import draw_2d, draw_3d\n"
+        "import plot_helper\n"
+        "assert plot_helper.draw_2d is draw_2d and plot_helper.draw_3d is draw_3d\n"
         "print('ok')\n"
     )
     result = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True,
