@@ -1,38 +1,58 @@
-"""Rendering the red-ball images of problem 4 and writing its three data sets.
+"""Rendering the red-ball images of problem 4 and writing its data sets in the course's layout.
 
-Camera frame as everywhere (x right, y down, z forward, metres); a ball of radius
-``BALL_RADIUS`` = 0.2 m at camera-frame centre c is ray-traced through K: each pixel
-of the ball's bounding box casts 3 x 3 sub-pixel rays d = K⁻¹ (u, v, 1) and the
-nearest intersection with the sphere is shaded (ambient + Lambert + Blinn-Phong
-highlight). The silhouette is therefore the exact perspective projection of the
-sphere: its centroid is ``common.camera.project(c)`` (up to the small off-axis
-stretch of a sphere's image, < 1 px here) and its radius f r / sqrt(|c|² - r²) px.
+The images copy what was measured on the course's own files (CONVENTIONS.md): 640 x 480
+RGB PNG, background exactly (255, 255, 255) with no pixel noise, a red ball of radius
+``BALL_RADIUS`` = 0.2 m shaded darker toward its limb, about 200 distinct colours per
+image and a *clearly red* radius of about 90 / z px (the geometric radius is
+f r / z = 100 / z px).
 
-Every image is then corrupted: with probability ``STRIPE_PROBABILITY`` a thin white
-occluding stripe (a pole or a wire in front of the ball) crosses the ball, and all
-pixels get Gaussian noise of standard deviation ``PIXEL_NOISE`` (on [0, 1]). A
-*blank* frame of ``Q4D_data`` is pure white (255): the ball is hidden behind a
-white object.
+Two frames. Rendering is in the camera frame (x right, y down, z forward, metres): a
+ball at camera-frame centre c is ray-traced through K, each pixel of its bounding box
+casting ``SUPERSAMPLING`` x ``SUPERSAMPLING`` sub-pixel rays d = K⁻¹ (u, v, 1); the
+silhouette is the exact perspective projection of the sphere (centroid
+``common.camera.project(c)`` up to the < 1 px off-axis stretch, ``silhouette_ellipse``).
+The *labels* written to the positions files follow the course: u = 320 + 500 x / z but
+v = 240 - 500 y / z, i.e. the label's y points UP the image. ``label_to_camera`` (y
+negated, its own inverse) converts; every sampled position and the trajectory live in
+label coordinates and are converted just before rendering.
 
-The *volume* of the data sets: the ball centre projects inside ``U_RANGE`` x
-``V_RANGE`` pixels (the whole ball stays in view) at depth z in ``Z_RANGE``. That set
-is convex (linear constraints for z > 0). Training and test positions are drawn
-uniformly in (u, v, z) and back-projected. The 1000-frame trajectory follows the
-problem-2 process model from p0 = (0.5, 0, 5) at rest, with one rule that keeps it
-inside the volume: the process noise w_t ~ N(0, Q) of a step is redrawn (rejection
-sampling) whenever the *rest point* p + dt v / (1 - 0.8) (where the ball would come
-to rest if no further noise came) would leave the volume. Since every next
-position is a convex combination of the current position and the rest point,
-p_{t+1} = 0.8 p_t + 0.2 rest_t, the trajectory never leaves the volume; away from
-its walls the noise is exactly the model's.
+Shading (limb darkening, no light direction): a hit point whose normal makes the angle
+acos(mu) with the ray back to the camera gets colour ``BALL_COLOUR`` * mu **
+``LIMB_EXPONENT``, bright in the middle and black at the limb. A pixel is *clearly red*
+(``common.ball_stats.clearly_red``) when its red excess R - max(G, B) is at least
+``CLEARLY_RED_EXCESS`` = 128 of 255; the excess is linear in the mix with the white
+background, so anti-aliased edge pixels and the dark limb both fall below it.
+``LIMB_EXPONENT`` is tuned so that the clearly red area pi r² gives r = 90 / z px.
+Noise (``PIXEL_NOISE``) and thin white occluding stripes (``STRIPE_PROBABILITY``) are
+options of ``render_ball``, off by default (the course's images have neither).
 
-Each image has its own seed (``SEED``, data-set number, index), so the bytes do not
-depend on the number of worker processes, and reruns are byte-identical.
+Data sets (``dataset_layout``, the course's layout): Q4A training and test positions
+uniform in x, y in [-3, 3] m and z in [4, 9] m (label frame; some balls are partly or
+wholly out of view: the course's data are so). Q4B and Q4D share one 1000-step
+trajectory of the process model (``common.process``: A, Q) from p0 = (0.5, 0, 5) at rest
+(label frame), row 0 is t = 0, *never bent*: trajectory k of the seed sequence
+(``SEED``, ``SET_TRAJECTORY``, k), k = 0, 1, 2, ..., is the pure simulation, and the
+first k whose every frame has z in ``Z_RANGE`` and the whole ball in view
+(``trajectory_admissible``) is taken. Q4D's frames are Q4B's except
+``BLANK_FRAME_COUNT`` = 223 pure white ones in ``BLANK_RUN_COUNT`` = 33 runs of 1 to 14
+frames at seeded random, non-adjacent places, frame 0 visible
+(``planned_blank_frames``). No file says which frames are blank: ``blank_frames`` reads
+it from the images.
+
+Bytes are deterministic: every random draw comes from a fixed seed, each image is
+rendered on its own, independent of the number of worker processes.
 """
 
 from __future__ import annotations
 
+import ctypes
+import functools
+import os
+import signal
 import struct
+import sys
+import threading
+import time
 import zlib
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -44,38 +64,67 @@ from tqdm.auto import tqdm
 from common import process
 from common.camera import CX, CY, FOCAL, HEIGHT, WIDTH
 from common.checks import check_shape
-from common.io import atomic_path, keep_existing, save_npy
+from common.errors import BadInputError, MissingInputError
+from common.io import atomic_path, load_array, save_npy
 from common.paths import DATA_DIR
 
 #: Radius of the ball (m).
 BALL_RADIUS = 0.2
-#: Linear RGB albedo of the ball on [0, 1].
-BALL_COLOUR = np.array([0.9, 0.08, 0.06], dtype=np.float32)
-#: Unit vector from the surface towards the light (upper left, in front of the ball).
-LIGHT_DIRECTION = np.array([-0.45, -0.65, -0.6]) / np.linalg.norm([-0.45, -0.65, -0.6])
-AMBIENT, DIFFUSE, SPECULAR, SHININESS = 0.45, 0.55, 0.35, 30.0
-#: Standard deviation of the Gaussian pixel noise, on the [0, 1] intensity scale.
+#: RGB colour of the ball's centre on [0, 1] (seen head-on, mu = 1).
+BALL_COLOUR = np.array([0.92, 0.07, 0.05])
+#: Limb darkening: the shade at a surface point is mu ** LIMB_EXPONENT, mu the cosine
+#: between its normal and the ray back to the camera (tuned: clearly red radius 90 / z).
+LIMB_EXPONENT = 0.67
+#: The clearly red threshold on R - max(G, B) (of 255) that the tuning uses.
+CLEARLY_RED_EXCESS = 128
+#: Options (off by default): Gaussian pixel noise std on [0, 1], stripe probability and width.
 PIXEL_NOISE = 0.05
-#: Probability that a thin white stripe partially occludes the ball, and its width (px).
 STRIPE_PROBABILITY = 0.3
 STRIPE_WIDTH = (2.0, 7.0)
-#: The volume of ball centres: pixel ranges of the projected centre and depth (m).
-U_RANGE = (50.0, 590.0)
-V_RANGE = (50.0, 430.0)
-Z_RANGE = (3.5, 7.0)
+#: Q4A positions: uniform in this box of the label frame (m): x, y, z ranges.
+POSITION_RANGE = ((-3.0, 3.0), (-3.0, 3.0), (4.0, 9.0))
+#: Depth range (m) every frame of the trajectory must stay in.
+Z_RANGE = (4.0, 9.0)
+#: The label frame's y axis is the camera's times this sign (the course's labels point up).
+LABEL_Y_SIGN = -1.0
+#: x_0 of the trajectory in the label frame: p0 = (0.5, 0, 5) m at rest.
+INITIAL_LABEL_STATE = process.INITIAL_MEAN.copy()
 #: Sub-pixel rays per pixel along each axis (anti-aliasing).
 SUPERSAMPLING = 3
-#: zlib level of the PNGs (Huffman-only coding; see ``encode_png``).
-PNG_COMPRESS_LEVEL = 1
-#: Base seed of every data set.
+#: zlib level of the PNGs (clean images: runs of white compress to a few kB).
+PNG_COMPRESS_LEVEL = 6
+#: Base seed of every data set, and the data set numbers in the seeds.
 SEED = 2024
-#: Data set numbers in the per-image seed.
 SET_TRAIN, SET_TEST, SET_TRAJECTORY = 0, 1, 2
-#: Data set sizes (CONVENTIONS.md) and the fraction of blank frames in Q4D_data.
+#: Data set sizes (CONVENTIONS.md).
 TRAIN_SIZE, TEST_SIZE, TRAJECTORY_LENGTH = 1000, 100, 1000
-BLANK_PROBABILITY = 0.2
+#: Q4D's blank frames: this many, in this many runs, each of length in BLANK_RUN_LENGTHS.
+BLANK_FRAME_COUNT, BLANK_RUN_COUNT, BLANK_RUN_LENGTHS = 223, 33, (1, 14)
 #: Resolution (width, height) of the downsampled copies the detector reads.
 DETECTOR_SIZE = (160, 120)
+#: Where the downsampled copies live, under the data folder (out of the image folders).
+CACHE_FOLDER = ".cache"
+#: Fewer jobs than this are rendered in this process (a pool costs more than it saves).
+POOL_MIN_JOBS = 50
+#: How many seeds of the trajectory sequence are tried before giving up.
+MAX_TRAJECTORY_SEEDS = 100_000
+
+
+# ----------------------------------------------------------------------------- frames
+
+
+def label_to_camera(positions) -> np.ndarray:
+    """Camera-frame points (..., 3) (y down) of label-frame points (..., 3) (y up), metres.
+
+    The course's labels satisfy u = 320 + 500 x / z, v = 240 - 500 y / z: y is negated.
+    The map is its own inverse (``camera_to_label`` is the same function).
+    """
+    p = check_shape("positions", positions, (3,), allow_batch=True).copy()
+    p[..., 1] *= LABEL_Y_SIGN
+    return p
+
+
+camera_to_label = label_to_camera
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -84,7 +133,7 @@ DETECTOR_SIZE = (160, 120)
 def silhouette_ellipse(position) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The ball's image, an ellipse: (centre (..., 2) px, semi-major (...), semi-minor (...)).
 
-    For a centre c (..., 3) m at angle theta from the optical axis, subtending the
+    Camera-frame centre c (..., 3) m. At angle theta from the optical axis, subtending the
     half-angle alpha (sin alpha = r / |c|), the extreme rays of the radial plane meet
     the image at radial distances f tan(theta ∓ alpha) from the principal point, so
     the centre lies at f (tan(theta + alpha) + tan(theta - alpha)) / 2 along the radial
@@ -106,7 +155,7 @@ def silhouette_ellipse(position) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def apparent_radius(position) -> np.ndarray:
-    """Equivalent radius sqrt(a b) (px) of the ball's elliptic image, centres (..., 3) m.
+    """Equivalent radius sqrt(a b) (px) of the ball's elliptic image, camera-frame (..., 3) m.
 
     Its area is pi a b (``silhouette_ellipse``); on the optical axis it is f tan(alpha),
     close to f r / z, and off axis it grows about as 1 / sqrt(cos theta).
@@ -115,124 +164,233 @@ def apparent_radius(position) -> np.ndarray:
     return np.sqrt(major * minor)
 
 
-def in_volume(position) -> np.ndarray:
-    """Whether camera-frame points (..., 3) lie in the data sets' volume (bool (...))."""
-    p = check_shape("position", position, (3,), allow_batch=True)
-    z = p[..., 2]
-    u = FOCAL * p[..., 0] / np.where(z > 0, z, np.nan) + CX
-    v = FOCAL * p[..., 1] / np.where(z > 0, z, np.nan) + CY
+def image_extent(position) -> np.ndarray:
+    """Exact pixel extent (..., 4) = (u_min, u_max, v_min, v_max) of the sphere's image.
+
+    Camera-frame centres (..., 3) m, z > r. The extreme rays in the x–z (y–z) plane are
+    the tangents from the camera centre to the circle of radius r around (x, z)
+    ((y, z)): angles atan2(x, z) ± asin(r / |(x, z)|). Not clipped to the image.
+    """
+    c = check_shape("position", position, (3,), allow_batch=True)
+    out = []
+    for lateral, principal in ((c[..., 0], CX), (c[..., 1], CY)):
+        mid = np.arctan2(lateral, c[..., 2])
+        spread = np.arcsin(np.minimum(BALL_RADIUS / np.hypot(lateral, c[..., 2]), 1.0))
+        out += [FOCAL * np.tan(mid - spread) + principal, FOCAL * np.tan(mid + spread) + principal]
+    return np.stack(out, axis=-1)
+
+
+def projected_box(centre) -> tuple[float, float, float, float]:
+    """``image_extent`` of one camera-frame centre (3,) as a tuple (u_min, u_max, v_min, v_max)."""
+    return tuple(float(e) for e in image_extent(check_shape("centre", centre, (3,))))
+
+
+def in_view(position) -> np.ndarray:
+    """Whether the whole ball's image lies inside the 640 x 480 image (bool (...)).
+
+    Camera-frame centres (..., 3) m; the image spans [-0.5, 639.5] x [-0.5, 479.5] px
+    (pixel centres at integers). A ball behind or at the camera is not in view.
+    """
+    c = check_shape("position", position, (3,), allow_batch=True)
     with np.errstate(invalid="ignore"):
-        return ((z >= Z_RANGE[0]) & (z <= Z_RANGE[1]) & (u >= U_RANGE[0]) & (u <= U_RANGE[1])
-                & (v >= V_RANGE[0]) & (v <= V_RANGE[1]))
+        e = image_extent(np.where(c[..., 2:3] > BALL_RADIUS, c, np.nan))
+        return ((e[..., 0] >= -0.5) & (e[..., 1] <= WIDTH - 0.5)
+                & (e[..., 2] >= -0.5) & (e[..., 3] <= HEIGHT - 0.5))
+
+
+def in_volume(position) -> np.ndarray:
+    """Whether camera-frame centres (..., 3) have z in ``Z_RANGE`` and the whole ball in view."""
+    c = check_shape("position", position, (3,), allow_batch=True)
+    return (c[..., 2] >= Z_RANGE[0]) & (c[..., 2] <= Z_RANGE[1]) & in_view(c)
 
 
 def sample_positions(rng: np.random.Generator, count: int) -> np.ndarray:
-    """``count`` ball centres (count, 3) in metres, uniform in (u, v, z) over the volume."""
-    u = rng.uniform(*U_RANGE, count)
-    v = rng.uniform(*V_RANGE, count)
-    z = rng.uniform(*Z_RANGE, count)
-    return np.stack([(u - CX) * z / FOCAL, (v - CY) * z / FOCAL, z], axis=-1)
+    """``count`` label-frame ball centres (count, 3) m, uniform in ``POSITION_RANGE``.
 
-
-def sample_trajectory(rng: np.random.Generator, steps: int = TRAJECTORY_LENGTH,
-                      initial_state=process.INITIAL_MEAN, max_redraws: int = 10_000) -> np.ndarray:
-    """States (steps, 6) of the process model from ``initial_state``, kept in the volume.
-
-    Row 0 is t = 0. x_{t+1} = A x_t + w_t with w_t ~ N(0, Q), where a draw of w_t is
-    rejected and redrawn while the rest point p + dt v / (1 - damping) of x_{t+1}
-    leaves the volume (see the module docstring: then every position stays inside).
+    x, y in [-3, 3] m and z in [4, 9] m, drawn as x, y, z columns in that order
+    (``rng.uniform`` three times). Some balls are partly or wholly out of view.
     """
+    return np.stack([rng.uniform(lo, hi, count) for lo, hi in POSITION_RANGE], axis=-1)
+
+
+# ----------------------------------------------------------------------------- trajectory
+
+
+def simulate_trajectory(rng: np.random.Generator, steps: int = TRAJECTORY_LENGTH,
+                        initial_state=INITIAL_LABEL_STATE) -> np.ndarray:
+    """States (steps, 6) of the pure process model, row 0 = ``initial_state`` (t = 0).
+
+    x_t = A x_{t-1} + w_t for t = 1..steps-1, A = ``process.system_matrix()``, w_t =
+    (0, 0, 0, sqrt(q) n_t) with n_t the rows of ``rng.standard_normal((steps - 1, 3))`` and
+    q the velocity variance of ``process.process_noise_covariance()`` (0.05): w_t ~ N(0, Q).
+    Nothing is rejected or redrawn. Frame: that of ``initial_state`` (label frame here).
+    """
+    if steps < 1:
+        raise ValueError(f"steps: expected at least 1, got {steps}")
     A = process.system_matrix()
-    Q_sqrt = process.gaussian_sqrt(process.process_noise_covariance())
-    rest_gain = process.DT / (1.0 - process.VELOCITY_DAMPING)
+    q = np.diag(process.process_noise_covariance())[3:]
     states = np.empty((steps, 6))
     states[0] = check_shape("initial_state", initial_state, (6,))
-    if not in_volume(states[0, :3] + rest_gain * states[0, 3:]):
-        raise ValueError("initial_state: its rest point must lie in the volume")
+    noise = rng.standard_normal((steps - 1, 3)) * np.sqrt(q)
     for t in range(1, steps):
-        mean = A @ states[t - 1]
-        for _ in range(max_redraws):
-            candidate = mean + Q_sqrt @ rng.standard_normal(6)
-            if in_volume(candidate[:3] + rest_gain * candidate[3:]):
-                break
-        else:
-            raise RuntimeError(f"no admissible process noise at step {t}")
-        states[t] = candidate
+        states[t] = A @ states[t - 1]
+        states[t, 3:] += noise[t - 1]
     return states
+
+
+def trajectory_rng(index: int) -> np.random.Generator:
+    """Generator of trajectory ``index`` of the seed sequence (SEED, SET_TRAJECTORY, index)."""
+    return np.random.default_rng([SEED, SET_TRAJECTORY, index])
+
+
+def trajectory_admissible(label_states) -> bool:
+    """The acceptance rule for a whole trajectory (states (T, 6), label frame).
+
+    True when every frame has z in ``Z_RANGE`` and the whole ball in view (``in_volume`` of
+    its camera-frame position). Only whole trajectories are accepted or rejected.
+    """
+    states = check_shape("label_states", label_states, (None, 6))
+    return bool(in_volume(label_to_camera(states[:, :3])).all())
+
+
+@functools.lru_cache(maxsize=8)
+def _chosen_trajectory(steps: int) -> tuple[np.ndarray, int]:
+    for index in range(MAX_TRAJECTORY_SEEDS):
+        states = simulate_trajectory(trajectory_rng(index), steps)
+        if trajectory_admissible(states):
+            states.setflags(write=False)
+            return states, index
+    raise RuntimeError(f"no admissible trajectory among the first {MAX_TRAJECTORY_SEEDS} seeds")
+
+
+def sample_trajectory(steps: int = TRAJECTORY_LENGTH) -> tuple[np.ndarray, int]:
+    """(label-frame states (steps, 6), seed index k) of the Q4B / Q4D trajectory.
+
+    The first k = 0, 1, 2, ... whose pure process-model simulation
+    ``simulate_trajectory(trajectory_rng(k), steps)`` from p0 = (0.5, 0, 5) at rest is
+    ``trajectory_admissible`` (z in [4, 9] m and the whole ball in view in every frame).
+    """
+    states, index = _chosen_trajectory(int(steps))
+    return states.copy(), index
+
+
+# ----------------------------------------------------------------------------- blank frames
+
+
+def blank_run_lengths(rng: np.random.Generator, total: int = BLANK_FRAME_COUNT,
+                      runs: int = BLANK_RUN_COUNT, lengths=BLANK_RUN_LENGTHS,
+                      max_batches: int = 1000) -> np.ndarray:
+    """``runs`` integer run lengths (runs,) in [lengths[0], lengths[1]] summing to ``total``.
+
+    Rejection sampling: batches of 4096 rows of independent uniform lengths are drawn and
+    the first row that sums to ``total`` and reaches both the shortest and the longest
+    length (the course's runs span exactly 1 to 14) is returned.
+    """
+    lo, hi = int(lengths[0]), int(lengths[1])
+    if not (runs * lo <= total <= runs * hi and (runs >= 2 or lo == hi or runs * lo == total)):
+        raise ValueError(f"total: expected {runs} runs of {lo} to {hi} frames to sum to it, "
+                         f"got {total}")
+    for _ in range(max_batches):
+        draws = rng.integers(lo, hi + 1, size=(4096, runs))
+        good = (draws.sum(axis=1) == total)
+        if runs >= 2:
+            good &= (draws.min(axis=1) == lo) & (draws.max(axis=1) == hi)
+        if good.any():
+            return draws[np.argmax(good)]
+    raise RuntimeError(f"no run lengths found in {max_batches} batches")
+
+
+def planned_blank_frames(steps: int = TRAJECTORY_LENGTH) -> np.ndarray:
+    """Which frames (steps,) bool of Q4D_data are rendered blank (pure white).
+
+    ``BLANK_RUN_COUNT`` runs with ``blank_run_lengths`` (seed (SEED, SET_TRAJECTORY, -1) as
+    [SEED, SET_TRAJECTORY, 10**6]) summing to ``BLANK_FRAME_COUNT``, in that order, are
+    separated by visible gaps: frame 0 and at least one frame between two runs are visible,
+    and the 34 gaps (the last may be empty) are a uniformly random composition of the
+    visible frames (stars and bars). So there are exactly that many runs.
+    """
+    rng = np.random.default_rng([SEED, SET_TRAJECTORY, 10**6])
+    lengths = blank_run_lengths(rng)
+    runs = len(lengths)
+    visible = steps - int(lengths.sum())
+    spare = visible - runs  # each of the runs gaps before a run needs one visible frame
+    if spare < 0:
+        raise ValueError(f"steps: expected at least {runs + lengths.sum()}, got {steps}")
+    # Stars and bars: gaps g_0..g_runs >= 0 summing to `spare`, uniformly.
+    bars = np.sort(rng.choice(spare + runs, size=runs, replace=False))
+    gaps = np.diff(np.concatenate([[-1], bars, [spare + runs]])) - 1
+    blank = np.zeros(steps, dtype=bool)
+    t = 0
+    for gap, length in zip(gaps[:-1], lengths):
+        t += gap + 1
+        blank[t:t + length] = True
+        t += length
+    return blank
+
+
+def blank_runs(blank) -> list[tuple[int, int]]:
+    """(start, length) of each run of True in a bool array (N,), in order."""
+    b = np.concatenate([[False], np.asarray(blank, dtype=bool), [False]]).astype(np.int8)
+    edges = np.flatnonzero(np.diff(b))
+    return [(int(s), int(e - s)) for s, e in zip(edges[::2], edges[1::2])]
 
 
 # ----------------------------------------------------------------------------- rendering
 
 
-def projected_box(centre) -> tuple[float, float, float, float]:
-    """Exact pixel extent (u_min, u_max, v_min, v_max) of the sphere's image (unclipped).
-
-    The extreme rays in the x–z (y–z) plane are the tangents from the camera centre to
-    the circle of radius r around (x, z) ((y, z)): angles atan2(x, z) ± asin(r / |(x, z)|).
-    """
-    c = check_shape("centre", centre, (3,))
-    extents = []
-    for lateral, principal in ((c[0], CX), (c[1], CY)):
-        mid, spread = np.arctan2(lateral, c[2]), np.arcsin(BALL_RADIUS / np.hypot(lateral, c[2]))
-        extents += [FOCAL * np.tan(mid - spread) + principal,
-                    FOCAL * np.tan(mid + spread) + principal]
-    return tuple(extents)
-
-
 def _sphere_patch(centre: np.ndarray, u0: int, v0: int, width: int, height: int):
     """Shaded colour (h, w, 3) and coverage (h, w) of the ball over a pixel box.
 
-    The box's top-left pixel centre is (u0, v0). Coverage is the fraction of the
-    SUPERSAMPLING² sub-pixel rays hitting the sphere; the colour averages the hits.
-    A ray d = (dx, dy, 1) hits where |t d - c|² = r² has a root: (d·c)² >= |d|² (|c|² - r²).
+    Camera-frame centre (3,) m. The box's top-left pixel centre is (u0, v0). Coverage is
+    the fraction of the SUPERSAMPLING² sub-pixel rays hitting the sphere; the colour
+    averages the hits. A ray d = (dx, dy, 1) hits where |t d - c|² = r² has a root:
+    (d·c)² >= |d|² (|c|² - r²); the shade is BALL_COLOUR mu^LIMB_EXPONENT with
+    mu = n · (-d / |d|) at the nearest hit.
     """
     s = SUPERSAMPLING
     offsets = (np.arange(s) + 0.5) / s - 0.5
     dx = ((u0 + np.arange(width)[:, None] + offsets[None, :]).ravel() - CX) / FOCAL
     dy = ((v0 + np.arange(height)[:, None] + offsets[None, :]).ravel() - CY) / FOCAL
     k = centre @ centre - BALL_RADIUS**2
-    a = dy[:, None] ** 2 + (dx[None, :] ** 2 + 1.0)  # (h s, w s)
-    b = (centre[1] * dy)[:, None] + (centre[0] * dx + centre[2])[None, :]
+    a = dy[:, None] ** 2 + (dx[None, :] ** 2 + 1.0)  # (h s, w s) = |d|²
+    b = (centre[1] * dy)[:, None] + (centre[0] * dx + centre[2])[None, :]  # d · c
     disc = b**2 - a * k
     hit = disc >= 0
-    rows, cols = np.nonzero(hit)
-    d = np.stack([dx[cols], dy[rows], np.ones(len(rows))], axis=-1)  # hit rays only
-    a_hit = a[rows, cols]
-    t = (b[rows, cols] - np.sqrt(disc[rows, cols])) / a_hit
-    normal = (t[:, None] * d - centre) / BALL_RADIUS
-    half = LIGHT_DIRECTION - d / np.sqrt(a_hit)[:, None]
-    half /= np.linalg.norm(half, axis=-1, keepdims=True)
-    lambert = np.clip(normal @ LIGHT_DIRECTION, 0.0, None)
-    highlight = np.clip(np.einsum("ij,ij->i", normal, half), 0.0, None) ** SHININESS
-    shade = np.zeros(hit.shape + (3,))
-    shade[rows, cols] = np.clip(BALL_COLOUR * (AMBIENT + DIFFUSE * lambert)[:, None]
-                                + SPECULAR * highlight[:, None], 0.0, 1.0)
-    colour = shade.reshape(height, s, width, s, 3).sum(axis=(1, 3))
+    # n · (-d/|d|) = (d·c - t |d|²) / (r |d|) with t = (b - sqrt(disc)) / a: sqrt(disc) / (r |d|).
+    mu = np.where(hit, np.sqrt(np.clip(disc, 0.0, None) / a) / BALL_RADIUS, 0.0)
+    shade = np.clip(mu, 0.0, 1.0) ** LIMB_EXPONENT
+    colour = (shade.reshape(height, s, width, s).sum(axis=(1, 3))[..., None]
+              * BALL_COLOUR)
     coverage = hit.reshape(height, s, width, s).sum(axis=(1, 3)).astype(float)
     colour = colour / np.maximum(coverage, 1.0)[..., None]
     return colour, coverage / s**2
 
 
-def render_ball(position, rng: np.random.Generator, *, noise: float = PIXEL_NOISE,
-                stripe_probability: float = STRIPE_PROBABILITY) -> np.ndarray:
-    """Render the ball centred at camera-frame ``position`` (3,) m: uint8 RGB (480, 640, 3).
+def render_ball(position, rng: np.random.Generator | None = None, *, noise: float = 0.0,
+                stripe_probability: float = 0.0) -> np.ndarray:
+    """Render the ball centred at CAMERA-frame ``position`` (3,) m: uint8 RGB (480, 640, 3).
 
-    White background, shaded red ball seen through K, then (with ``rng``) an optional
-    thin white occluding stripe across the ball and Gaussian pixel noise of std
-    ``noise`` on [0, 1]. Parts of the ball outside the image are cut off.
+    The default is the course's look: white (255, 255, 255) background, limb-darkened red
+    ball seen through K, nothing else, and no random draw (``rng`` unused). Options, each
+    drawing from ``rng``: a thin white occluding stripe across the ball with probability
+    ``stripe_probability`` and Gaussian pixel noise of std ``noise`` on [0, 1]
+    (``PIXEL_NOISE``, ``STRIPE_PROBABILITY`` are the old defaults). Parts of the ball
+    outside the image are cut off. For a label-frame position use ``label_to_camera``.
     """
     c = check_shape("position", position, (3,))
-    if c[2] <= BALL_RADIUS:
-        raise ValueError(f"position: expected the ball in front of the camera, got z = {c[2]}")
-    image = np.ones((HEIGHT, WIDTH, 3), dtype=np.float32)
-    u_c, v_c = FOCAL * c[0] / c[2] + CX, FOCAL * c[1] / c[2] + CY
+    if not np.isfinite(c).all() or c[2] <= BALL_RADIUS:
+        raise ValueError(f"position: expected a finite point with z > {BALL_RADIUS}, got {c}")
+    if (noise > 0 or stripe_probability > 0) and rng is None:
+        raise ValueError("rng: expected a numpy Generator when noise or stripes are on, got None")
+    image = np.ones((HEIGHT, WIDTH, 3), dtype=np.float64)
     u_lo, u_hi, v_lo, v_hi = projected_box(c)
     u0, u1 = max(int(np.floor(u_lo)) - 1, 0), min(int(np.ceil(u_hi)) + 1, WIDTH - 1)
     v0, v1 = max(int(np.floor(v_lo)) - 1, 0), min(int(np.ceil(v_hi)) + 1, HEIGHT - 1)
-    draw_stripe = rng.random() < stripe_probability
+    draw_stripe = stripe_probability > 0 and rng.random() < stripe_probability
     if u1 >= u0 and v1 >= v0:
         colour, coverage = _sphere_patch(c, u0, v0, u1 - u0 + 1, v1 - v0 + 1)
         if draw_stripe:
+            u_c, v_c = FOCAL * c[0] / c[2] + CX, FOCAL * c[1] / c[2] + CY
             radius_px = apparent_radius(c)
             angle = rng.uniform(0.0, np.pi)
             offset = rng.uniform(-radius_px, radius_px)
@@ -243,8 +401,13 @@ def render_ball(position, rng: np.random.Generator, *, noise: float = PIXEL_NOIS
         patch = image[v0:v1 + 1, u0:u1 + 1]
         patch[:] = (1.0 - coverage[..., None]) + coverage[..., None] * colour
     if noise > 0:
-        image += noise * rng.standard_normal(image.shape, dtype=np.float32)
+        image += noise * rng.standard_normal(image.shape)
     return to_uint8(image)
+
+
+def render_label(position, rng: np.random.Generator | None = None, **options) -> np.ndarray:
+    """``render_ball`` of a LABEL-frame position (3,) m (y up, as in the positions files)."""
+    return render_ball(label_to_camera(position), rng, **options)
 
 
 def to_uint8(image: np.ndarray) -> np.ndarray:
@@ -257,11 +420,25 @@ def blank_image() -> np.ndarray:
     return np.full((HEIGHT, WIDTH, 3), 255, dtype=np.uint8)
 
 
+def is_blank(image) -> bool:
+    """Whether an RGB image (H, W, 3) (any size, e.g. a downsampled copy) is pure white.
+
+    True iff every value is 255 (uint8) or 1.0 (a float image on [0, 1] is refused: pass
+    uint8). Raises ``ValueError`` for another shape or dtype.
+    """
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[-1] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"image: expected uint8 (H, W, 3), got {image.dtype} {image.shape}")
+    return bool(image.size) and bool((image == 255).all())
+
+
 def downsample(image: np.ndarray, size: tuple[int, int] = DETECTOR_SIZE) -> np.ndarray:
     """Box-average a uint8 image (480, 640, 3) to (height, width, 3) uint8 (PIL ``reduce``).
 
     ``size`` = (width, height) must divide 640 x 480 by the same integer factor; each
-    output pixel is the rounded mean of a factor x factor block.
+    output pixel is the rounded mean of a factor x factor block. A pure white image gives
+    an all-255 copy, but so does any block whose mean rounds to 255 (>= 254.5): an all-255
+    copy only makes a frame a candidate, ``blank_frames`` confirms it on the PNG.
     """
     width, height = size
     factor = WIDTH // width
@@ -276,20 +453,19 @@ def image_seed(set_number: int, index: int) -> np.random.Generator:
     return np.random.default_rng([SEED, set_number, index])
 
 
-def encode_png(image: np.ndarray) -> bytes:
-    """PNG bytes of a uint8 RGB image (H, W, 3): filter type None, zlib Huffman-only.
+def encode_png(image: np.ndarray, level: int = PNG_COMPRESS_LEVEL) -> bytes:
+    """PNG bytes of a uint8 RGB image (H, W, 3): filter type None, zlib at ``level``.
 
-    Pixel noise makes PNG's prediction filters and LZ77 matching useless, so this
-    minimal encoder (IHDR, one IDAT, IEND; PNG spec, ISO/IEC 15948) is both smaller
-    and about three times faster than PIL's default, and its bytes are deterministic.
+    A minimal encoder (IHDR, one IDAT, IEND; PNG spec, ISO/IEC 15948): its bytes depend
+    only on the pixels and zlib, not on PIL's version. On the clean white background the
+    rows compress to a few kB.
     """
     image = np.ascontiguousarray(image, dtype=np.uint8)
     height, width = image.shape[:2]
     check_shape("image", image, (height, width, 3))
     raw = np.zeros((height, 1 + 3 * width), dtype=np.uint8)  # leading 0: filter None
     raw[:, 1:] = image.reshape(height, -1)
-    compressor = zlib.compressobj(PNG_COMPRESS_LEVEL, zlib.DEFLATED, 15, 9, zlib.Z_HUFFMAN_ONLY)
-    data = compressor.compress(raw.tobytes()) + compressor.flush()
+    data = zlib.compress(raw.tobytes(), level)
 
     def chunk(tag: bytes, payload: bytes) -> bytes:
         crc = zlib.crc32(tag + payload) & 0xFFFFFFFF
@@ -312,110 +488,348 @@ def read_png(path: Path) -> np.ndarray:
         return np.asarray(img.convert("RGB"))
 
 
-# ----------------------------------------------------------------------------- data sets
+def png_is_sound(path: Path) -> bool:
+    """Whether ``path`` is a complete, uncorrupted 640 x 480 PNG (PIL ``verify``: every
+    chunk's CRC through IEND, without decoding the pixels; a truncated file fails)."""
+    try:
+        with Image.open(path) as img:
+            if img.format != "PNG" or img.size != (WIDTH, HEIGHT):
+                return False
+            img.verify()
+        return True
+    except Exception:  # PIL raises many kinds (SyntaxError, OSError, struct.error, ...)
+        return False
 
 
-def _render_job(job):
-    """Worker: render (or blank, or copy) one frame, write it, return its downsampled copy."""
-    path, position, set_number, index, blank, source = job
-    if source is not None and not blank:
-        # Jobs exist only for missing files or under --force, so replacing is intended.
-        with atomic_path(Path(path), force=True) as tmp:
-            Path(tmp).write_bytes(Path(source).read_bytes())
-        return downsample(read_png(Path(path)))
-    image = blank_image() if blank else render_ball(position, image_seed(set_number, index))
-    write_png(Path(path), image, force=True)
-    return downsample(image)
-
-
-def _run_jobs(jobs, description: str, workers: int) -> np.ndarray:
-    """Render ``jobs`` (in order) with ``workers`` processes; stack the small copies."""
-    if workers > 1 and len(jobs) > 50:
-        with ProcessPoolExecutor(workers) as pool:
-            small = list(tqdm(pool.map(_render_job, jobs, chunksize=16), total=len(jobs),
-                              desc=description, unit="img"))
-    else:
-        small = [_render_job(job) for job in tqdm(jobs, desc=description, unit="img")]
-    return np.stack(small)
+# ----------------------------------------------------------------------------- layout
 
 
 def cache_path(folder: Path, name: str, size: tuple[int, int] = DETECTOR_SIZE) -> Path:
-    """Path of the downsampled uint8 copy (N, h, w, 3) of a folder's images."""
-    return Path(folder) / f"cache_{name}_{size[0]}x{size[1]}.npy"
+    """Path of the downsampled uint8 copy (N, h, w, 3) of data set ``name``.
+
+    ``folder`` is the data set's folder under the data folder (data/Q4A_data,
+    data/Q4B_data, data/Q4D_data); the copy lives beside those folders, in
+    data/.cache/<folder>_<name>_<w>x<h>.npy, never inside an image folder.
+    """
+    folder = Path(folder)
+    return folder.parent / CACHE_FOLDER / f"{folder.name}_{name}_{size[0]}x{size[1]}.npy"
+
+
+def _folders(data_dir: Path) -> dict:
+    """name -> (data-set folder, image folder, image name pattern, count)."""
+    a, b, d = data_dir / "Q4A_data", data_dir / "Q4B_data", data_dir / "Q4D_data"
+    return {"train": (a, a / "training_set", "img_{:03d}_train.png", TRAIN_SIZE),
+            "test": (a, a / "testing_set", "img_{:03d}_test.png", TEST_SIZE),
+            "B": (b, b, "img_{:03d}.png", TRAJECTORY_LENGTH),
+            "D": (d, d, "img_{:03d}.png", TRAJECTORY_LENGTH)}
+
+
+#: The positions file of each data set, inside its image folder (the course's layout).
+POSITIONS_NAMES = {"train": "Q4A_positions_train.npy", "test": "Q4A_positions_test.npy",
+                   "B": "Q4B_positions_gt.npy", "D": "Q4D_positions_gt.npy"}
+
+
+def old_layout(data_dir: Path = DATA_DIR) -> dict:
+    """Files of the project's OLD layout: {"positions": {name: path}, "caches": {name: path},
+    "blank": path}. Q4A's positions were one level above the image folders, every cache
+    sat in the data-set folder and Q4D_data held Q4D_blank.npy (the blank mask)."""
+    data_dir = Path(data_dir)
+    folders = _folders(data_dir)
+    positions = {name: folders[name][0] / POSITIONS_NAMES[name] for name in ("train", "test")}
+    caches = {name: folder / f"cache_{name}_{DETECTOR_SIZE[0]}x{DETECTOR_SIZE[1]}.npy"
+              for name, (folder, *_) in folders.items()}
+    return {"positions": positions, "caches": caches, "blank": blank_mask_path(data_dir)}
 
 
 def dataset_layout(data_dir: Path = DATA_DIR) -> dict:
     """The files of problem 4 (CONVENTIONS.md): name -> (image paths, positions path, cache).
 
-    Names: "train", "test" (Q4A_data), "B" (Q4B_data), "D" (Q4D_data).
+    Names: "train", "test" (Q4A_data/training_set, testing_set), "B" (Q4B_data), "D"
+    (Q4D_data). Positions files are inside the image folders, as in the course
+    (Q4A_data/training_set/Q4A_positions_train.npy, ...); positions are in the LABEL frame
+    (u = 320 + 500 x / z, v = 240 - 500 y / z). The old layout is still read: where only
+    its positions file or cache exists (``old_layout``), that path is returned instead;
+    ``pset4 data`` moves them (``migrate_old_layout``).
     """
     data_dir = Path(data_dir)
-    a, b, d = data_dir / "Q4A_data", data_dir / "Q4B_data", data_dir / "Q4D_data"
-    return {
-        "train": ([a / "training_set" / f"img_{i:03d}_train.png" for i in range(TRAIN_SIZE)],
-                  a / "Q4A_positions_train.npy", cache_path(a, "train")),
-        "test": ([a / "testing_set" / f"img_{i:03d}_test.png" for i in range(TEST_SIZE)],
-                 a / "Q4A_positions_test.npy", cache_path(a, "test")),
-        "B": ([b / f"img_{i:03d}.png" for i in range(TRAJECTORY_LENGTH)],
-              b / "Q4B_positions_gt.npy", cache_path(b, "B")),
-        "D": ([d / f"img_{i:03d}.png" for i in range(TRAJECTORY_LENGTH)],
-              d / "Q4D_positions_gt.npy", cache_path(d, "D")),
-    }
-
-
-def blank_frames(steps: int = TRAJECTORY_LENGTH) -> np.ndarray:
-    """Which frames (steps,) of Q4D_data are blank: Bernoulli(BLANK_PROBABILITY); t = 0 never."""
-    blank = np.random.default_rng([SEED, SET_TRAJECTORY, 10**6]).random(steps) < BLANK_PROBABILITY
-    blank[0] = False
-    return blank
+    old = old_layout(data_dir)
+    layout = {}
+    for name, (folder, images, pattern, count) in _folders(data_dir).items():
+        positions = images / POSITIONS_NAMES[name]
+        if not positions.exists() and name in old["positions"] and old["positions"][name].exists():
+            positions = old["positions"][name]
+        cache = cache_path(folder, name)
+        if not cache.exists() and old["caches"][name].exists():
+            cache = old["caches"][name]
+        layout[name] = ([images / pattern.format(i) for i in range(count)], positions, cache)
+    return layout
 
 
 def blank_mask_path(data_dir: Path = DATA_DIR) -> Path:
-    """Where the known blank-frame mask (1000,) bool of Q4D_data is stored."""
+    """Where the OLD layout kept its blank-frame mask (no longer written: ``blank_frames``)."""
     return Path(data_dir) / "Q4D_data" / "Q4D_blank.npy"
 
 
+def migrate_old_layout(data_dir: Path = DATA_DIR) -> list[str]:
+    """Move an old-layout data folder to the course's layout, without re-rendering.
+
+    Q4A's positions files move into their image folders (when the course's path is
+    free; an identical duplicate of the old one is removed, a differing one left alone),
+    old caches move to data/.cache (or are removed when a new one exists), and the old
+    blank mask Q4D_blank.npy is removed (our own file; blank frames are read from the
+    images). Returns one line per change. Nothing of the course's layout is overwritten.
+    """
+    data_dir = Path(data_dir)
+    old = old_layout(data_dir)
+    done = []
+    for name, source in old["positions"].items():
+        target = _folders(data_dir)[name][1] / POSITIONS_NAMES[name]
+        if not source.exists():
+            continue
+        if not target.exists():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(source, target)
+            done.append(f"moved {source} -> {target} (the course's layout)")
+        elif np.array_equal(np.load(source), np.load(target)):
+            source.unlink()
+            done.append(f"removed {source} (a copy of {target})")
+        else:
+            done.append(f"left {source}: it differs from {target}, which is used")
+    for name, source in old["caches"].items():
+        if not source.exists():
+            continue
+        target = cache_path(_folders(data_dir)[name][0], name)
+        if target.exists():
+            source.unlink()
+        else:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(source, target)
+        done.append(f"moved the cache {source.name} out of the image folders ({target.parent})")
+    if old["blank"].exists():
+        old["blank"].unlink()
+        done.append(f"removed {old['blank']}: blank frames are read from the images now")
+    return done
+
+
+def _valid_cache(paths, cache: Path, size=DETECTOR_SIZE) -> np.ndarray | None:
+    """The cache's images (N, h, w, 3) uint8 when it exists, holds one copy per image in
+    ``paths`` and is no older than any of them; else None."""
+    try:
+        cache = Path(cache)
+        if not cache.exists():
+            return None
+        newest = max(Path(p).stat().st_mtime for p in paths)
+        if cache.stat().st_mtime < newest:
+            return None
+        small = np.load(cache, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError, EOFError):
+        return None
+    if small.dtype != np.uint8 or small.shape != (len(paths), size[1], size[0], 3):
+        return None
+    return small
+
+
+def _read_checked(path: Path) -> np.ndarray:
+    """``read_png`` turning a missing or unreadable file into a user error naming ``pset4 data``."""
+    if not Path(path).exists():
+        raise MissingInputError("image is missing", path=path, command="pset4 data")
+    try:
+        image = read_png(path)
+    except Exception as error:  # PIL: OSError, SyntaxError, ValueError, ...
+        raise BadInputError(f"not a readable PNG ({error})", path=path,
+                            command="pset4 data") from None
+    if image.shape != (HEIGHT, WIDTH, 3):
+        raise BadInputError(f"expected a {WIDTH} x {HEIGHT} RGB image, got shape {image.shape}",
+                            path=path, command="pset4 data")
+    return image
+
+
+def blank_frames(data_dir: Path = DATA_DIR) -> np.ndarray:
+    """Which frames (1000,) bool of Q4D_data are pure white, read from the images.
+
+    A frame is blank when its PNG is all 255 (``is_blank``). With a valid downsampled
+    cache (``dataset_layout``; no older than any PNG) only frames whose copy is all 255
+    are decoded to confirm it; otherwise every PNG is read. Works on any course-format
+    Q4D_data. Raises ``MissingInputError`` / ``BadInputError`` naming ``pset4 data``
+    for a missing or unreadable image.
+    """
+    paths, _, cache = dataset_layout(data_dir)["D"]
+    missing = [p for p in paths if not p.exists()]
+    if missing:
+        raise MissingInputError(f"{len(missing)} of the {len(paths)} Q4D images are missing",
+                                path=missing[0], command="pset4 data")
+    small = _valid_cache(paths, cache)
+    candidates = (range(len(paths)) if small is None
+                  else np.flatnonzero((np.asarray(small) == 255).all(axis=(1, 2, 3))))
+    blank = np.zeros(len(paths), dtype=bool)
+    for i in candidates:
+        blank[i] = is_blank(_read_checked(paths[i]))
+    return blank
+
+
+# ----------------------------------------------------------------------------- data sets
+
+
+def expected_positions() -> dict:
+    """The label-frame positions (N, 3) float64 this version renders: name -> array.
+
+    "train", "test": ``sample_positions`` from seeds (SEED, SET_TRAIN), (SEED, SET_TEST);
+    "B" and "D": the positions of ``sample_trajectory()`` (the same array).
+    """
+    trajectory = sample_trajectory(TRAJECTORY_LENGTH)[0][:, :3]
+    return {"train": sample_positions(np.random.default_rng([SEED, SET_TRAIN]), TRAIN_SIZE),
+            "test": sample_positions(np.random.default_rng([SEED, SET_TEST]), TEST_SIZE),
+            "B": trajectory, "D": trajectory.copy()}
+
+
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def _watch_parent(parent_pid: int, period: float = 0.5) -> None:
+    while True:
+        time.sleep(period)
+        if os.getppid() != parent_pid:
+            os._exit(1)
+
+
+def _exit_with_parent(parent_pid: int) -> None:
+    """Pool initializer: the worker dies with the process that started it (even on kill -9).
+
+    Linux: prctl(PR_SET_PDEATHSIG, SIGKILL) through ctypes. Then, everywhere, a check of
+    os.getppid() (the parent may have died before the prctl); where prctl is missing a
+    daemon thread repeats that check every 0.5 s.
+    """
+    armed = False
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            armed = libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
+        except (OSError, AttributeError):
+            armed = False
+    if os.getppid() != parent_pid:
+        os._exit(1)
+    if not armed:
+        threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
+
+
+def _render_job(job):
+    """Worker: render (or blank, or copy) one frame, write it, return its downsampled copy.
+
+    ``job`` = (path, camera-frame position (3,) m, blank, source PNG to copy or None).
+    Jobs exist only for missing or broken images or under --force: replacing is intended.
+    """
+    path, position, blank, source = job
+    if source is not None and not blank:
+        data = Path(source).read_bytes()
+        with atomic_path(Path(path), force=True) as tmp:
+            Path(tmp).write_bytes(data)
+        return downsample(read_png(Path(path)))
+    image = blank_image() if blank else render_ball(position)
+    write_png(Path(path), image, force=True)
+    return downsample(image)
+
+
+def _run_jobs(jobs, description: str, workers: int) -> list:
+    """Render ``jobs`` (in order) with ``workers`` processes; their small copies, in order.
+
+    Workers exit with this process (``_exit_with_parent``), also when it is killed -9.
+    """
+    if workers > 1 and len(jobs) >= POOL_MIN_JOBS:
+        with ProcessPoolExecutor(workers, initializer=_exit_with_parent,
+                                 initargs=(os.getpid(),)) as pool:
+            return list(tqdm(pool.map(_render_job, jobs, chunksize=16), total=len(jobs),
+                             desc=description, unit="img"))
+    return [_render_job(job) for job in tqdm(jobs, desc=description, unit="img")]
+
+
+def _not_ours(name: str, folder: Path, what: str, path: Path, count: int, missing: bool):
+    error = MissingInputError if missing else BadInputError
+    return error(f"{count} {what} image(s) of {name} ({folder}); this data set was not made by "
+                 "this version of `pset4 data` (its positions differ), so they are not "
+                 "re-rendered alone: restore them, or re-render every data set, replacing "
+                 "these files", path=path, command="pset4 data --force")
+
+
+def _images_are_ours(paths, positions, blank) -> bool:
+    """Whether the first existing image of ``paths`` is what this version renders there
+    (label-frame ``positions`` (N, 3), ``blank`` (N,) bool); True when none exists."""
+    for path, position, white in zip(paths, positions, blank):
+        if Path(path).exists():
+            try:
+                image = read_png(path)
+            except Exception:
+                return False
+            return np.array_equal(image, blank_image() if white
+                                  else render_ball(label_to_camera(position)))
+    return True
+
+
 def generate_datasets(force: bool = False, data_dir: Path = DATA_DIR,
-                      workers: int | None = None) -> None:
+                      workers: int | None = None) -> dict:
     """Render Q4A_data (train, test), Q4B_data and Q4D_data under ``data_dir``.
 
-    A data set whose positions file and images all exist is kept unless ``force``.
-    Writes, besides CONVENTIONS.md's files, the downsampled caches (``cache_path``)
-    and Q4D_data/Q4D_blank.npy (the blank-frame mask, for the rejection's scores).
-    ``workers``: rendering processes, by default the free cores (``free_cpu_threads``).
+    Course layout (``dataset_layout``); an old-layout folder is migrated first without
+    re-rendering (``migrate_old_layout``). Without ``force`` a complete data set is kept
+    whoever made it: its images are verified (``png_is_sound``, cheap) and a missing or
+    broken image is re-rendered when the set is ours (its positions file equals
+    ``expected_positions``: the renders are deterministic) and refused with a
+    ``UserError`` otherwise; a positions file is never overwritten. The downsampled copies
+    go to data/.cache (``cache_path``), rewritten when stale. ``workers``: rendering
+    processes, by default the free cores (the bytes do not depend on it).
+    Returns name -> {"rendered": n, "broken": n, "kept": n}.
     """
+    data_dir = Path(data_dir)
+    for line in migrate_old_layout(data_dir):
+        print(f"  {line}", flush=True)
     if workers is None:
         from common.device import free_cpu_threads
 
-        workers = free_cpu_threads()  # the images are the same for any number of workers
+        workers = free_cpu_threads()
     layout = dataset_layout(data_dir)
-    positions = {
-        "train": sample_positions(np.random.default_rng([SEED, SET_TRAIN]), TRAIN_SIZE),
-        "test": sample_positions(np.random.default_rng([SEED, SET_TEST]), TEST_SIZE),
-    }
-    trajectory = sample_trajectory(np.random.default_rng([SEED, SET_TRAJECTORY]))[:, :3]
-    positions["B"] = positions["D"] = trajectory
-    blank = blank_frames()
-    set_numbers = {"train": SET_TRAIN, "test": SET_TEST, "B": SET_TRAJECTORY, "D": SET_TRAJECTORY}
+    expected = expected_positions()
+    planned_blank = planned_blank_frames(TRAJECTORY_LENGTH)
+    copy_from_b = False
+    summary = {}
     for name, (paths, positions_path, cache) in layout.items():
-        todo = [i for i, p in enumerate(paths) if force or not p.exists()]
-        if not todo and cache.exists() and keep_existing(positions_path, force):
-            continue
-        if len(todo) < len(paths):
-            print(f"  {positions_path.parent.name} ({name}): keeping {len(paths) - len(todo)} "
-                  "existing images (pass --force to re-render them)", flush=True)
-        is_blank = blank if name == "D" else np.zeros(len(paths), dtype=bool)
-        # Q4D's visible frames are Q4B's (the same seeds give the same bytes): copy them.
-        sources = layout["B"][0] if name == "D" else [None] * len(paths)
-        jobs = [(str(paths[i]), positions[name][i], set_numbers[name], i, bool(is_blank[i]),
-                 None if sources[i] is None or not sources[i].exists() else str(sources[i]))
-                for i in todo]
-        rendered = dict(zip(todo, _run_jobs(jobs, f"rendering {positions_path.parent.name} "
-                                                  f"({name})", workers))) if todo else {}
-        small = np.stack([rendered[i] if i in rendered else downsample(read_png(paths[i]))
-                          for i in range(len(paths))])
-        save_npy(cache, small, force=True)  # derived from the images: always refreshed
-        if name == "D" and not keep_existing(blank_mask_path(data_dir), force):
-            save_npy(blank_mask_path(data_dir), blank, force=True)
-        if not keep_existing(positions_path, force):
-            save_npy(positions_path, positions[name].astype(np.float64), force=True)
+        folder = paths[0].parent
+        blank = planned_blank if name == "D" else np.zeros(len(paths), dtype=bool)
+        missing = [i for i, p in enumerate(paths) if not p.exists()]
+        if force:
+            ours, todo, broken = True, list(range(len(paths))), []
+        else:
+            if positions_path.exists():
+                labels = load_array(positions_path, (len(paths), 3), command="pset4 data --force",
+                                    what="positions file")
+                ours = np.array_equal(labels, expected[name])
+            else:
+                ours = _images_are_ours(paths, expected[name], blank)
+            broken = [i for i, p in enumerate(paths) if p.exists() and not png_is_sound(p)]
+            if not ours and missing:
+                raise _not_ours(name, folder, "missing", paths[missing[0]], len(missing), True)
+            if not ours and broken:
+                raise _not_ours(name, folder, "broken", paths[broken[0]], len(broken), False)
+            todo = sorted(missing + broken)
+        if broken:
+            print(f"  {folder}: {len(broken)} broken image(s) (first {paths[broken[0]].name}, "
+                  "PIL verify failed): re-rendering them (the renders are deterministic)",
+                  flush=True)
+        if todo and len(todo) < len(paths):
+            print(f"  {folder} ({name}): keeping {len(paths) - len(todo)} existing images "
+                  "(pass --force to re-render them)", flush=True)
+        sources = layout["B"][0] if name == "D" and copy_from_b else [None] * len(paths)
+        jobs = [(str(paths[i]), label_to_camera(expected[name][i]), bool(blank[i]),
+                 None if sources[i] is None else str(sources[i])) for i in todo]
+        rendered = dict(zip(todo, _run_jobs(jobs, f"rendering {folder.name} ({name})", workers)
+                            if jobs else []))
+        if rendered or _valid_cache(paths, cache) is None:
+            small = np.stack([rendered[i] if i in rendered else downsample(_read_checked(p))
+                              for i, p in enumerate(paths)])
+            save_npy(cache_path(_folders(data_dir)[name][0], name), small, force=True)
+        course_positions = _folders(data_dir)[name][1] / POSITIONS_NAMES[name]
+        if force or not positions_path.exists():
+            save_npy(course_positions, expected[name].astype(np.float64), force=True)
+        if name == "B":
+            copy_from_b = ours
+        summary[name] = {"rendered": len(rendered), "broken": len(broken),
+                         "kept": len(paths) - len(rendered)}
+    return summary

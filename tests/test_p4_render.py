@@ -1,42 +1,81 @@
-"""Problem 4 renderer: geometry against independent references (skimage region moments, K)."""
+"""Problem 4 renderer: geometry against independent references (skimage, an analytic disc, K),
+the course's measured statistics, the label convention, the ranges, the trajectory (the
+process model, checked by its residuals against chi-square bounds) and the blank runs."""
 
 from __future__ import annotations
 
 import io
+import itertools
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from PIL import Image
+from scipy import stats
+from skimage.draw import disk
 from skimage.measure import label, regionprops
 
 from common import process
 from common.ball_render import (
     BALL_RADIUS,
     apparent_radius,
+    blank_image,
+    blank_run_lengths,
+    blank_runs,
+    downsample,
     encode_png,
+    image_extent,
     image_seed,
-    in_volume,
+    in_view,
+    is_blank,
+    label_to_camera,
+    planned_blank_frames,
+    png_is_sound,
     render_ball,
+    render_label,
     sample_positions,
     sample_trajectory,
     silhouette_ellipse,
+    simulate_trajectory,
+    trajectory_admissible,
+    trajectory_rng,
 )
 from common.camera import FOCAL, project
 
-POSITIONS = sample_positions(np.random.default_rng(11), 8)
+
+def in_view_positions(rng: np.random.Generator, count: int, z=(4.0, 9.0)) -> np.ndarray:
+    """Camera-frame centres (count, 3) whose ball is well inside the image."""
+    zs = rng.uniform(*z, count)
+    return np.stack([rng.uniform(-0.5, 0.5, count) * zs, rng.uniform(-0.4, 0.4, count) * zs, zs],
+                    axis=-1)
+
+
+POSITIONS = in_view_positions(np.random.default_rng(11), 8)
 
 
 def ball_region(image: np.ndarray):
-    """The largest non-white region of a noise-free render (skimage regionprops)."""
-    mask = image[..., 1] < 128  # the ball's green channel is ~0.05-0.4, the background 1
-    regions = regionprops(label(mask))
+    """The largest non-white region of a render: green < 128 is coverage above about 1/2."""
+    regions = regionprops(label(image[..., 1] < 128))
     return max(regions, key=lambda r: r.area)
+
+
+def clearly_red_radius(image: np.ndarray) -> float:
+    """sqrt(area / pi) of the pixels whose red excess R - max(G, B) is at least 128."""
+    i = image.astype(int)
+    return float(np.sqrt(np.sum(i[..., 0] - np.maximum(i[..., 1], i[..., 2]) >= 128) / np.pi))
+
+
+def distinct_colours(image: np.ndarray) -> int:
+    return len(np.unique(image.reshape(-1, 3), axis=0))
+
+
+# ----------------------------------------------------------------------------- geometry
 
 
 @pytest.mark.parametrize("position", POSITIONS, ids=lambda p: f"z={p[2]:.2f}")
 def test_centroid_and_radius_follow_the_projection(position):
-    image = render_ball(position, image_seed(99, 0), noise=0.0, stripe_probability=0.0)
-    region = ball_region(image)
+    region = ball_region(render_ball(position))
     v, u = region.centroid
     assert np.hypot(*(np.array([u, v]) - project(position))) < 1.0
     radius = np.sqrt(region.area / np.pi)
@@ -45,42 +84,200 @@ def test_centroid_and_radius_follow_the_projection(position):
 
 
 def test_silhouette_ellipse_matches_the_region_moments():
-    position = np.array([1.6, -1.2, 3.8])  # far off axis: a visibly stretched ellipse
-    region = ball_region(render_ball(position, image_seed(99, 1), noise=0.0,
-                                     stripe_probability=0.0))
+    position = np.array([1.6, -1.2, 4.2])  # far off axis: a visibly stretched ellipse
+    region = ball_region(render_ball(position))
     centre, major, minor = silhouette_ellipse(position)
     assert region.axis_major_length / 2 == pytest.approx(major, rel=0.03)
     assert region.axis_minor_length / 2 == pytest.approx(minor, rel=0.03)
     assert np.hypot(*(np.array(region.centroid[::-1]) - centre)) < 0.5
 
 
-def test_same_seed_same_bytes_and_the_png_decodes():
-    a = encode_png(render_ball(POSITIONS[0], image_seed(0, 5)))
-    b = encode_png(render_ball(POSITIONS[0], image_seed(0, 5)))
-    c = encode_png(render_ball(POSITIONS[0], image_seed(0, 6)))
-    assert a == b and a != c
+@settings(max_examples=25, deadline=None)
+@given(st.floats(-0.5, 0.5), st.floats(-0.4, 0.4), st.floats(4.0, 9.0))
+def test_the_ball_lies_between_two_analytic_discs_and_the_rest_is_pure_white(sx, sy, z):
+    """Every non-white pixel lies in the disc of radius a + 1.5 about the ellipse's centre,
+    every pixel of the disc of radius b - 1.5 is ball (skimage.draw.disk), and all else
+    is exactly (255, 255, 255): no noise, no stripe."""
+    position = np.array([sx * z, sy * z, z])
+    image = render_ball(position)
+    (u, v), major, minor = silhouette_ellipse(position)
+    outer = np.zeros(image.shape[:2], bool)
+    outer[disk((v, u), major + 1.5, shape=outer.shape)] = True
+    inner = np.zeros_like(outer)
+    inner[disk((v, u), minor - 1.5, shape=inner.shape)] = True
+    non_white = (image != 255).any(axis=-1)
+    assert not (non_white & ~outer).any()
+    assert non_white[inner].all()
+    assert (image[~outer] == 255).all()
+
+
+def test_image_extent_brackets_the_silhouette_and_in_view_follows_it():
+    position = np.array([1.0, -0.5, 4.5])
+    u_lo, u_hi, v_lo, v_hi = image_extent(position)
+    ys, xs = np.nonzero((render_ball(position) != 255).any(axis=-1))
+    assert u_lo - 1 <= xs.min() and xs.max() <= u_hi + 1
+    assert v_lo - 1 <= ys.min() and ys.max() <= v_hi + 1
+    assert abs(xs.min() - u_lo) < 1.5 and abs(ys.max() - v_hi) < 1.5
+    # in_view: the whole extent inside [-0.5, 639.5] x [-0.5, 479.5].
+    z = 5.0
+    edge_x = (639.5 - 320) * z / FOCAL  # the centre on the right border: half the ball out
+    assert not in_view(np.array([edge_x, 0.0, z]))
+    assert in_view(np.array([edge_x - 0.3, 0.0, z]))
+    assert not in_view(np.array([0.0, 0.0, -5.0]))
+
+
+# ----------------------------------------------------------------------------- course facts
+
+
+def test_clearly_red_radius_is_about_90_over_depth():
+    positions = in_view_positions(np.random.default_rng(5), 24)
+    radius = np.array([clearly_red_radius(render_ball(p)) for p in positions])
+    inverse_depth = 1.0 / positions[:, 2]
+    k = np.sum(radius * inverse_depth) / np.sum(inverse_depth**2)  # least squares r = k / z
+    assert k == pytest.approx(90.0, abs=3.0)  # off axis the image stretches: k grows a little
+    assert np.max(np.abs(radius - k * inverse_depth)) < 1.5
+    # The geometric radius stays f r / z = 100 / z: the dark limb is the difference.
+    geometric = np.array([np.sqrt(ball_region(render_ball(p)).area / np.pi) for p in positions])
+    assert np.median(geometric * positions[:, 2]) == pytest.approx(100.0, rel=0.05)
+
+
+def test_about_200_distinct_colours_and_darker_toward_the_limb():
+    positions = in_view_positions(np.random.default_rng(6), 16)
+    counts = [distinct_colours(render_ball(p)) for p in positions]
+    assert 170 <= np.median(counts) <= 230
+    position = np.array([0.0, 0.0, 4.5])
+    image = render_ball(position).astype(float)
+    vv, uu = np.mgrid[:480, :640]
+    rho = np.hypot(uu - 320, vv - 240) / apparent_radius(position)
+    red = image[..., 0]
+    centre, ring = red[rho < 0.3].mean(), red[(rho > 0.8) & (rho < 0.9)].mean()
+    assert centre > 200 and ring < 0.85 * centre
+
+
+def test_label_convention_u_plus_v_minus():
+    """A label (x, y, z) shows the ball at u = 320 + 500 x / z, v = 240 - 500 y / z."""
+    label_position = np.array([1.0, 0.8, 6.0])
+    v, u = ball_region(render_label(label_position)).centroid
+    assert u == pytest.approx(320 + 500 * 1.0 / 6.0, abs=1.0)
+    assert v == pytest.approx(240 - 500 * 0.8 / 6.0, abs=1.0)
+    assert np.array_equal(label_to_camera(label_to_camera(label_position)), label_position)
+
+
+def test_training_positions_are_uniform_in_the_courses_box():
+    positions = sample_positions(np.random.default_rng(0), 5000)
+    for axis, (lo, hi) in enumerate([(-3, 3), (-3, 3), (4, 9)]):
+        column = positions[:, axis]
+        assert lo <= column.min() and column.max() <= hi
+        assert stats.kstest(column, "uniform", args=(lo, hi - lo)).pvalue > 1e-3
+    # Partly or wholly out of view, as in the course's data.
+    assert 0.05 < np.mean(~in_view(label_to_camera(positions))) < 0.3
+
+
+# ----------------------------------------------------------------------------- trajectory
+
+
+def reference_trajectory(seed_index: int, steps: int) -> np.ndarray:
+    """The documented recipe, written out: v <- 0.8 v + sqrt(0.05) n, p <- p + 0.1 v_old."""
+    noise = trajectory_rng(seed_index).standard_normal((steps - 1, 3)) * np.sqrt(0.05)
+    p, v = np.array([0.5, 0.0, 5.0]), np.zeros(3)
+    out = [np.concatenate([p, v])]
+    for n in noise:
+        p, v = p + 0.1 * v, 0.8 * v + n
+        out.append(np.concatenate([p, v]))
+    return np.array(out)
+
+
+def test_trajectory_is_the_pure_model_from_p0_and_the_first_admissible_seed():
+    states, index = sample_trajectory(1000)
+    assert np.array_equal(states[0], [0.5, 0.0, 5.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(states, reference_trajectory(index, 1000), atol=1e-9)
+    camera = label_to_camera(states[:, :3])
+    assert ((camera[:, 2] >= 4.0) & (camera[:, 2] <= 9.0)).all() and in_view(camera).all()
+    assert not any(trajectory_admissible(reference_trajectory(k, 1000)) for k in range(index))
+    assert np.ptp(states[:, :3], axis=0).min() > 1.0  # it moves in every axis
+
+
+def test_trajectory_residuals_have_the_models_covariance():
+    """w_t = x_t - A x_{t-1}: zero on the positions, N(0, 0.05 I3) and white on the velocity.
+
+    Chi-square bounds at total probability 1e-3 per statistic; a damping of 0.75 instead of
+    0.8 (or a redrawn noise that bends the model) would put the statistics outside them.
+    """
+    states, _ = sample_trajectory(1000)
+    A, Q = process.system_matrix(), process.process_noise_covariance()
+    w = states[1:] - states[:-1] @ A.T
+    np.testing.assert_allclose(w[:, :3], 0.0, atol=1e-12)
+    velocity, q, n = w[:, 3:], Q[3, 3], len(w)
+    lo, hi = stats.chi2.ppf([5e-4, 1 - 5e-4], n)
+    for axis in range(3):
+        assert lo < np.sum(velocity[:, axis] ** 2) / q < hi
+    for i, j in itertools.combinations(range(3), 2):
+        assert abs(np.sum(velocity[:, i] * velocity[:, j])) / (q * np.sqrt(n)) < 3.5
+    for axis in range(3):
+        lag1 = np.sum(velocity[1:, axis] * velocity[:-1, axis]) / (q * np.sqrt(n - 1))
+        assert abs(lag1) < 3.5
+    # The same statistic on a wrong model falls outside: the test can fail.
+    wrong = states[1:, 3:] - 0.6 * states[:-1, 3:]
+    assert not all(lo < np.sum(wrong[:, a] ** 2) / q < hi for a in range(3))
+
+
+def test_simulate_trajectory_is_deterministic_and_refuses_zero_steps():
+    a = simulate_trajectory(trajectory_rng(3), 50)
+    assert np.array_equal(a, simulate_trajectory(trajectory_rng(3), 50))
+    with pytest.raises(ValueError, match="steps"):
+        simulate_trajectory(trajectory_rng(3), 0)
+
+
+# ----------------------------------------------------------------------------- blank frames
+
+
+def test_blank_frames_come_in_33_runs_of_1_to_14_summing_to_223():
+    blank = planned_blank_frames(1000)
+    assert blank.dtype == bool and blank.shape == (1000,)
+    runs = [len(list(group)) for value, group in itertools.groupby(blank) if value]
+    assert len(runs) == 33 and sum(runs) == 223 and min(runs) == 1 and max(runs) == 14
+    assert not blank[0]
+    assert [length for _, length in blank_runs(blank)] == runs
+    assert np.array_equal(blank, planned_blank_frames(1000))
+
+
+def test_blank_run_lengths_refuse_an_impossible_total():
+    with pytest.raises(ValueError, match="total"):
+        blank_run_lengths(np.random.default_rng(0), total=500, runs=33, lengths=(1, 14))
+
+
+def test_is_blank_needs_every_pixel_white():
+    image = blank_image()
+    assert is_blank(image) and is_blank(downsample(image))
+    image[100, 200, 1] = 254
+    assert not is_blank(image)
+    with pytest.raises(ValueError, match="uint8"):
+        is_blank(np.ones((4, 4, 3)))
+
+
+# ----------------------------------------------------------------------------- bytes
+
+
+def test_same_input_same_bytes_and_the_png_decodes():
+    a = encode_png(render_ball(POSITIONS[0]))
+    assert a == encode_png(render_ball(POSITIONS[0])) != encode_png(render_ball(POSITIONS[1]))
     decoded = np.asarray(Image.open(io.BytesIO(a)).convert("RGB"))
-    assert decoded.shape == (480, 640, 3)
-    assert np.array_equal(decoded, render_ball(POSITIONS[0], image_seed(0, 5)))
+    assert np.array_equal(decoded, render_ball(POSITIONS[0]))
 
 
-def test_noise_and_stripes_corrupt_the_image():
-    clean = render_ball(POSITIONS[1], image_seed(1, 1), noise=0.0, stripe_probability=0.0)
-    striped = render_ball(POSITIONS[1], image_seed(1, 1), noise=0.0, stripe_probability=1.0)
-    noisy = render_ball(POSITIONS[1], image_seed(1, 1), stripe_probability=0.0)
+def test_png_is_sound_refuses_a_truncated_file(tmp_path):
+    path = tmp_path / "img.png"
+    path.write_bytes(encode_png(render_ball(POSITIONS[0])))
+    assert png_is_sound(path)
+    path.write_bytes(path.read_bytes()[:-30])
+    assert not png_is_sound(path)
+
+
+def test_noise_and_stripes_are_options_that_still_work():
+    clean = render_ball(POSITIONS[1])
+    striped = render_ball(POSITIONS[1], image_seed(1, 1), stripe_probability=1.0)
+    noisy = render_ball(POSITIONS[1], image_seed(1, 1), noise=0.05)
     assert ball_region(striped).area < ball_region(clean).area
     assert 5 < np.std(noisy[:50, :50].astype(float)) < 20  # clipped at white
-
-
-def test_trajectory_stays_in_the_volume_and_starts_at_p0():
-    states = sample_trajectory(np.random.default_rng(3), steps=1000)
-    assert np.array_equal(states[0], process.INITIAL_MEAN)
-    assert in_volume(states[:, :3]).all()
-    # The unconstrained model would leave: the volume is what keeps it in view.
-    assert np.ptp(states[:, 2]) > 1.0
-
-
-def test_positions_cover_the_volume():
-    positions = sample_positions(np.random.default_rng(0), 2000)
-    assert in_volume(positions).all()
-    assert not in_volume(np.array([[0.0, 0.0, 2.0], [5.0, 0.0, 5.0]])).any()
+    with pytest.raises(ValueError, match="rng"):
+        render_ball(POSITIONS[1], noise=0.05)
