@@ -50,7 +50,9 @@ class Q2_solution:
         """h(x) = (u, v) pixels, shape (..., 2), for states x (..., 6) with z > 0."""
         x = check_shape("x", x, (6,), allow_batch=True)
         check_in_front("x", x)
-        return check_finite_result("x", project(x[..., :3]), x)
+        with np.errstate(over="ignore", invalid="ignore"):  # refused below, clearly
+            pixels = project(x[..., :3])
+        return check_finite_result("x", pixels, x)
 
     @staticmethod
     def observation_state_jacobian(x) -> np.ndarray:
@@ -58,7 +60,8 @@ class Q2_solution:
         x = check_shape("x", x, (6,), allow_batch=True)
         check_in_front("x", x)
         H = np.zeros(x.shape[:-1] + (2, 6))
-        H[..., :3] = project_jacobian(x[..., :3])
+        with np.errstate(over="ignore", invalid="ignore"):  # refused below, clearly
+            H[..., :3] = project_jacobian(x[..., :3])
         return check_finite_result("x", H, x)
 
     def simulation(self, T: int = 100) -> tuple[np.ndarray, np.ndarray]:
