@@ -1,112 +1,139 @@
 """Problem 4: a linear Kalman filter whose measurements come from a learned ball detector.
 
-Camera frame (x right, y down, z forward), metres. The state x = (p, v) follows the
-problem-2 process model (A, Q of ``common.process``); the *measurement* is the
-detector's estimate of the ball centre, z_t = H x_t + v_t with H = [I3 | 0] and
-v_t ~ N(0, R), R the diagonal covariance of the detector's residuals on the test
-set (``common.ball_detector.residual_covariance``, stored by ``pset4 train`` in
-``data/Q4_observation_noise.json``).
+Positions are in the frame of the course's ball labels (x right, y *up*, z forward,
+metres; see ``common.ball_detector``: the detector fits the label-to-pixel mapping
+from its training labels, so the sign of y is read from the data). The state
+x = (p, v) follows the problem-2 process model (A, Q of ``common.process``); the
+*measurement* is the detector's estimate of the ball centre, z_t = H x_t + v_t with
+H = [I3 | 0] and v_t ~ N(0, R), R the diagonal covariance of the detector's residuals
+on the test images whose ball is wholly in view (``residual_covariance``, stored by
+``pset4 train`` in ``data/Q4_observation_noise.json``).
 
-Outlier rejection (part d): a detection whose normalised innovation squared
-rᵀ S⁻¹ r (r = z - H x̂⁻, S = H P⁻ Hᵀ + R) exceeds a gate is rejected and the step
-keeps the prediction; a missing detection (a row of NaN) is a predict-only step too.
+Outlier rejection (part d): a frame whose detector says "no ball visible" (the
+visibility head, stored beside the detections in ``data/Q4*_visible.npy``) becomes a
+missing measurement (a row of NaN: the filter only predicts); a detection whose
+normalised innovation squared rᵀ S⁻¹ r (r = z - H x̂⁻, S = H P⁻ Hᵀ + R) exceeds a
+gate is rejected too. Without a visibility file (e.g. the course's own predictions
+file) the gate alone works. Without rejection (part c) the raw detections are used.
 Both are done by the shared loop ``common.kalman.run_filter``. The gate is calibrated
-by ``pset4 train`` on the detector's errors on the Q4A test images (``calibrate_gate``),
-never on the sequences it is used on.
+by ``pset4 train`` on the detector's errors on the Q4A test images
+(``calibrate_gate``), never on the sequences it is used on.
 
 Stages of ``pset4``: ``generate_data`` renders the images (``common.ball_render``),
 ``train`` trains the detector and writes data/Q4B_predictions.npy and
-data/Q4D_predictions.npy, ``make_figures`` filters them and draws the figures.
+data/Q4D_predictions.npy ((1000, 3) float32, the course's format: the detector's
+output on every frame) with data/Q4B_visible.npy and data/Q4D_visible.npy ((1000,)
+float32 probability that a ball is visible), ``make_figures`` filters them and draws
+the figures; ``validate_inputs`` checks every input of ``make_figures`` first.
 
-``--fast`` renders the same, full data (identical bytes, so a later full run never
-meets a partial data set) but trains only 2 epochs on 300 images, into its own
-checkpoint data/Q4_detector_fast.pt; the predictions and R it writes are those of
-that small model. For a notebook: ``train_and_save(TrainConfig(...))`` trains with a
+``--fast`` renders the same data but trains only 2 epochs on 300 images, into its own
+checkpoint data/Q4_detector_fast.pt (``checkpoint_path`` is the one place that says
+where a configuration's checkpoint lives). For a notebook:
+``train_and_save(TrainConfig(...), path=checkpoint_path(fast))`` trains with a
 progress bar and returns the per-epoch history; ``show_test_examples()`` draws test
 images with the predictions.
 """
 
 from __future__ import annotations
 
+import os
+import tempfile
 import time
 import warnings
 from dataclasses import asdict
+from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
 
-from common import process
+from common import ball_render, process
 from common.ball_detector import (
-    CHECKPOINT_PATH,
-    NOISE_PATH,
+    CHECKPOINT_FORMAT,
+    VISIBLE_THRESHOLD,
     BallImageDataset,
     TrainConfig,
-    classical_detect_files,
-    evaluate,
+    blob_measurements,
+    classical_estimate,
+    detect,
+    label_masks,
     load_checkpoint,
-    load_gate,
-    load_noise,
-    noise_model,
     normalized_errors,
+    project_labels,
+    read_checkpoint,
+    read_noise_file,
     residual_covariance,
     save_checkpoint,
     save_noise,
     train_detector,
 )
-from common.ball_render import (
-    blank_mask_path,
-    dataset_layout,
-    generate_datasets,
-    read_png,
-)
-from common.camera import project
+from common.ball_render import dataset_layout, generate_datasets, read_png
 from common.checks import check_shape
 from common.device import choose_device
-from common.io import save_npy
+from common.errors import BadInputError, MissingInputError, UnwritableError
+from common.io import load_array, save_npy
 from common.kalman import gate_threshold, run_filter
 from common.paths import DATA_DIR
 from common.plotting import new_3d_axes, save_figure, set_equal_3d
 
 #: The gate: a detection is rejected when its NIS exceeds GATE_MARGIN times the largest
-#: normalised error rᵀ R⁻¹ r of the detector on the 100 test images of Q4A (held out
-#: from its training, like R, and from the sequences it filters), and at least
+#: normalised error rᵀ R⁻¹ r of the detector on the Q4A test images whose ball is in view
+#: (held out from its training, like R, and from the sequences it filters), and at least
 #: chi2.ppf(GATE_PROBABILITY, 3) = 30.7, the level that Gaussian errors would exceed
-#: once in 10⁶ frames. The detector's errors are heavier-tailed than Gaussian (occluding
-#: stripes): the largest of the 100 is several times the 11.3 that Gaussian errors
-#: would reach, and the 1,000 frames of a sequence reach further into that tail (about
-#: twice as far here). A blank frame's detection (the CNN sees no ball: tiny area, so
-#: z ~ 70 m) has an NIS of 10⁵ or more. A gate an order of magnitude above the largest
-#: calibration error leaves a wide gap on both sides.
+#: once in 10⁶ frames. The detector's errors are heavier-tailed than Gaussian, and the
+#: 1,000 frames of a sequence reach further into that tail than the test images; a
+#: wrong detection is metres away (an NIS of 10⁴ or more). A gate an order of magnitude
+#: above the largest calibration error leaves a wide gap on both sides.
 GATE_PROBABILITY = 0.999999
 GATE_MARGIN = 10.0
 #: Used, with a warning, only when no trained detector has stored its R yet: the
 #: residual variances of the accuracy goal (0.05 m in x, y; 0.10 m in z), m².
 DEFAULT_R = np.diag([0.05**2, 0.05**2, 0.10**2])
-#: Where the detector's predictions of the trajectories are written (CONVENTIONS.md).
+#: Where ``pset4 train`` writes; module names so that tests can point them elsewhere.
+CHECKPOINT_PATH = DATA_DIR / "Q4_detector.pt"
+FAST_CHECKPOINT_PATH = DATA_DIR / "Q4_detector_fast.pt"
+NOISE_PATH = DATA_DIR / "Q4_observation_noise.json"
+#: The detector's (1000, 3) float32 outputs on every frame (CONVENTIONS.md) ...
 PREDICTION_PATHS = {"B": DATA_DIR / "Q4B_predictions.npy", "D": DATA_DIR / "Q4D_predictions.npy"}
-#: The small training configuration of ``--fast`` (CI, the notebooks' tests). Its
-#: checkpoint has its own file, so that a fast run never replaces the full detector.
+#: ... and beside them its (1000,) float32 probability that a ball is visible (optional).
+VISIBILITY_PATHS = {"B": DATA_DIR / "Q4B_visible.npy", "D": DATA_DIR / "Q4D_visible.npy"}
+#: The small training configuration of ``--fast`` (CI, the notebooks' tests).
 FAST_CONFIG = TrainConfig(epochs=2, train_limit=300)
-FAST_CHECKPOINT_PATH = CHECKPOINT_PATH.with_name("Q4_detector_fast.pt")
+#: The full configuration of ``pset4 train``.
+FULL_CONFIG = TrainConfig()
+#: Frames in each trajectory (row 0 is t = 0).
+TRAJECTORY_FRAMES = 1000
 
 
-def checkpoint_path(fast: bool = False):
-    """The checkpoint to use: the fast one with ``fast``, else the full one; either falls
-    back to the other when it does not exist (the one ``pset4 train`` last wrote)."""
-    first, second = ((FAST_CHECKPOINT_PATH, CHECKPOINT_PATH) if fast
-                     else (CHECKPOINT_PATH, FAST_CHECKPOINT_PATH))
-    return first if first.exists() or not second.exists() else second
+def checkpoint_path(fast: bool = False) -> Path:
+    """Where the checkpoint of the fast (``fast``) or the full configuration lives.
+
+    The one place that decides it: ``train`` writes there, ``missing_inputs`` and
+    ``make_figures`` read there, the notebook saves there. No fallback to the other
+    configuration's file, so a fast run never writes over the full detector and a
+    full run never trains into (or twice beside) the fast one.
+    """
+    return FAST_CHECKPOINT_PATH if fast else CHECKPOINT_PATH
+
+
+def config_for(fast: bool = False) -> TrainConfig:
+    """The training configuration of ``--fast`` or of the full run."""
+    return FAST_CONFIG if fast else FULL_CONFIG
+
+
+def _noise() -> dict | None:
+    """The checked noise file (parsed once per file version), or None."""
+    return read_noise_file(NOISE_PATH)
 
 
 def observation_noise_from_detector() -> np.ndarray:
     """R (3, 3) m² stored by ``pset4 train``; ``DEFAULT_R`` with a warning when absent."""
-    R = load_noise(NOISE_PATH)
-    if R is None:
+    noise = _noise()
+    if noise is None:
         diagonal = ", ".join(f"{v:.4g}" for v in np.diag(DEFAULT_R))
         warnings.warn(f"{NOISE_PATH} not found (run `pset4 train`); using the default R = "
                       f"diag({diagonal}) m²", stacklevel=2)
         return DEFAULT_R.copy()
-    return R
+    return noise["R"]
 
 
 def calibrate_gate(predictions, truth, R) -> dict:
@@ -125,13 +152,13 @@ def calibrate_gate(predictions, truth, R) -> dict:
 
 def gate_from_detector() -> float:
     """The NIS gate stored by ``pset4 train``; the chi-square floor with a warning when absent."""
-    gate = load_gate(NOISE_PATH)
-    if gate is None:
+    noise = _noise()
+    if noise is None or noise["gate"] is None:
         floor = gate_threshold(3, GATE_PROBABILITY)
         warnings.warn(f"no calibrated gate in {NOISE_PATH} (run `pset4 train`); using "
                       f"chi2.ppf({GATE_PROBABILITY}, 3) = {floor:.1f}", stacklevel=2)
         return floor
-    return float(gate["nis"])
+    return noise["gate"]
 
 
 class Q4_solution:
@@ -174,8 +201,13 @@ class Q4_solution:
         With ``remove_outliers`` a detection failing the NIS gate is not used. A row of
         NaN is a missing detection (predict only). Returns ``(state_means (N+1, 6),
         state_covs (N+1, 6, 6), predicted_obs_means (N, 3), predicted_obs_covs (N, 3,
-        3))``, the state arrays starting with mu_0 / sigma_0 (t = 0).
+        3))``, the state arrays starting with mu_0 / sigma_0 (t = 0). One trajectory
+        only: a batch (B, N, 3) is refused with a ``ValueError`` before filtering.
         """
+        observations = np.asarray(observations, dtype=float)
+        if observations.ndim != 2 or observations.shape[1] != 3:
+            raise ValueError(f"observations: expected shape (N, 3) (one trajectory), got "
+                             f"{observations.shape}")
         mu_0 = check_shape("mu_0", mu_0, (6,))
         sigma_0 = check_shape("sigma_0", sigma_0, (6, 6))
         result = self.filter(observations, mu_0, sigma_0, remove_outliers)
@@ -199,102 +231,173 @@ def generate_data(force: bool = False, fast: bool = False) -> None:
     data are byte-identical either way, so a later full run never sees a smaller set.
     """
     del fast
-    generate_datasets(force=force)
+    generate_datasets(force=force, data_dir=DATA_DIR)
 
 
 # ----------------------------------------------------------------------------- stage: train
 
 
-def _checkpoint_matches(path, config: TrainConfig) -> bool:
-    if not path.exists():
+def train_outputs(fast: bool = False) -> list[Path]:
+    """Every file ``train`` writes: the checkpoint, the noise file, detections, visibility."""
+    return [checkpoint_path(fast), NOISE_PATH, *PREDICTION_PATHS.values(),
+            *VISIBILITY_PATHS.values()]
+
+
+def check_writable(paths) -> None:
+    """Raise ``UnwritableError`` unless a file can be created beside each of ``paths``
+    (and none of them is a folder); creates missing parent folders."""
+    for path in paths:
+        path = Path(path)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            if path.is_dir():
+                raise IsADirectoryError(f"{path} is a folder")
+            fd, probe = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".probe")
+            os.close(fd)
+            os.unlink(probe)
+        except OSError as error:
+            raise UnwritableError(f"cannot write here ({error.strerror or error}); pset4 train "
+                                  "writes the detector and its detections into this folder",
+                                  path=path) from None
+
+
+def _checkpoint_matches(path: Path, config: TrainConfig) -> bool:
+    """Whether ``path`` holds a current-format checkpoint trained with ``config``."""
+    if not Path(path).exists():
         return False
-    _, info = load_checkpoint(path)
-    return info.get("config") == asdict(config)
+    try:
+        info = read_checkpoint(path)
+    except BadInputError:
+        return False
+    return info.get("format") == CHECKPOINT_FORMAT and info.get("config") == asdict(config)
 
 
-def train_and_save(config: TrainConfig, progress: bool = True, path=CHECKPOINT_PATH) -> dict:
+def train_and_save(config: TrainConfig, progress: bool = True, path=None) -> dict:
     """Train the detector with ``config`` on Q4A_data and save the checkpoint at ``path``.
 
-    Returns the history (per-epoch ``train_mse``, ``test_mse`` in m², ``seconds``)
-    with ``device`` added. For the notebook: shows a tqdm bar.
+    ``path`` defaults to ``checkpoint_path(config == FAST_CONFIG)``. Returns the
+    history (per-epoch ``train_mse``, ``test_mse`` in m², ``seconds``,
+    ``epoch_seconds``) with ``device`` and ``load_average`` (1 min, at the end) added.
+    For the notebook: shows a tqdm bar.
     """
-    train_set = BallImageDataset.from_folder("train", progress=progress)
-    test_set = BallImageDataset.from_folder("test", progress=progress)
+    path = checkpoint_path(config == FAST_CONFIG) if path is None else Path(path)
+    check_writable([path])
+    train_set = BallImageDataset.from_folder("train", data_dir=DATA_DIR, progress=progress)
+    test_set = BallImageDataset.from_folder("test", data_dir=DATA_DIR, progress=progress)
     device = choose_device()
     print(f"  training the ball detector on {device} ({config.epochs} epochs, "
           f"{config.train_limit or len(train_set)} images)", flush=True)
+    load_before = os.getloadavg()[0]
     model, history = train_detector(train_set, test_set, config, device=device, progress=progress)
     history["device"] = str(device)
+    history["load_average"] = [load_before, os.getloadavg()[0]]
     save_checkpoint(path, model, config, history)
     return history
 
 
-def _pixel_rmse(predictions, truth) -> np.ndarray:
-    """RMS (u, v) pixel error (2,) of predicted positions (N, 3) m, missed ones (NaN) left out."""
-    errors = project(np.asarray(predictions, dtype=float)) - project(truth)
-    return np.sqrt(np.nanmean(errors**2, axis=0))
-
-
-def train(force: bool = False, fast: bool = False) -> dict:
-    """``pset4 train``: train (or reuse) the detector, estimate R, write the predictions.
-
-    A checkpoint trained with the same configuration is reused unless ``force``.
-    Writes data/Q4_observation_noise.json (R and the outlier gate, both from the test
-    residuals: ``residual_covariance``, ``calibrate_gate``) and the (1000, 3) float32
-    predictions of Q4B_data and Q4D_data (derived files, rewritten each time).
-    Returns the metrics of part a (MSE in m², averaged over x, y, z).
-    """
-    config = FAST_CONFIG if fast else TrainConfig()
-    path = FAST_CHECKPOINT_PATH if fast else CHECKPOINT_PATH
-    reused = not force and _checkpoint_matches(path, config)
+def fit_or_reuse(fast: bool = False, force: bool = False) -> tuple[Path, bool, float]:
+    """Train the configuration's detector unless its checkpoint matches; (path, reused, s)."""
+    config, path = config_for(fast), checkpoint_path(fast)
     start = time.perf_counter()
+    reused = not force and _checkpoint_matches(path, config)
     if reused:
         print(f"  {path} was trained with this configuration; reusing it "
               "(pass --force to retrain)", flush=True)
     else:
         train_and_save(config, path=path)
-    train_seconds = time.perf_counter() - start
-    model, info = load_checkpoint(path)
-    train_set = BallImageDataset.from_folder("train")
-    test_set = BallImageDataset.from_folder("test")
-    train_pred, train_mse = evaluate(model, *train_set.tensors())
-    test_pred, test_mse = evaluate(model, *test_set.tensors())
-    test_truth = test_set.positions.numpy().astype(float)
-    R = residual_covariance(test_pred, test_truth)
-    gate = calibrate_gate(test_pred, test_truth, R)
-    save_noise(R, note="diagonal mean squared residual of the detector on the 100 test images",
-               model=path.name, gate=gate)
-    test_paths = dataset_layout()["test"][0]
-    baseline = classical_detect_files(test_paths)
-    baseline_error = baseline - test_truth
-    for name, prediction_path in PREDICTION_PATHS.items():
-        images = BallImageDataset.from_folder(name).images
-        save_npy(prediction_path, evaluate(model, images).astype(np.float32), force=True)
-        print(f"  wrote {prediction_path}", flush=True)
-    test_error = test_pred - test_truth
-    history = info["history"]
-    save_checkpoint(path, model, TrainConfig(**info["config"]), history,
-                    extra={"baseline_test_mse": float(np.nanmean(baseline_error**2)),
-                           "test_mse": test_mse, "train_mse": train_mse})
+    return path, reused, time.perf_counter() - start
+
+
+def _pixel_rmse(camera: dict, predictions, truth) -> np.ndarray:
+    """RMS (u, v) pixel error (2,) of predicted positions (N, 3) m, missed ones (NaN) left out."""
+    errors = project_labels(camera, predictions)[0] - project_labels(camera, truth)[0]
+    return np.sqrt(np.nanmean(errors**2, axis=0))
+
+
+def detector_metrics(model, test_set: BallImageDataset, train_set: BallImageDataset) -> dict:
+    """Part a's numbers of ``model`` (MSE in m², averaged over x, y, z) and R, the gate.
+
+    The test MSE is over the test images whose ball is wholly in view (``label_masks``);
+    ``test_excluded`` counts the others and ``test_mse_all`` includes them.
+    """
+    camera = model.camera
+    truth = test_set.positions.numpy().astype(float)
+    in_view, visible = label_masks(test_set.images, truth, camera)
+    train_truth = train_set.positions.numpy().astype(float)
+    train_in_view, train_visible = label_masks(train_set.images, train_truth, camera)
+    test_pred, test_vis = detect(model, test_set.images)
+    train_pred, train_vis = detect(model, train_set.images)
+    error = test_pred - truth
+    R = residual_covariance(test_pred[in_view], truth[in_view])
+    gate = calibrate_gate(test_pred[in_view], truth[in_view], R)
+    baseline = classical_estimate(blob_measurements(test_set.images), camera)
+    baseline_error = (baseline - truth)[in_view]
     return {
-        "train_mse": train_mse,
-        "test_mse": test_mse,
-        "train_mse_per_epoch": history["train_mse"],
-        "test_mse_per_epoch": history["test_mse"],
-        "detector_test_rmse_xyz": np.sqrt(np.mean(test_error**2, axis=0)),
-        "detector_test_bias_xyz": np.mean(test_error, axis=0),
+        "train_mse": float(np.mean((train_pred - train_truth)[train_in_view] ** 2)),
+        "test_mse": float(np.mean(error[in_view] ** 2)),
+        "test_mse_all": float(np.mean(error**2)),
+        "test_images": len(truth),
+        "test_excluded": int((~in_view).sum()),
+        "train_excluded": int((~train_in_view).sum()),
+        "detector_test_rmse_xyz": np.sqrt(np.mean(error[in_view] ** 2, axis=0)),
+        "detector_test_bias_xyz": np.mean(error[in_view], axis=0),
+        "detector_test_pixel_rmse_uv": _pixel_rmse(camera, test_pred[in_view], truth[in_view]),
+        "test_visibility_accuracy": float(np.mean((test_vis > VISIBLE_THRESHOLD) == visible)),
+        "train_visibility_accuracy": float(np.mean((train_vis > VISIBLE_THRESHOLD)
+                                                   == train_visible)),
         "baseline_test_mse": float(np.nanmean(baseline_error**2)),
         "baseline_test_rmse_xyz": np.sqrt(np.nanmean(baseline_error**2, axis=0)),
-        "baseline_test_missed": int(np.isnan(baseline).any(axis=1).sum()),
-        # Where each finds the ball in the image: RMS pixel error of the projection (u, v).
-        "detector_test_pixel_rmse_uv": _pixel_rmse(test_pred, test_truth),
-        "baseline_test_pixel_rmse_uv": _pixel_rmse(baseline, test_truth),
+        "baseline_test_missed": int(np.isnan(baseline[in_view]).any(axis=1).sum()),
+        "baseline_test_pixel_rmse_uv": _pixel_rmse(camera, baseline[in_view], truth[in_view]),
+        "camera_fit": dict(camera),
         "R_diagonal_m2": np.diag(R),
+        "R": R,
         "gate_calibration": gate,
+    }
+
+
+def write_detections(model) -> None:
+    """The detector's (1000, 3) float32 positions and (1000,) visibility of Q4B and Q4D."""
+    for name, prediction_path in PREDICTION_PATHS.items():
+        images = BallImageDataset.from_folder(name, data_dir=DATA_DIR).images
+        positions, visible = detect(model, images)
+        save_npy(prediction_path, positions.astype(np.float32), force=True)
+        save_npy(VISIBILITY_PATHS[name], visible.astype(np.float32), force=True)
+        print(f"  wrote {prediction_path} and {VISIBILITY_PATHS[name].name}", flush=True)
+
+
+def train(force: bool = False, fast: bool = False) -> dict:
+    """``pset4 train``: train (or reuse) the detector, estimate R and the gate, write detections.
+
+    Checks first that every output can be written (``UnwritableError``). A checkpoint
+    trained with the same configuration is reused unless ``force``. Writes
+    data/Q4_observation_noise.json (R and the outlier gate from the in-view test
+    residuals) and the detections and visibility of Q4B_data and Q4D_data (derived
+    files, rewritten each time). Returns part a's metrics (``detector_metrics``).
+    """
+    check_writable(train_outputs(fast))
+    path, reused, seconds = fit_or_reuse(fast, force)
+    model, info = load_checkpoint(path)
+    train_set = BallImageDataset.from_folder("train", data_dir=DATA_DIR)
+    test_set = BallImageDataset.from_folder("test", data_dir=DATA_DIR)
+    metrics = detector_metrics(model, test_set, train_set)
+    save_noise(metrics.pop("R"), NOISE_PATH, model=path.name, gate=metrics["gate_calibration"],
+               note="diagonal mean squared residual of the detector on the test images whose "
+                    f"ball is wholly in view ({metrics['test_images'] - metrics['test_excluded']}"
+                    f" of {metrics['test_images']})",
+               extra={"baseline_test_mse": metrics["baseline_test_mse"]})
+    write_detections(model)
+    history = info["history"]
+    return {
+        **metrics,
+        "train_mse_per_epoch": history["train_mse"],
+        "test_mse_per_epoch": history["test_mse"],
+        "epoch_seconds": history.get("epoch_seconds", []),
         "epochs": len(history["epoch"]),
         "train_images": min(len(train_set), info["config"].get("train_limit") or len(train_set)),
         "training_seconds": history["seconds"][-1] if history["seconds"] else 0.0,
-        "train_step_seconds": train_seconds,
+        "training_load_average": history.get("load_average"),
+        "train_step_seconds": seconds,
         "training_device": history.get("device", "?"),
         "reused_checkpoint": reused,
         "fast": fast,
@@ -304,27 +407,71 @@ def train(force: bool = False, fast: bool = False) -> dict:
 # ----------------------------------------------------------------------------- evaluation
 
 
-def missing_inputs(fast: bool = False) -> list[str]:
-    """(path, command that makes it) of each input of ``make_figures`` that is missing."""
-    train = f"pset4 train{' --fast' if fast else ''}"
-    needed = [(dataset_layout()[name][1], "pset4 data") for name in ("B", "D")]
-    # The checkpoint that `train` writes, unless the other one is there to fall back on.
-    detector = checkpoint_path(fast)
-    if not detector.exists():
-        detector = FAST_CHECKPOINT_PATH if fast else CHECKPOINT_PATH
-    needed += [(blank_mask_path(), "pset4 data"), (detector, train)]
-    needed += [(path, train) for path in PREDICTION_PATHS.values()]
+def _images_of(name: str) -> list[Path]:
+    return dataset_layout(DATA_DIR)[name][0]
+
+
+def missing_inputs(fast: bool = False) -> list[tuple[Path, str]]:
+    """(path, command that makes it) of each input of ``make_figures`` that is missing.
+
+    The visibility files are optional (the course's own predictions come without one).
+    """
+    train_command = f"pset4 train{' --fast' if fast else ''}"
+    layout = dataset_layout(DATA_DIR)
+    needed = [(layout[name][1], "pset4 data") for name in ("test", "B", "D")]
+    needed += [(next((p for p in layout[name][0] if not p.exists()), layout[name][0][0]),
+                "pset4 data") for name in ("test", "D")]
+    needed += [(checkpoint_path(fast), train_command), (NOISE_PATH, train_command)]
+    needed += [(path, train_command) for path in PREDICTION_PATHS.values()]
     return [(path, command) for path, command in needed if not path.exists()]
 
 
 def load_trajectory_inputs(name: str):
-    """(truth (1000, 3) m, detections (1000, 3) m) of data set "B" or "D"; row 0 is t = 0."""
-    _, positions_path, _ = dataset_layout()[name]
-    for path in (positions_path, PREDICTION_PATHS[name]):
-        if not path.exists():
-            command = "pset4 data" if path == positions_path else "pset4 train"
-            raise FileNotFoundError(f"{path} is missing; run `{command}`")
-    return np.load(positions_path), np.load(PREDICTION_PATHS[name]).astype(float)
+    """(truth (1000, 3) m, detections (1000, 3) m, visibility (1000,) or None) of "B" or "D".
+
+    Row 0 is t = 0. Every file is checked (shape, dtype, finiteness; visibility in
+    [0, 1]); the visibility file is optional.
+    """
+    positions_path = dataset_layout(DATA_DIR)[name][1]
+    truth = load_array(positions_path, (TRAJECTORY_FRAMES, 3), command="pset4 data",
+                       what="ground-truth positions")
+    detections = load_array(PREDICTION_PATHS[name], (TRAJECTORY_FRAMES, 3),
+                            command="pset4 train", allow_nan_rows=True, what="detections")
+    visible = None
+    if VISIBILITY_PATHS[name].exists():
+        visible = load_array(VISIBILITY_PATHS[name], (TRAJECTORY_FRAMES,),
+                             command="pset4 train", what="visibility")
+        if visible.min() < 0 or visible.max() > 1:
+            raise BadInputError(f"expected probabilities in [0, 1], got values in "
+                                f"[{visible.min():.3g}, {visible.max():.3g}]",
+                                path=VISIBILITY_PATHS[name], command="pset4 train")
+    return truth, detections, visible
+
+
+def validate_inputs(fast: bool = False) -> None:
+    """Read and check every input of ``make_figures`` (the ``fast`` or full configuration).
+
+    Raises ``MissingInputError`` for a missing file and ``BadInputError`` for one that is
+    corrupt, of another shape, dtype or range, or that belongs to another detector; the
+    CLI calls it before anything is written.
+    """
+    for path, command in missing_inputs(fast):
+        raise MissingInputError("is missing", path=path, command=command)
+    for name in ("B", "D"):
+        load_trajectory_inputs(name)
+    layout = dataset_layout(DATA_DIR)
+    load_array(layout["test"][1], (len(layout["test"][0]), 3), command="pset4 data",
+               what="test positions")
+    noise = _noise()
+    expected = checkpoint_path(fast).name
+    train_command = f"pset4 train{' --fast' if fast else ''}"
+    if noise["model"] != expected:
+        raise BadInputError(f"the detections in data/ are those of {noise['model'] or 'another'}"
+                            f" detector, not of {expected}", path=NOISE_PATH,
+                            command=train_command)
+    if noise["gate"] is None:
+        raise BadInputError("no calibrated outlier gate", path=NOISE_PATH, command=train_command)
+    read_checkpoint(checkpoint_path(fast))
 
 
 def rmse(errors: np.ndarray) -> tuple[np.ndarray, float]:
@@ -340,23 +487,43 @@ def autocorrelation(errors: np.ndarray, lags=(1, 2, 5, 10)) -> dict:
     return {int(k): np.mean(e[k:] * e[:-k], axis=0) / variance for k in lags}
 
 
+def measurements_for_filter(detections, visible, remove_outliers: bool) -> np.ndarray:
+    """The filter's measurements (N, 3) m of detections (N, 3) and visibility (N,) or None.
+
+    With ``remove_outliers`` a frame whose visibility is at most ``VISIBLE_THRESHOLD``
+    becomes a row of NaN (missing: predict only); otherwise (part c), or without a
+    visibility file, the raw detections.
+    """
+    z = np.array(detections, dtype=float)
+    if remove_outliers and visible is not None:
+        z[np.asarray(visible) <= VISIBLE_THRESHOLD] = np.nan
+    return z
+
+
 def track(name: str, remove_outliers: bool) -> dict:
     """Filter data set ``name``'s detections from t = 1 on; return arrays for figures/metrics.
 
-    Keys: truth (1000, 3), detections (1000, 3), means (1000, 6), covs (1000, 6, 6)
-    (row 0 = mu_0, sigma_0), accepted (999,), nis (999,).
+    Keys: truth (1000, 3), detections (1000, 3), visible (1000,) or None, means (1000,
+    6), covs (1000, 6, 6) (row 0 = mu_0, sigma_0), accepted (999,), nis (999,),
+    missing (999,) (frames the visibility head dropped).
     """
-    truth, detections = load_trajectory_inputs(name)
+    truth, detections, visible = load_trajectory_inputs(name)
+    z = measurements_for_filter(detections, visible, remove_outliers)
     solution = Q4_solution()
     mu_0, sigma_0 = process.INITIAL_MEAN, process.INITIAL_COV
-    result = solution.filter(detections[1:], mu_0, sigma_0, remove_outliers)
+    result = solution.filter(z[1:], mu_0, sigma_0, remove_outliers)
     means, covs = with_initial_state(result, mu_0, sigma_0)
-    return {"truth": truth, "detections": detections, "means": means, "covs": covs,
-            "accepted": result.accepted, "nis": result.nis}
+    return {"truth": truth, "detections": detections, "visible": visible, "means": means,
+            "covs": covs, "accepted": result.accepted, "nis": result.nis,
+            "missing": np.isnan(z[1:]).all(axis=1)}
 
 
 def tracking_metrics(B: dict, D_plain: dict, D_gated: dict, blank: np.ndarray) -> dict:
-    """Numbers of parts b–d (metres; frames t = 1..999 unless said otherwise)."""
+    """Numbers of parts b–d (metres; frames t = 1..999 unless said otherwise).
+
+    ``blank`` (1000,) bool: the frames of Q4D that are pure white. A frame counts as
+    rejected when the filter did not use its detection (missing or over the gate).
+    """
     out = {}
     for key, run in (("B", B), ("D_no_rejection", D_plain), ("D_with_rejection", D_gated)):
         axes, total = rmse(run["means"][1:, :3] - run["truth"][1:])
@@ -387,11 +554,18 @@ def tracking_metrics(B: dict, D_plain: dict, D_gated: dict, blank: np.ndarray) -
     out["rejection_precision"] = hits / max(int(rejected.sum()), 1)
     out["rejection_recall"] = hits / max(int(is_blank.sum()), 1)
     out["rejected_frames"] = int(rejected.sum())
+    missing = D_gated.get("missing", np.zeros_like(rejected))
+    out["D_frames_missing_not_visible"] = int(missing.sum())
+    out["D_frames_over_gate"] = int((rejected & ~missing).sum())
+    out["D_visibility_used"] = D_gated.get("visible") is not None
     out["blank_frames"] = int(is_blank.sum())
     out["gate_threshold_nis"] = gate
     out["gate_chi2_floor"] = gate_threshold(3, GATE_PROBABILITY)
-    out["D_max_visible_nis"] = float(np.nanmax(D_gated["nis"][~is_blank]))
-    out["D_min_blank_nis"] = float(np.nanmin(D_gated["nis"][is_blank])) if is_blank.any() else None
+    nis = D_gated["nis"]
+    seen = ~is_blank & np.isfinite(nis)
+    out["D_max_visible_nis"] = float(np.max(nis[seen])) if seen.any() else None
+    hidden = is_blank & np.isfinite(nis)
+    out["D_min_blank_nis"] = float(np.min(nis[hidden])) if hidden.any() else None
     out["R_diagonal_m2"] = np.diag(Q4_solution.observation_noise_covariance())
     return out
 
@@ -416,16 +590,17 @@ def plot_learning_curve(ax, history: dict, baseline_mse: float | None = None):
     return lines
 
 
-def plot_test_examples(axes, images, truth, predictions, half: int = 60):
+def plot_test_examples(axes, images, truth, predictions, camera: dict, half: int = 60):
     """Crops of test images (N, 480, 640, 3) around the ball with the true (N, 3) and
-    predicted (N, 3) centres projected through K; one ax per image; return the axes."""
+    predicted (N, 3) centres projected through the fitted ``camera``; one ax per image;
+    return the axes."""
     for ax, image, p_true, p_pred in zip(axes, images, truth, predictions):
-        u, v = project(p_true)
+        u, v = project_labels(camera, p_true)[0]
         u0 = int(np.clip(u - half, 0, image.shape[1] - 2 * half))
         v0 = int(np.clip(v - half, 0, image.shape[0] - 2 * half))
         ax.imshow(image[v0:v0 + 2 * half, u0:u0 + 2 * half],
                   extent=(u0 - 0.5, u0 + 2 * half - 0.5, v0 + 2 * half - 0.5, v0 - 0.5))
-        pu, pv = project(p_pred)
+        pu, pv = project_labels(camera, p_pred)[0]
         ax.plot(u, v, "+", color="lime", ms=14, mew=2, label="true centre")
         ax.plot(pu, pv, "x", color="blue", ms=10, mew=2, label="CNN")
         e = (p_pred - p_true) * 100
@@ -438,26 +613,36 @@ def plot_test_examples(axes, images, truth, predictions, half: int = 60):
 
 
 def show_test_examples(count: int = 6, start: int = 0, fast: bool = False):
-    """A figure of ``count`` test images with the detector's predictions (for the notebook)."""
+    """A figure of ``count`` test images (those whose ball is wholly in view, from the
+    ``start``-th) with the detector's predictions (for the notebook)."""
     model, _ = load_checkpoint(checkpoint_path(fast))
-    test_set = BallImageDataset.from_folder("test", progress=False)
-    index = np.arange(start, start + count)
-    predictions = evaluate(model, test_set.images[index])
-    paths = dataset_layout()["test"][0]
+    test_set = BallImageDataset.from_folder("test", data_dir=DATA_DIR, progress=False)
+    in_view, _ = label_masks(test_set.images, test_set.positions.numpy(), model.camera)
+    index = np.flatnonzero(in_view)[start:start + count]
+    predictions, _ = detect(model, test_set.images[index])
+    paths = _images_of("test")
     images = np.stack([read_png(paths[i]) for i in index])
     columns = min(count, 3)
     rows = -(-count // columns)
     fig, axes = plt.subplots(rows, columns, figsize=(3.6 * columns, 4.1 * rows), squeeze=False)
     plot_test_examples(axes.ravel()[:count], images, test_set.positions.numpy()[index],
-                       predictions)
-    fig.suptitle("Test images (crops) with the true centre and the CNN's estimate")
+                       predictions, model.camera)
+    fig.suptitle("Test images whose ball is in view (crops): the true centre and the CNN's")
     fig.tight_layout()
     return fig
 
 
+def y_direction(camera: dict) -> str:
+    """"up" when the labels' y points up the image (fitted fy < 0), else "down"."""
+    return "up" if camera["fy"] < 0 else "down"
+
+
 def _plot_tracks(fig, run: dict, title: str, rejected: np.ndarray | None = None,
-                 blank: np.ndarray | None = None, zoom: bool = False):
+                 blank: np.ndarray | None = None, zoom: bool = False, y_dir: str = "up"):
     """3D view and x–z, y–z views of truth, detections and the filtered estimate.
+
+    ``y_dir`` ("up" or "down", ``y_direction``): which way the labels' y points in the
+    image; the y–z view is drawn with y increasing that way.
 
     ``zoom``: limit the views to the true trajectory and the estimate (with equal metres
     in 3D) and say how many detections lie outside; otherwise the axes span everything.
@@ -484,9 +669,13 @@ def _plot_tracks(fig, run: dict, title: str, rejected: np.ndarray | None = None,
             ax.scatter(det[b, 2], det[b, k], s=12, marker="s", facecolor="none",
                        edgecolor="tab:red", lw=0.6, label="blank frames' detections")
         if rejected is not None:
-            r = np.flatnonzero(rejected) + 1
-            ax.scatter(det[r, 2], det[r, k], s=18, marker="x", color="tab:red", lw=0.8,
-                       label=f"rejected ({len(r)})")
+            missing = run.get("missing", np.zeros_like(rejected))
+            for mask, colour, what in ((rejected & missing, "tab:purple", "no ball seen"),
+                                       (rejected & ~missing, "tab:red", "over the NIS gate")):
+                r = np.flatnonzero(mask) + 1
+                if len(r):
+                    ax.scatter(det[r, 2], det[r, k], s=18, marker="x", color=colour, lw=0.8,
+                               label=f"rejected: {what} ({len(r)})")
         ax.plot(est[:, 2], est[:, k], color="tab:blue", lw=1.0, label="Kalman filter")
         if zoom:
             ax.set_xlim(lo[2], hi[2])
@@ -499,8 +688,8 @@ def _plot_tracks(fig, run: dict, title: str, rejected: np.ndarray | None = None,
                 ax.text(0.02, 0.02, note, transform=ax.transAxes, fontsize="x-small",
                         color="tab:red")
         ax.set_xlabel("z (m, forward)")
-        ax.set_ylabel(f"{name} (m, {'right' if k == 0 else 'down'})")
-        if k == 1:
+        ax.set_ylabel(f"{name} (m, {'right' if k == 0 else y_dir})")
+        if k == 1 and y_dir == "down":
             ax.invert_yaxis()
         ax.set_title(f"{name}–z view", fontsize=10)
         ax.grid(alpha=0.3)
@@ -508,8 +697,10 @@ def _plot_tracks(fig, run: dict, title: str, rejected: np.ndarray | None = None,
     return fig
 
 
-def plot_trajectory_b(run: dict, metrics: dict):
-    """Figure 4b: 3D trajectory and per-axis time series of truth, detections, estimate."""
+def plot_trajectory_b(run: dict, metrics: dict, y_dir: str = "up"):
+    """Figure 4b: 3D trajectory and per-axis time series of truth, detections, estimate.
+
+    ``y_dir``: which way the labels' y points in the image (``y_direction``)."""
     fig = plt.figure(figsize=(15, 5.5))
     ax3 = new_3d_axes(fig, 121)
     truth, det, est = run["truth"], run["detections"], run["means"][:, :3]
@@ -529,7 +720,7 @@ def plot_trajectory_b(run: dict, metrics: dict):
         ax.plot(times, est[:, k], color="tab:blue", lw=0.8, label="Kalman filter")
         ax.fill_between(times, est[:, k] - 2 * std[:, k], est[:, k] + 2 * std[:, k],
                         color="tab:blue", alpha=0.25, label="±2σ")
-        ax.set_ylabel(f"{name} (m)")
+        ax.set_ylabel(f"{name} (m, {('right', y_dir, 'forward')[k]})")
         ax.grid(alpha=0.3)
         if k == 0:
             ax.legend(fontsize="x-small", ncol=4, loc="lower center", bbox_to_anchor=(0.5, 1.0))
@@ -538,39 +729,58 @@ def plot_trajectory_b(run: dict, metrics: dict):
     return fig
 
 
+def render_comparison_figure():
+    """Figure "4_render_vs_course": ``common.ball_stats`` measurements of the Q4A test images."""
+    from common import ball_stats
+
+    paths, positions_path, _ = dataset_layout(DATA_DIR)["test"]
+    positions = load_array(positions_path, (len(paths), 3), command="pset4 data",
+                           what="test positions")
+    return ball_stats.comparison_figure(ball_stats.measure_images(paths, positions))
+
+
 def make_figures(fast: bool = False) -> dict:
-    """``pset4 figures``: filter Q4B and Q4D, draw 4a–4d, return the numbers of parts b–d."""
-    expected = checkpoint_path(fast).name
-    if noise_model() != expected:
-        # The predictions and R are derived files that the last `pset4 train` rewrote.
-        raise FileNotFoundError(f"the detections in data/ are not those of {expected}: run "
-                                f"`pset4 train{' --fast' if fast else ''}` first")
+    """``pset4 figures``: filter Q4B and Q4D, draw 4a–4d, return the numbers of parts b–d.
+
+    Every input is checked first (``validate_inputs``); nothing in data/ is written.
+    The blank frames of Q4D are read from its images (``ball_render.blank_frames``).
+    """
+    validate_inputs(fast)
     _, info = load_checkpoint(checkpoint_path(fast))
-    blank = np.load(blank_mask_path())
+    y_dir = y_direction(info["camera"])
+    blank = np.asarray(ball_render.blank_frames(DATA_DIR), dtype=bool)
     B = track("B", remove_outliers=False)
     D_plain = track("D", remove_outliers=False)
     D_gated = track("D", remove_outliers=True)
     metrics = tracking_metrics(B, D_plain, D_gated, blank)
+    noise = _noise()
+    baseline = noise["raw"].get("baseline_test_mse") if noise else None
 
-    baseline = info.get("baseline_test_mse")
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     plot_learning_curve(ax, info["history"], baseline)
-    ax.set_title("Q4A: ball detector learning curve")
+    ax.set_title("Q4A: ball detector learning curve (test: balls wholly in view)")
     save_figure(fig, "4a_learning_curve")
     save_figure(show_test_examples(6, fast=fast), "4a_test_examples")
-    save_figure(plot_trajectory_b(B, metrics), "4b_trajectory")
+    save_figure(plot_trajectory_b(B, metrics, y_dir), "4b_trajectory")
 
     fig = plt.figure(figsize=(16, 5))
     _plot_tracks(fig, D_plain, "Q4D without outlier rejection: RMSE "
-                 f"{metrics['D_no_rejection_filtered_rmse']:.1f} m", blank=blank)
+                 f"{metrics['D_no_rejection_filtered_rmse']:.2f} m", blank=blank, y_dir=y_dir)
     fig.tight_layout()
     save_figure(fig, "4c_no_rejection")
     fig = plt.figure(figsize=(16, 5))
-    _plot_tracks(fig, D_gated, f"Q4D with NIS gate {metrics['gate_threshold_nis']:.0f}: RMSE "
-                 f"{metrics['D_with_rejection_filtered_rmse']:.3f} m",
-                 rejected=~D_gated["accepted"], zoom=True)
+    how = "visibility + NIS gate" if metrics["D_visibility_used"] else "NIS gate"
+    _plot_tracks(fig, D_gated, f"Q4D with rejection ({how} {metrics['gate_threshold_nis']:.0f}):"
+                 f" RMSE {metrics['D_with_rejection_filtered_rmse']:.3f} m",
+                 rejected=~D_gated["accepted"], zoom=True, y_dir=y_dir)
     fig.tight_layout()
     save_figure(fig, "4d_with_rejection")
+    try:
+        save_figure(render_comparison_figure(), "4_render_vs_course")
+    except ImportError as error:  # common.ball_stats is the renderer's; say so, keep going
+        warnings.warn(f"figure 4_render_vs_course not drawn: {error}", stacklevel=2)
+    metrics["label_y_direction"] = y_dir
+    metrics["camera_fit"] = dict(info["camera"])
     return metrics
 
 

@@ -1,30 +1,47 @@
-"""The learned ball detector of problem 4 (a CNN regressing the 3D position) and its yardstick.
+"""Problem 4's learned ball detector: a CNN giving the ball's 3D position and its visibility.
 
-Camera frame as everywhere (x right, y down, z forward, metres). The network
-``BallNet`` reads an image downsampled to ``DETECTOR_SIZE`` = 160 x 120 (box average
-of 4 x 4 pixels, ``common.ball_render.downsample``) and outputs the ball centre
-(x, y, z) in metres. It is a *spatial-softmax keypoint* network:
+**Label frame.** The detector never assumes a camera. Its positions are in the frame
+of the training labels, whatever that is (the course's labels have y pointing *up*
+the image, ours too; problems 1 to 3 use y down). The mapping from a label
+p = (x, y, z) m to the image is *fitted* from the training set (``fit_label_camera``):
 
-* a small convolutional stem at 80 x 60 produces a keypoint logit map whose
-  spatial softmax gives the expected pixel (u, v) of the ball (in full-resolution
-  pixels, sub-pixel accurate);
-* a depth head reads globally pooled features and the log of a soft "ball area"
-  (the sum of a learned sigmoid mask: the apparent area falls as 1/z²) and
-  predicts log z;
-* the 3D point is the back-projection through K: x = (u - cx) z / f, y = (v - cy) z / f.
+    u = fx x / z + cx,   v = fy y / z + cy,   rho = k / z,
 
-Training minimises the mean squared error of (x, y, z) in m² with Adam and a
-one-cycle learning rate, from a fixed seed, on the best available device
-(``common.device.choose_device``).
+u the column, v the row of the ball's centroid in the 640 x 480 image (pixel centres
+at integers) and rho its equivalent radius sqrt(area / pi) in pixels, measured on the
+downsampled training images whose ball is wholly in view (``blob_measurements``: a
+robust least-squares fit). The course's files give fx = 500, fy = -500; problems 1 to
+3's convention gives fy = +500. The fit is stored in the checkpoint (``camera``) and
+used for back-projection, for the flips of the augmentation and for the plots.
 
-The classical baseline ``classical_detect`` segments the red pixels, takes their
-centroid and apparent radius sqrt(area / pi) and back-projects through K with the
-known ball radius.
+**Network.** ``BallNet`` reads an image downsampled to ``DETECTOR_SIZE`` = 160 x 120
+(box average of 4 x 4 pixels, ``common.ball_render.downsample``). It is a
+*spatial-softmax keypoint* network:
+
+* a per-pixel coverage map whose weights give the expected pixel (u, v) of the ball
+  (full-resolution pixels, sub-pixel accurate);
+* a depth head reading globally pooled features and the log of the coverage's sum
+  (the apparent area, about pi k² / z²) predicts log z;
+* the 3D point is the back-projection through the fitted mapping:
+  x = (u - cx) z / fx, y = (v - cy) z / fy;
+* a visibility head gives the logit of "a ball is visible in this image".
+
+**Training** minimises the mean squared error of (x, y, z) (m²) over the images whose
+ball is wholly in view plus a small weight times the binary cross-entropy of
+visibility over all images, including the training set's out-of-view balls and
+synthetic white frames (``TrainConfig.blank_fraction``): positions of balls not wholly
+in view are *not* regressed (their image does not show the centre). AdamW, a
+one-cycle learning rate, a fixed seed, on ``common.device.choose_device``.
+
+The classical baseline ``classical_estimate`` back-projects the blob measurements
+through the same fitted mapping.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import pickle
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -35,17 +52,12 @@ from scipy import ndimage
 from torch import nn
 from tqdm.auto import tqdm
 
-from common.ball_render import (
-    BALL_RADIUS,
-    DETECTOR_SIZE,
-    dataset_layout,
-    downsample,
-    read_png,
-)
-from common.camera import CX, CY, FOCAL, HEIGHT, WIDTH
+from common.ball_render import DETECTOR_SIZE, dataset_layout, downsample, read_png
+from common.camera import HEIGHT, WIDTH
 from common.checks import check_shape
 from common.device import choose_device, free_cpu_threads
-from common.io import atomic_path
+from common.errors import BadInputError, MissingInputError
+from common.io import atomic_path, load_array, load_json
 from common.paths import DATA_DIR
 
 #: Where ``pset4 train`` keeps the detector and the noise covariance estimated from it.
@@ -53,6 +65,10 @@ CHECKPOINT_PATH = DATA_DIR / "Q4_detector.pt"
 NOISE_PATH = DATA_DIR / "Q4_observation_noise.json"
 #: Printed when data is missing.
 MAKE_DATA = "run `pset4 data` to render it"
+#: Version of the checkpoint's contents; older checkpoints (no fitted camera) are refused.
+CHECKPOINT_FORMAT = 2
+#: A detection counts as "ball visible" when the head's probability exceeds this.
+VISIBLE_THRESHOLD = 0.5
 
 
 # ----------------------------------------------------------------------------- data
@@ -63,33 +79,43 @@ def load_small_images(paths, cache: Path | None = None, size=DETECTOR_SIZE,
     """Downsampled uint8 images (N, h, w, 3) of the PNGs ``paths`` (each 640 x 480 RGB).
 
     Uses ``cache`` (written by ``pset4 data``) when it exists, holds N images and is
-    newer than every PNG; otherwise decodes and downsamples each PNG. Raises
-    ``FileNotFoundError`` naming ``pset4 data`` when an image is missing and
-    ``ValueError`` when one is not 640 x 480 RGB.
+    newer than every PNG; otherwise decodes and downsamples each PNG (the cache is
+    never written here). Raises ``MissingInputError`` naming ``pset4 data`` when an
+    image is missing and ``BadInputError`` when one is not a 640 x 480 RGB PNG.
     """
     paths = [Path(p) for p in paths]
     missing = [p for p in paths if not p.exists()]
     if missing:
-        raise FileNotFoundError(f"{len(missing)} image(s) missing, first {missing[0]}; {MAKE_DATA}")
+        raise MissingInputError(f"{len(missing)} image(s) missing, first {missing[0].name}",
+                                path=missing[0].parent, command="pset4 data")
     if cache is not None and Path(cache).exists():
         newest = max(p.stat().st_mtime for p in paths)
         if Path(cache).stat().st_mtime >= newest:
-            small = np.load(cache, mmap_mode="r")
-            if small.shape == (len(paths), size[1], size[0], 3):
+            try:
+                small = np.load(cache, mmap_mode="r", allow_pickle=False)
+            except (OSError, ValueError, EOFError):
+                small = None
+            if (small is not None and small.dtype == np.uint8
+                    and small.shape == (len(paths), size[1], size[0], 3)):
                 return np.asarray(small)
     out = np.empty((len(paths), size[1], size[0], 3), dtype=np.uint8)
     for i, path in enumerate(tqdm(paths, desc=f"reading {paths[0].parent.name}", unit="img",
                                   disable=not progress)):
-        image = read_png(path)
+        try:
+            image = read_png(path)
+        except OSError as error:
+            raise BadInputError(f"not a readable image ({error})", path=path,
+                                command="pset4 data --force") from None
         if image.shape != (HEIGHT, WIDTH, 3):
-            raise ValueError(f"{path}: expected a {WIDTH} x {HEIGHT} RGB image "
-                             f"(shape ({HEIGHT}, {WIDTH}, 3)), got shape {image.shape}")
+            raise BadInputError(f"expected a {WIDTH} x {HEIGHT} RGB image "
+                                f"(shape ({HEIGHT}, {WIDTH}, 3)), got shape {image.shape}",
+                                path=path, command="pset4 data --force")
         out[i] = downsample(image, size)
     return out
 
 
 class BallImageDataset(torch.utils.data.Dataset):
-    """Downsampled ball images with their camera-frame positions (m).
+    """Downsampled ball images with their label-frame positions (m).
 
     ``images`` uint8 (N, h, w, 3); ``positions`` (N, 3) or None. Item i is
     ``(image float32 (3, h, w) on [0, 1] inverted so the white background is 0,
@@ -114,15 +140,15 @@ class BallImageDataset(torch.utils.data.Dataset):
                     progress: bool = True) -> BallImageDataset:
         """The data set ``name`` ("train", "test", "B", "D") of ``data_dir`` (first ``limit``).
 
-        Raises ``FileNotFoundError`` naming ``pset4 data`` when its files are missing.
+        The positions file is checked (shape (N, 3), finite: ``common.io.load_array``).
+        Raises ``MissingInputError`` naming ``pset4 data`` when its files are missing.
         """
         layout = dataset_layout(data_dir)
         if name not in layout:
             raise ValueError(f"name: expected one of {sorted(layout)}, got {name!r}")
         paths, positions_path, cache = layout[name]
-        if not positions_path.exists():
-            raise FileNotFoundError(f"{positions_path} is missing; {MAKE_DATA}")
-        positions = np.load(positions_path)
+        positions = load_array(positions_path, (len(paths), 3), command="pset4 data",
+                               what="ball positions")
         images = load_small_images(paths, cache, progress=progress)
         if limit is not None:
             images, positions = images[:limit], positions[:limit]
@@ -144,6 +170,153 @@ def to_input(images: torch.Tensor) -> torch.Tensor:
     return 1.0 - images.float() / 255.0
 
 
+# ----------------------------------------------------------------------------- camera fit
+
+#: A downsampled pixel is the ball's core when its "ink" 1 - (G + B) / 510 exceeds this
+#: (white background 0, the red ball's body about 0.9; a box average mixes linearly).
+INK_THRESHOLD = 0.5
+#: Pixels of the ball's blob beyond its core: this many (downsampled) pixels around it.
+BLOB_MARGIN = 2
+#: Fewest wholly-in-view training images ``fit_label_camera`` accepts.
+MIN_FIT_IMAGES = 8
+
+
+def blob_measurements(images, factor: float = WIDTH / DETECTOR_SIZE[0]) -> dict:
+    """The red blob of each downsampled image (N, h, w, 3) uint8 (or (N, 3, h, w) tensor).
+
+    The ink 1 - (G + B) / 510 of a pixel; the blob's core is where it exceeds
+    ``INK_THRESHOLD`` (holes, e.g. a highlight, filled); its weights are 1 on the core
+    and ink / (the core's median ink) within ``BLOB_MARGIN`` pixels of it (the partly
+    covered rim), 0 elsewhere. Returns ``{"uv": (N, 2) weighted centroid in
+    full-resolution pixels (u column, v row; NaN when no blob), "rho": (N,) equivalent
+    radius sqrt(area / pi) in full-resolution pixels, "found": (N,) bool (a core
+    exists), "complete": (N,) bool (found and the blob touches no image border)}``.
+    ``factor`` = full width / downsampled width.
+    """
+    images = images.permute(0, 2, 3, 1).numpy() if isinstance(images, torch.Tensor) else images
+    images = np.asarray(images)
+    if images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"images: expected (N, h, w, 3), got shape {images.shape}")
+    count, height, width = images.shape[:3]
+    ink = 1.0 - (images[..., 1].astype(np.float32) + images[..., 2]) / 510.0
+    uv = np.full((count, 2), np.nan)
+    rho = np.zeros(count)
+    found = np.zeros(count, dtype=bool)
+    complete = np.zeros(count, dtype=bool)
+    cols, rows = np.arange(width), np.arange(height)
+    for i in range(count):
+        core = ndimage.binary_fill_holes(ink[i] > INK_THRESHOLD)
+        if not core.any():
+            continue
+        found[i] = True
+        near = ndimage.binary_dilation(core, iterations=BLOB_MARGIN)
+        level = float(np.median(ink[i][core]))
+        weight = np.where(core, 1.0, np.where(near, np.clip(ink[i] / level, 0.0, 1.0), 0.0))
+        total = weight.sum()
+        uv[i] = [((weight.sum(axis=0) @ cols) / total + 0.5) * factor - 0.5,
+                 ((weight.sum(axis=1) @ rows) / total + 0.5) * factor - 0.5]
+        rho[i] = np.sqrt(total * factor**2 / np.pi)
+        complete[i] = not (near[0].any() or near[-1].any() or near[:, 0].any()
+                           or near[:, -1].any())
+    return {"uv": uv, "rho": rho, "found": found, "complete": complete}
+
+
+def _robust_line(x: np.ndarray, y: np.ndarray, intercept: bool = True,
+                 rounds: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares y = a x (+ b) refitted without the points beyond 4 robust sigmas.
+
+    Returns (coefficients (2,) = (a, b) (b = 0 without ``intercept``), inlier mask).
+    The robust sigma is 1.4826 times the median absolute residual.
+    """
+    keep = np.ones(len(x), dtype=bool)
+    for _ in range(rounds):
+        design = np.stack([x, np.ones_like(x)] if intercept else [x], axis=1)
+        coef = np.linalg.lstsq(design[keep], y[keep], rcond=None)[0]
+        residual = y - design @ coef
+        sigma = 1.4826 * np.median(np.abs(residual[keep])) + 1e-9
+        keep = np.abs(residual) <= 4.0 * sigma
+    coef = np.append(coef, 0.0) if not intercept else coef
+    return coef, keep
+
+
+def fit_label_camera(measurements: dict, positions) -> dict:
+    """Fit u = fx x/z + cx, v = fy y/z + cy, rho = k / z from blob measurements and labels.
+
+    ``measurements`` from ``blob_measurements`` of N images and their label positions
+    (N, 3) m; only images whose blob is ``complete`` (the ball wholly in view) count,
+    and points beyond 4 robust sigmas of each fit are left out (``_robust_line``).
+    Returns plain floats (stored in checkpoints): ``{"fx", "cx", "fy", "cy" (px), "k"
+    (px m), "images": used, "rms_u", "rms_v", "rms_rho" (px, of the inliers)}``.
+    Raises ``ValueError`` with fewer than ``MIN_FIT_IMAGES`` usable images.
+    """
+    p = check_shape("positions", positions, (len(measurements["uv"]), 3))
+    use = measurements["complete"] & np.isfinite(p).all(axis=1) & (p[:, 2] > 0)
+    if use.sum() < MIN_FIT_IMAGES:
+        raise ValueError(f"positions: expected at least {MIN_FIT_IMAGES} training images "
+                         f"with the ball wholly in view to fit the camera, got {int(use.sum())}")
+    p, uv, rho = p[use], measurements["uv"][use], measurements["rho"][use]
+    (fx, cx), in_u = _robust_line(p[:, 0] / p[:, 2], uv[:, 0])
+    (fy, cy), in_v = _robust_line(p[:, 1] / p[:, 2], uv[:, 1])
+    (k, _), in_r = _robust_line(1.0 / p[:, 2], rho, intercept=False)
+
+    def rms(residual, keep):
+        return float(np.sqrt(np.mean(residual[keep] ** 2)))
+
+    return {"fx": float(fx), "cx": float(cx), "fy": float(fy), "cy": float(cy), "k": float(k),
+            "images": int(use.sum()),
+            "rms_u": rms(uv[:, 0] - fx * p[:, 0] / p[:, 2] - cx, in_u),
+            "rms_v": rms(uv[:, 1] - fy * p[:, 1] / p[:, 2] - cy, in_v),
+            "rms_rho": rms(rho - k / p[:, 2], in_r)}
+
+
+def project_labels(camera: dict, positions):
+    """Pixels (u, v) (..., 2) and radius rho (...) px of label positions (..., 3) m (numpy)."""
+    p = np.asarray(positions, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inverse = 1.0 / p[..., 2]
+        uv = np.stack([camera["fx"] * p[..., 0] * inverse + camera["cx"],
+                       camera["fy"] * p[..., 1] * inverse + camera["cy"]], axis=-1)
+        return uv, camera["k"] * inverse
+
+
+def unproject_labels(camera: dict, u, v, z):
+    """Label position (x, y) of pixel (u, v) at depth z (m): x = (u - cx) z / fx, etc.
+
+    Arrays or tensors of one shape; returns ``(x, y)`` of that shape and type.
+    """
+    return (u - camera["cx"]) * z / camera["fx"], (v - camera["cy"]) * z / camera["fy"]
+
+
+def view_status(camera: dict, positions, margin: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """(wholly in view (N,), visible at all (N,)) of label positions (N, 3) m, bool.
+
+    The ball's image is taken as the disc of radius k / z around the fitted projection.
+    Wholly in view: the disc lies inside the 640 x 480 image at least ``margin`` px
+    from its edge. Visible: the disc overlaps the image. z <= 0 is neither.
+    """
+    p = check_shape("positions", positions, (None, 3))
+    uv, r = project_labels(camera, p)
+    u, v = uv[:, 0], uv[:, 1]
+    front = p[:, 2] > 0
+    lo_u, hi_u, lo_v, hi_v = -0.5, WIDTH - 0.5, -0.5, HEIGHT - 0.5
+    with np.errstate(invalid="ignore"):
+        inside = (front & (u - r >= lo_u + margin) & (u + r <= hi_u - margin)
+                  & (v - r >= lo_v + margin) & (v + r <= hi_v - margin))
+        overlap = front & (u + r > lo_u) & (u - r < hi_u) & (v + r > lo_v) & (v - r < hi_v)
+    return inside, overlap
+
+
+def classical_estimate(measurements: dict, camera: dict) -> np.ndarray:
+    """Classical detector: positions (N, 3) m from blob measurements, NaN where no blob.
+
+    z = k / rho, then (x, y) by ``unproject_labels`` of the blob's centroid.
+    """
+    z = np.where(measurements["found"], camera["k"] / np.maximum(measurements["rho"], 1e-9),
+                 np.nan)
+    x, y = unproject_labels(camera, measurements["uv"][:, 0], measurements["uv"][:, 1], z)
+    return np.stack([x, y, z], axis=1)
+
+
 # ----------------------------------------------------------------------------- network
 
 
@@ -152,28 +325,37 @@ def _conv(cin: int, cout: int, kernel: int = 3, stride: int = 1) -> nn.Sequentia
                          nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
 
-class BallNet(nn.Module):
-    """Spatial-softmax keypoint CNN: image (B, 3, h, w) -> ball centre (B, 3) in metres.
+CAMERA_KEYS = ("fx", "cx", "fy", "cy", "k")
 
-    The input is ``to_input`` of a ``DETECTOR_SIZE`` image; ``input_size`` = (w, h).
+
+class BallNet(nn.Module):
+    """Spatial-softmax keypoint CNN: image (B, 3, h, w) -> (position (B, 3) m, visible logit (B,)).
+
+    The input is ``to_input`` of a ``DETECTOR_SIZE`` image; ``input_size`` = (w, h);
+    ``camera`` the fitted label mapping (``fit_label_camera``: fx, cx, fy, cy, k).
 
     * Keypoint: a per-pixel map at the input resolution, c = sigmoid(f(image)) with f
       a 1 x 1 convolution plus a small 3 x 3 residual CNN, estimates how much of each
-      pixel the ball covers. The spatial softmax of log (c - floor)₊, i.e. the weights
-      (c - floor)₊ / sum (c - floor)₊, gives the expected pixel (u, v), sub-pixel
-      accurate; sum c is the apparent area. ``coverage_floor`` (0 for checkpoints that
-      predate it) keeps the background's faint coverage out of the keypoint.
-    * Depth: log z = log 5 + a (log area - log area_5) + MLP(features), with a
-      (initialised to -1/2: the area falls as 1/z²) and the MLP learned; the MLP
-      reads the ray direction, the coverage's area and second moments, globally
-      pooled CNN features (a pixel-unshuffle by 4 and 3 x 3 convolutions) and the
-      features at the keypoint, so that it can correct for occluding stripes and the
-      stretched image of an off-axis ball.
-    * The 3D point is the back-projection x = (u - cx) z / f, y = (v - cy) z / f.
+      pixel the ball covers. The weights (c - floor)₊ / sum (c - floor)₊ give the
+      expected pixel (u, v), sub-pixel accurate; sum c is the apparent area.
+    * Depth: log z = log 5 + a (log area - log area_5) + b log(1 + tan² theta)
+      + MLP(features), with a initialised to -1/2 (the area falls as 1/z²), b to 1/4
+      (an off-axis ball looks larger), theta the ray's angle from the fitted principal
+      point and area_5 = pi (k / 5)² the fitted area at 5 m; the MLP reads the ray
+      direction, the coverage's area and second moments, pooled CNN features and the
+      features at the keypoint.
+    * The position is the back-projection ``unproject_labels(camera, u, v, z)``.
+    * Visibility: a linear head on the same pooled features, initialised to a rule on
+      the log area (a white frame's coverage is ~1e-4 of a ball's).
     """
 
-    def __init__(self, width: int = 16, input_size=DETECTOR_SIZE, coverage_floor: float = 0.0):
+    def __init__(self, width: int = 16, input_size=DETECTOR_SIZE, coverage_floor: float = 0.0,
+                 camera: dict | None = None):
         super().__init__()
+        if camera is None or any(key not in camera for key in CAMERA_KEYS):
+            raise ValueError(f"camera: expected a fitted mapping with keys {CAMERA_KEYS} "
+                             f"(fit_label_camera), got {camera}")
+        self.camera = {key: float(camera[key]) for key in CAMERA_KEYS}
         self.input_size = tuple(input_size)
         self.coverage_floor = coverage_floor
         self.factor = WIDTH / input_size[0]
@@ -189,31 +371,39 @@ class BallNet(nn.Module):
         self.stem = nn.Sequential(nn.PixelUnshuffle(4), _conv(48, width, 1), _conv(width, width),
                                   _conv(width, width))
         self.body = nn.Sequential(_conv(width, 2 * width, 3, 2), _conv(2 * width, 2 * width))
-        self.depth = nn.Sequential(nn.Linear(5 * width + 6, 64), nn.ReLU(inplace=True),
+        features = 5 * width + 6
+        self.depth = nn.Sequential(nn.Linear(features, 64), nn.ReLU(inplace=True),
                                    nn.Linear(64, 1))
         nn.init.zeros_(self.depth[2].weight)
         nn.init.zeros_(self.depth[2].bias)
+        self.visibility = nn.Linear(features, 1)
+        with torch.no_grad():  # logit = 2 (log area - log area_5) + 8: a white frame is ~ -5
+            self.visibility.weight.zero_()
+            self.visibility.weight[0, 5 * width + 3] = 2.0
+            self.visibility.bias.fill_(8.0)
         self.area_slope = nn.Parameter(torch.tensor(-0.5))
-        #: log of the apparent area (input pixels) of the ball on the axis at z = 5 m.
-        self.log_area_5 = float(np.log(np.pi * (FOCAL * BALL_RADIUS / 5.0 / self.factor) ** 2))
+        # An off-axis ball's image is larger (about 1 / sqrt(cos theta) in radius, i.e.
+        # rho ~ k (1 + tan² theta)^(1/4) / z): log z gains a quarter of log(1 + tan² theta).
+        self.ray_slope = nn.Parameter(torch.tensor(0.25))
+        #: log of the apparent area (input pixels) of the ball at z = 5 m (the fitted k).
+        self.log_area_5 = float(np.log(np.pi * (abs(self.camera["k"]) / 5.0 / self.factor) ** 2))
         # Full-resolution pixel coordinates of the input pixels' centres.
         self.register_buffer("u_grid", (torch.arange(input_size[0]) + 0.5) * self.factor - 0.5)
         self.register_buffer("v_grid", (torch.arange(input_size[1]) + 0.5) * self.factor - 0.5)
 
-    def keypoints(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(u (B,), v (B,)) expected pixel of the ball (full resolution) and z (B,) metres."""
+    def keypoints(self, images: torch.Tensor):
+        """(u (B,), v (B,)) expected pixel (full resolution), z (B,) m, visibility logit (B,)."""
         coverage = torch.sigmoid(self.coverage(images) + self.refine(images))[:, 0]
         area = coverage.sum(dim=(1, 2)) + 1e-3
-        weights = coverage / area[:, None, None]  # = spatial softmax of log(coverage)
+        weights = coverage / area[:, None, None]
         # The keypoint weighs only the coverage above a floor: the background's faint
-        # coverage, about 1 % of the mass, would pull (u, v) about 1 % of the way to the
-        # image centre.
+        # coverage would pull (u, v) toward the image centre.
         mass = torch.relu(coverage - self.coverage_floor)
         key = mass / (mass.sum(dim=(1, 2)) + 1e-3)[:, None, None]
         u = (key.sum(dim=1) * self.u_grid).sum(dim=1)
         v = (key.sum(dim=2) * self.v_grid).sum(dim=1)
-        # Second moments of the coverage (input px²): with the area they tell a thin
-        # occluding stripe (area lost, extent kept) from a farther ball.
+        # Second moments of the coverage (input px²): with the area they tell a cut-off
+        # or occluded ball (area lost, extent kept) from a farther ball.
         du = (self.u_grid - u[:, None]) / self.factor
         dv = (self.v_grid - v[:, None]) / self.factor
         var_u = (weights.sum(dim=1) * du**2).sum(dim=1)
@@ -228,16 +418,22 @@ class BallNet(nn.Module):
         cell_weights = nn.functional.avg_pool2d(weights[:, None], 4)[:, 0] * 16
         attended = (features * cell_weights[:, None]).sum(dim=(2, 3))
         deep = self.body(features)
-        tan_u, tan_v = ((u.detach() - CX) / FOCAL)[:, None], ((v.detach() - CY) / FOCAL)[:, None]
+        scale = abs(self.camera["fx"])
+        tan_u = ((u.detach() - self.camera["cx"]) / scale)[:, None]
+        tan_v = ((v.detach() - self.camera["cy"]) / scale)[:, None]
         log_area = torch.log(area)[:, None] - self.log_area_5
         pooled = torch.cat([deep.mean(dim=(2, 3)), deep.amax(dim=(2, 3)), attended,
                             tan_u, tan_v, tan_u**2 + tan_v**2, log_area, moments], dim=1)
-        log_z = np.log(5.0) + self.area_slope * log_area[:, 0] + self.depth(pooled)[:, 0]
-        return u, v, torch.exp(log_z)
+        log_z = (np.log(5.0) + self.area_slope * log_area[:, 0]
+                 + self.ray_slope * torch.log1p(tan_u**2 + tan_v**2)[:, 0]
+                 + self.depth(pooled)[:, 0])
+        return u, v, torch.exp(log_z), self.visibility(pooled)[:, 0]
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        u, v, z = self.keypoints(images)
-        return torch.stack([(u - CX) * z / FOCAL, (v - CY) * z / FOCAL, z], dim=1)
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(positions (B, 3) m in the label frame, visibility logits (B,))."""
+        u, v, z, visible = self.keypoints(images)
+        x, y = unproject_labels(self.camera, u, v, z)
+        return torch.stack([x, y, z], dim=1), visible
 
 
 # ----------------------------------------------------------------------------- training
@@ -257,52 +453,81 @@ class TrainConfig:
     augment: bool = True
     #: Coverage below this does not count for the keypoint (see ``BallNet.keypoints``).
     coverage_floor: float = 0.1
+    #: Fraction of each mini-batch replaced by white frames (visibility target 0).
+    blank_fraction: float = 0.1
+    #: Weight of the visibility cross-entropy against the position MSE (m²).
+    visibility_weight: float = 0.01
 
 
-def random_flips(images: torch.Tensor, positions: torch.Tensor, generator: torch.Generator):
+def random_flips(images: torch.Tensor, positions: torch.Tensor, generator: torch.Generator,
+                 camera: dict):
     """Flip each image (B, 3, h, w) left-right and/or up-down with probability 1/2 each.
 
-    A flip maps the pixel u to (W - 1) - u (v to (H - 1) - v) of the full image, so
-    the ball centre (B, 3) m becomes x' = ((W - 1 - u) - cx) z / f with z unchanged
-    (likewise y'). Only the light now comes from another side. Returns new tensors.
+    A flip maps the pixel u to (W - 1) - u (v to (H - 1) - v) of the full image; the
+    label (B, 3) m moves with it through the fitted ``camera``:
+    x' = unproject((W - 1) - (fx x / z + cx)) with z unchanged (likewise y), for either
+    sign of fx, fy. Only the light now comes from another side. Returns new tensors.
     """
     images, positions = images.clone(), positions.clone()
-    for axis, dim, size, centre in ((0, 3, WIDTH, CX), (1, 2, HEIGHT, CY)):
+    for axis, dim, size, f, c in ((0, 3, WIDTH, "fx", "cx"), (1, 2, HEIGHT, "fy", "cy")):
         flip = torch.rand(len(images), generator=generator) < 0.5
         if flip.any():
             images[flip] = torch.flip(images[flip], dims=(dim,))
             z = positions[flip, 2]
-            pixel = positions[flip, axis] * FOCAL / z + centre
-            positions[flip, axis] = ((size - 1 - pixel) - centre) * z / FOCAL
+            pixel = camera[f] * positions[flip, axis] / z + camera[c]
+            positions[flip, axis] = ((size - 1 - pixel) - camera[c]) * z / camera[f]
     return images, positions
 
 
-def evaluate(model: nn.Module, images: torch.Tensor, positions: torch.Tensor | None = None,
-             batch_size: int = 128, device=None):
-    """Predictions (N, 3) float32 numpy of uint8 ``images`` (N, 3, h, w); with
-    ``positions`` also the mean squared error (m², averaged over the 3 axes)."""
+def detect(model: nn.Module, images: torch.Tensor, batch_size: int = 128, device=None):
+    """(positions (N, 3) float32 m, visibility probability (N,) float32) of uint8 images
+    (N, 3, h, w); evaluation mode, no gradients."""
     device = device or next(model.parameters()).device
     model.eval()
-    out = []
+    positions, visible = [], []
     with torch.no_grad():
         for start in range(0, len(images), batch_size):
-            batch = to_input(images[start:start + batch_size].to(device))
-            out.append(model(batch).cpu())
-    predictions = torch.cat(out).numpy().astype(np.float32)
+            p, logit = model(to_input(images[start:start + batch_size].to(device)))
+            positions.append(p.cpu())
+            visible.append(torch.sigmoid(logit).cpu())
+    return (torch.cat(positions).numpy().astype(np.float32),
+            torch.cat(visible).numpy().astype(np.float32))
+
+
+def evaluate(model: nn.Module, images: torch.Tensor, positions: torch.Tensor | None = None,
+             batch_size: int = 128, device=None, in_view=None):
+    """Predictions (N, 3) float32 numpy of uint8 ``images`` (N, 3, h, w); with
+    ``positions`` also the mean squared error (m², averaged over the 3 axes) over the
+    rows ``in_view`` (bool (N,); default all)."""
+    predictions, _ = detect(model, images, batch_size, device)
     if positions is None:
         return predictions
-    return predictions, float(np.mean((predictions - positions.numpy()) ** 2))
+    keep = np.ones(len(predictions), bool) if in_view is None else np.asarray(in_view, bool)
+    error = predictions[keep] - np.asarray(positions)[keep]
+    return predictions, float(np.mean(error**2)) if len(error) else float("nan")
+
+
+def label_masks(images: torch.Tensor, positions, camera: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Training targets (in view (N,), visible (N,)) of uint8 images (N, 3, h, w) with labels.
+
+    In view: ``view_status``'s wholly-in-view disc and a complete blob in the image.
+    Visible: the disc overlaps the image and the image has a blob core.
+    """
+    inside, overlap = view_status(camera, np.asarray(positions, dtype=float))
+    blobs = blob_measurements(images)
+    return inside & blobs["complete"], overlap & blobs["found"]
 
 
 def train_detector(train_set: BallImageDataset, test_set: BallImageDataset | None = None,
                    config: TrainConfig = TrainConfig(), device=None, progress: bool = True):
-    """Train a ``BallNet`` on ``train_set``; return ``(model, history)``.
+    """Fit the label camera, then train a ``BallNet`` on ``train_set``; return ``(model, history)``.
 
-    ``history`` = {"epoch": [...], "train_mse": [...], "test_mse": [...], "seconds": [...]}:
-    per epoch, the mean squared error (m², averaged over x, y, z) on the train set
-    (the average of the epoch's mini-batch losses, in training mode) and on the test
-    set (evaluation mode, after the epoch), and the elapsed seconds. A tqdm bar
-    shows the epochs. Deterministic for a seed on the CPU.
+    ``history`` = {"epoch", "train_mse", "test_mse", "seconds", "epoch_seconds",
+    "train_in_view", "train_visible", "test_in_view"}: per epoch, the MSE (m², averaged
+    over x, y, z) on the train set's wholly-in-view images (the mean of the epoch's
+    mini-batch position losses, training mode) and on the test set's (evaluation mode,
+    after the epoch), the elapsed seconds, and the counts of images used. A tqdm bar
+    shows the epochs. Deterministic for a seed on the CPU. ``model.camera`` holds the fit.
     """
     device = choose_device() if device is None else torch.device(device)
     if device.type == "cpu":
@@ -312,64 +537,122 @@ def train_detector(train_set: BallImageDataset, test_set: BallImageDataset | Non
     images, positions = train_set.tensors()
     if config.train_limit is not None:
         images, positions = images[:config.train_limit], positions[:config.train_limit]
+    blobs = blob_measurements(images)
+    camera = fit_label_camera(blobs, positions.numpy().astype(float))
+    in_view, visible = label_masks(images, positions.numpy(), camera)
+    in_view_t, visible_t = torch.from_numpy(in_view), torch.from_numpy(visible).float()
+    test_in_view = None
+    if test_set is not None:
+        test_in_view = label_masks(test_set.images, test_set.positions.numpy(), camera)[0]
     model = BallNet(config.width, input_size=(images.shape[3], images.shape[2]),
-                    coverage_floor=config.coverage_floor).to(device)
+                    coverage_floor=config.coverage_floor, camera=camera).to(device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate,
                                   weight_decay=config.weight_decay)
     steps_per_epoch = -(-len(images) // config.batch_size)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, config.learning_rate,
                                                    total_steps=config.epochs * steps_per_epoch)
-    history = {"epoch": [], "train_mse": [], "test_mse": [], "seconds": []}
+    bce = nn.BCEWithLogitsLoss()
+    history = {"epoch": [], "train_mse": [], "test_mse": [], "seconds": [], "epoch_seconds": [],
+               "train_in_view": int(in_view.sum()), "train_visible": int(visible.sum()),
+               "test_in_view": None if test_in_view is None else int(test_in_view.sum())}
     start = time.perf_counter()
     bar = tqdm(range(1, config.epochs + 1), desc="training the ball detector", unit="epoch",
                disable=not progress)
     for epoch in bar:
+        epoch_start = time.perf_counter()
         model.train()
         order = torch.randperm(len(images), generator=generator)
-        total = 0.0
+        total, counted = 0.0, 0
         for first in range(0, len(images), config.batch_size):
             index = order[first:first + config.batch_size]
-            batch, target = images[index].to(device), positions[index].to(device)
+            batch, target = images[index], positions[index]
+            mask, seen = in_view_t[index].clone(), visible_t[index].clone()
             if config.augment:
-                batch, target = random_flips(batch, target, generator)
-            loss = torch.mean((model(to_input(batch)) - target) ** 2)
+                batch, target = random_flips(batch, target, generator, camera)
+            blank = torch.rand(len(index), generator=generator) < config.blank_fraction
+            if blank.any():
+                batch = batch.clone()
+                batch[blank] = 255
+                mask[blank], seen[blank] = False, 0.0
+            predicted, logit = model(to_input(batch.to(device)))
+            weight = mask.to(device).float()
+            squared = ((predicted - torch.nan_to_num(target.to(device))) ** 2).mean(dim=1)
+            position_loss = (squared * weight).sum() / weight.sum().clamp(min=1.0)
+            loss = position_loss + config.visibility_weight * bce(logit, seen.to(device))
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
             schedule.step()
-            total += float(loss.detach()) * len(index)
-        train_mse = total / len(images)
-        test_mse = (evaluate(model, *test_set.tensors(), device=device)[1]
+            total += float(position_loss.detach()) * float(weight.sum())
+            counted += int(weight.sum())
+        train_mse = total / max(counted, 1)
+        test_mse = (evaluate(model, *test_set.tensors(), device=device, in_view=test_in_view)[1]
                     if test_set is not None else float("nan"))
         history["epoch"].append(epoch)
         history["train_mse"].append(train_mse)
         history["test_mse"].append(test_mse)
         history["seconds"].append(time.perf_counter() - start)
+        history["epoch_seconds"].append(time.perf_counter() - epoch_start)
         bar.set_postfix(train_mse=f"{train_mse:.2e}", test_mse=f"{test_mse:.2e}")
     return model.cpu(), history
 
 
 def save_checkpoint(path: Path, model: BallNet, config: TrainConfig, history: dict,
                     extra: dict | None = None) -> Path:
-    """Write the model's weights, its config and training history to ``path`` atomically."""
-    payload = {"state_dict": model.state_dict(), "config": asdict(config), "history": history,
+    """Write the model's weights, config, fitted camera and history to ``path`` atomically.
+
+    Only tensors and plain lists, dicts, numbers and strings: it loads with
+    ``torch.load(..., weights_only=True)``.
+    """
+    payload = {"format": CHECKPOINT_FORMAT, "state_dict": model.state_dict(),
+               "config": asdict(config), "history": history, "camera": dict(model.camera),
                "input_size": list(model.input_size), **(extra or {})}
     with atomic_path(path, force=True) as tmp:
         torch.save(payload, tmp)
     return Path(path)
 
 
-def load_checkpoint(path: Path = CHECKPOINT_PATH) -> tuple[BallNet, dict]:
-    """``(model on the CPU in eval mode, the checkpoint's other entries)`` from ``path``."""
+def read_checkpoint(path: Path = CHECKPOINT_PATH) -> dict:
+    """The checkpoint's contents, loaded with ``weights_only=True`` (nothing in it runs).
+
+    Raises ``MissingInputError`` when absent and ``BadInputError`` when it is corrupt,
+    holds anything but tensors and plain data (a pickled callable is refused, not run)
+    or predates the fitted camera; both name ``pset4 train``.
+    """
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{path} is missing; run `pset4 train` to train the detector")
-    payload = torch.load(path, map_location="cpu", weights_only=False)
-    # Checkpoints from before the coverage floor was introduced were trained without one.
-    config = TrainConfig(**{"coverage_floor": 0.0, **payload["config"]})
+        raise MissingInputError("the ball detector's checkpoint is missing", path=path,
+                                command="pset4 train")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as error:
+        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise BadInputError(f"refused: not a weights-only checkpoint, it holds other objects "
+                            f"({first[:160]})", path=path, command="pset4 train --force") from None
+    except (OSError, RuntimeError, EOFError, ValueError) as error:
+        raise BadInputError(f"not a readable checkpoint ({type(error).__name__}: "
+                            f"{str(error)[:160]})", path=path,
+                            command="pset4 train --force") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise BadInputError(f"expected a detector checkpoint of format {CHECKPOINT_FORMAT} "
+                            f"(with the fitted camera), got format {found}", path=path,
+                            command="pset4 train --force")
+    return payload
+
+
+def load_checkpoint(path: Path = CHECKPOINT_PATH) -> tuple[BallNet, dict]:
+    """``(model on the CPU in eval mode, the checkpoint's other entries)`` from ``path``
+    (``read_checkpoint``: weights only)."""
+    payload = read_checkpoint(path)
+    config = TrainConfig(**payload["config"])
     model = BallNet(config.width, input_size=tuple(payload["input_size"]),
-                    coverage_floor=config.coverage_floor)
-    model.load_state_dict(payload.pop("state_dict"))
+                    coverage_floor=config.coverage_floor, camera=payload["camera"])
+    try:
+        model.load_state_dict(payload.pop("state_dict"))
+    except RuntimeError as error:
+        raise BadInputError(f"weights do not fit the network ({str(error)[:160]})", path=path,
+                            command="pset4 train --force") from None
     return model.eval(), payload
 
 
@@ -400,14 +683,16 @@ def normalized_errors(predictions, truth, R) -> np.ndarray:
 
 
 def save_noise(R: np.ndarray, path: Path = NOISE_PATH, note: str = "", model: str = "",
-               gate: dict | None = None) -> Path:
+               gate: dict | None = None, extra: dict | None = None) -> Path:
     """Store the diagonal of R (3, 3) m², and the NIS gate, as JSON at ``path`` atomically.
 
     ``model`` names the checkpoint whose residuals (and predictions) these are; ``gate``
-    (``{"nis": threshold, ...}``) is the outlier gate calibrated on the same detector.
+    (``{"nis": threshold, ...}``) is the outlier gate calibrated on the same detector;
+    ``extra`` (plain numbers and strings) is stored beside them (e.g. the baseline's MSE).
     """
     R = check_shape("R", R, (3, 3))
-    payload = {"R_diagonal_m2": np.diag(R).tolist(), "note": note, "model": model}
+    payload = {**(extra or {}), "R_diagonal_m2": np.diag(R).tolist(), "note": note,
+               "model": model}
     if gate is not None:
         payload["gate"] = gate
     with atomic_path(path, force=True) as tmp:
@@ -415,91 +700,72 @@ def save_noise(R: np.ndarray, path: Path = NOISE_PATH, note: str = "", model: st
     return Path(path)
 
 
+_NOISE_CACHE: dict = {}
+
+
+def read_noise_file(path: Path = NOISE_PATH) -> dict | None:
+    """The checked contents of ``save_noise``'s file, parsed once per file version.
+
+    Returns None when there is no file, else ``{"R": (3, 3) m² (a copy), "gate": NIS
+    threshold or None, "gate_info": the stored dict or None, "model": checkpoint name,
+    "raw": the whole parsed object}``.
+    R's diagonal must be 3 finite positive numbers and the gate finite and >= 1, else
+    ``BadInputError`` naming ``pset4 train``. The parse is cached on (path, size,
+    modification time), so a rewritten file is read again.
+    """
+    path = Path(path)
+    try:
+        stat = os.stat(path)
+    except FileNotFoundError:
+        return None
+    key = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
+    if key not in _NOISE_CACHE:
+        _NOISE_CACHE.clear()
+        _NOISE_CACHE[key] = _parse_noise(path)
+    cached = _NOISE_CACHE[key]
+    return {**cached, "R": cached["R"].copy()}
+
+
+def _parse_noise(path: Path) -> dict:
+    value = load_json(path, command="pset4 train", what="observation noise file")
+    diagonal = value.get("R_diagonal_m2")
+    try:
+        diagonal = np.asarray(diagonal, dtype=float)
+    except (TypeError, ValueError):
+        diagonal = np.array([np.nan])
+    if diagonal.shape != (3,) or not np.all(np.isfinite(diagonal)) or not np.all(diagonal > 0):
+        raise BadInputError(f"R_diagonal_m2: expected 3 finite positive variances (m²), got "
+                            f"{value.get('R_diagonal_m2')!r}", path=path, command="pset4 train")
+    gate_info = value.get("gate")
+    gate = None
+    if gate_info is not None:
+        nis = gate_info.get("nis") if isinstance(gate_info, dict) else None
+        if (isinstance(nis, bool) or not isinstance(nis, (int, float))
+                or not np.isfinite(nis) or nis < 1):
+            raise BadInputError(f"gate.nis: expected a finite NIS threshold >= 1, got {nis!r}",
+                                path=path, command="pset4 train")
+        gate = float(nis)
+    model = value.get("model", "")
+    if not isinstance(model, str):
+        raise BadInputError(f"model: expected a checkpoint name, got {model!r}", path=path,
+                            command="pset4 train")
+    return {"R": np.diag(diagonal), "gate": gate, "gate_info": gate_info, "model": model,
+            "raw": value}
+
+
 def noise_model(path: Path = NOISE_PATH) -> str | None:
     """The checkpoint name recorded by ``save_noise`` (None when there is no file)."""
-    path = Path(path)
-    return json.loads(path.read_text()).get("model") if path.exists() else None
+    noise = read_noise_file(path)
+    return None if noise is None else noise["model"]
 
 
 def load_noise(path: Path = NOISE_PATH) -> np.ndarray | None:
-    """R (3, 3) from ``save_noise``'s file, or None when there is none."""
-    path = Path(path)
-    if not path.exists():
-        return None
-    return np.diag(json.loads(path.read_text())["R_diagonal_m2"])
+    """R (3, 3) from ``save_noise``'s file (checked), or None when there is none."""
+    noise = read_noise_file(path)
+    return None if noise is None else noise["R"]
 
 
 def load_gate(path: Path = NOISE_PATH) -> dict | None:
-    """The gate stored by ``save_noise`` (``{"nis": ..., ...}``), or None when there is none."""
-    path = Path(path)
-    return json.loads(path.read_text()).get("gate") if path.exists() else None
-
-
-# ----------------------------------------------------------------------------- baseline
-
-
-#: A (smoothed) pixel is the ball's when its green channel is below ``DARK_THRESHOLD``
-#: (half way between the white background and the ball's rim, G ~ 0.05) and it is red.
-DARK_THRESHOLD = 0.55
-REDNESS_THRESHOLD = 0.2
-#: Smallest connected region (px) kept by the baseline.
-MIN_REGION = 10
-
-
-def distance_from_radius(rho, theta) -> np.ndarray:
-    """Distance |c| (m) of the ball centre from its image's equivalent radius ``rho`` (px).
-
-    Inverts ``common.ball_render.apparent_radius`` (sqrt(a b) of the silhouette
-    ellipse) for the angle ``theta`` (rad) of the centre from the optical axis, by
-    bisection on the subtended half-angle alpha; shapes broadcast.
-    """
-    rho, theta = np.broadcast_arrays(np.asarray(rho, float), np.asarray(theta, float))
-    lo, hi = np.full(rho.shape, 1e-6), np.full(rho.shape, 0.5)
-    for _ in range(60):
-        alpha = 0.5 * (lo + hi)
-        major = 0.5 * FOCAL * (np.tan(theta + alpha) - np.tan(theta - alpha))
-        minor = FOCAL * np.sin(alpha) / np.sqrt(np.cos(theta) ** 2 - np.sin(alpha) ** 2)
-        small = np.sqrt(major * minor) < rho
-        lo, hi = np.where(small, alpha, lo), np.where(small, hi, alpha)
-    return BALL_RADIUS / np.sin(0.5 * (lo + hi))
-
-
-def classical_detect(image: np.ndarray) -> np.ndarray:
-    """Classical detector: ball centre (3,) m from a 640 x 480 uint8 RGB image; NaN if none.
-
-    The image is smoothed (Gaussian, sigma 1 px); the ball's pixels are those whose
-    green channel falls below ``DARK_THRESHOLD`` and whose redness R - G exceeds
-    ``REDNESS_THRESHOLD``, in regions of at least ``MIN_REGION`` pixels. The convex
-    hull of those pixels (which bridges a thin occluding stripe) gives the centroid
-    (u, v) and the equivalent radius rho = sqrt(area / pi); ``distance_from_radius``
-    turns rho into the distance along the ray K⁻¹ (u, v, 1), with the known radius
-    r = 0.2 m.
-    """
-    from skimage.morphology import convex_hull_image
-
-    image = check_shape("image", image, (HEIGHT, WIDTH, 3)) / 255.0
-    smooth = ndimage.gaussian_filter(image, (1.0, 1.0, 0.0))
-    mask = (smooth[..., 1] < DARK_THRESHOLD) & (smooth[..., 0] - smooth[..., 1] > REDNESS_THRESHOLD)
-    labels, count = ndimage.label(mask)
-    if count == 0:
-        return np.full(3, np.nan)
-    sizes = np.bincount(labels.ravel())[1:]
-    keep = np.isin(labels, 1 + np.flatnonzero(sizes >= MIN_REGION))
-    if not keep.any():
-        return np.full(3, np.nan)
-    rows, cols = np.nonzero(keep)
-    r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
-    hull = convex_hull_image(keep[r0:r1, c0:c1])
-    hull_rows, hull_cols = np.nonzero(hull)
-    u, v = hull_cols.mean() + c0, hull_rows.mean() + r0
-    rho = np.sqrt(hull.sum() / np.pi)
-    ray = np.array([(u - CX) / FOCAL, (v - CY) / FOCAL, 1.0])
-    theta = np.arctan(np.hypot(ray[0], ray[1]))
-    return distance_from_radius(rho, theta) * ray / np.linalg.norm(ray)
-
-
-def classical_detect_files(paths, progress: bool = True) -> np.ndarray:
-    """``classical_detect`` of each PNG in ``paths``: (N, 3) metres (NaN where none)."""
-    return np.stack([classical_detect(read_png(p))
-                     for p in tqdm(list(paths), desc="classical detector", unit="img",
-                                   disable=not progress)])
+    """The gate stored by ``save_noise`` (``{"nis": ..., ...}``, checked), or None."""
+    noise = read_noise_file(path)
+    return None if noise is None or noise["gate"] is None else dict(noise["gate_info"])

@@ -1,6 +1,9 @@
-"""Problem 4 detector: tiny training run, checkpoint, data checks, baseline, flips."""
+"""Problem 4 detector: camera fit, tiny training, weights-only checkpoints, data checks, flips."""
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,102 +15,204 @@ from common.ball_detector import (
     BallImageDataset,
     BallNet,
     TrainConfig,
-    classical_detect,
-    distance_from_radius,
+    blob_measurements,
+    classical_estimate,
     evaluate,
+    fit_label_camera,
+    label_masks,
     load_checkpoint,
     load_small_images,
     random_flips,
+    read_noise_file,
     residual_covariance,
     save_checkpoint,
+    save_noise,
     train_detector,
+    view_status,
 )
-from common.ball_render import (
-    apparent_radius,
-    downsample,
-    image_seed,
-    render_ball,
-    sample_positions,
-    write_png,
-)
-from common.camera import project
+from common.ball_render import downsample, render_ball, write_png
+from common.camera import CX, CY, FOCAL
+from common.errors import BadInputError, MissingInputError
+
+#: The course's label convention: u = 320 + 500 x / z, v = 240 - 500 y / z (y up).
+Y_UP = np.array([1.0, -1.0, 1.0])
+
+
+def course_positions(rng, count):
+    """Course-like label positions (count, 3): x, y uniform in [-3, 3] m, z in [4, 9] m."""
+    return np.stack([rng.uniform(-3, 3, count), rng.uniform(-3, 3, count),
+                     rng.uniform(4, 9, count)], axis=1)
+
+
+def render_labels(labels, seed, y_sign=-1.0):
+    """Full-resolution clean renders (N, 480, 640, 3) of label positions; the camera's y is
+    ``y_sign`` times the label's (-1: the course's y-up labels)."""
+    rng = np.random.default_rng(seed)
+    return np.stack([render_ball(p * [1.0, y_sign, 1.0], rng, noise=0.0, stripe_probability=0.0)
+                     for p in labels])
 
 
 @pytest.fixture(scope="module")
-def tiny_sets():
-    positions = sample_positions(np.random.default_rng(4), 40)
-    images = np.stack([downsample(render_ball(p, image_seed(50, i)))
-                       for i, p in enumerate(positions)])
-    return BallImageDataset(images[:32], positions[:32]), BallImageDataset(images[32:],
-                                                                            positions[32:])
+def course_like():
+    labels = course_positions(np.random.default_rng(4), 120)
+    full = render_labels(labels, 40)
+    return labels, full, np.stack([downsample(image) for image in full])
 
 
-def test_tiny_training_lowers_the_loss_and_round_trips(tiny_sets, tmp_path):
-    train_set, test_set = tiny_sets
-    config = TrainConfig(epochs=8, batch_size=8, seed=1)
-    torch.manual_seed(config.seed)
-    initial = BallNet(config.width)
-    _, before = evaluate(initial, *train_set.tensors())
+@pytest.fixture(scope="module")
+def fitted(course_like):
+    labels, _, small = course_like
+    return fit_label_camera(blob_measurements(small), labels)
+
+
+def test_camera_fit_recovers_the_course_mapping_and_radius(course_like, fitted):
+    labels, full, small = course_like
+    # The renderer's K (camera y down) with the labels' y up: fy = -f.
+    assert fitted["fx"] == pytest.approx(FOCAL, rel=0.01)
+    assert fitted["fy"] == pytest.approx(-FOCAL, rel=0.01)
+    assert fitted["cx"] == pytest.approx(CX, abs=1.0)
+    assert fitted["cy"] == pytest.approx(CY, abs=1.0)
+    assert fitted["images"] >= 60 and fitted["rms_u"] < 0.5 and fitted["rms_v"] < 0.5
+    # k against an independent measure: scikit-image's equivalent radius of the
+    # non-white region of the full-resolution image, times z, over wholly visible balls.
+    complete = blob_measurements(small)["complete"]
+    radii = [max(regionprops(label(image.min(axis=2) < 250)), key=lambda r: r.area).area
+             for image in full[complete]]
+    k_reference = np.median(np.sqrt(np.array(radii) / np.pi) * labels[complete, 2])
+    assert fitted["k"] == pytest.approx(k_reference, rel=0.04)
+
+
+def test_camera_fit_follows_a_flipped_label_convention(course_like, fitted):
+    labels, _, small = course_like
+    flipped = fit_label_camera(blob_measurements(small), labels * Y_UP)
+    assert flipped["fy"] == pytest.approx(-fitted["fy"], rel=1e-9)
+    for key in ("fx", "cx", "cy", "k"):
+        assert flipped[key] == pytest.approx(fitted[key], rel=1e-9)
+    with pytest.raises(ValueError, match="at least 8 training images"):
+        fit_label_camera(blob_measurements(np.full((5, 120, 160, 3), 255, np.uint8)),
+                         labels[:5])
+
+
+def test_view_status_matches_the_rendered_image_borders(course_like, fitted):
+    labels, full, _ = course_like
+    inside, overlap = view_status(fitted, labels)
+    ink = full.min(axis=3) < 250
+    touches = ink[:, 0].any(1) | ink[:, -1].any(1) | ink[:, :, 0].any(1) | ink[:, :, -1].any(1)
+    shows = ink.any(axis=(1, 2))
+    # The disc model may differ from the image by a pixel at the very edge: allow 2 %.
+    assert np.mean(inside == (shows & ~touches)) >= 0.98
+    assert np.mean(overlap == shows) >= 0.98
+    assert (~inside).sum() >= 10 and inside.sum() >= 60  # the course's ranges give both
+
+
+def test_classical_estimate_back_projects_through_the_fit(course_like, fitted):
+    labels, _, small = course_like
+    blobs = blob_measurements(small)
+    estimate = classical_estimate(blobs, fitted)
+    keep = blobs["complete"]
+    error = estimate[keep] - labels[keep]
+    assert np.sqrt(np.mean(error[:, 2] ** 2)) < 0.25
+    assert np.sqrt(np.mean(error[:, :2] ** 2)) < 0.1
+    assert np.isnan(estimate[~blobs["found"]]).all()
+
+
+def tiny_sets(course_like):
+    labels, _, small = course_like
+    return BallImageDataset(small[:96], labels[:96]), BallImageDataset(small[96:], labels[96:])
+
+
+def test_tiny_training_lowers_the_loss_and_round_trips_weights_only(course_like, tmp_path):
+    train_set, test_set = tiny_sets(course_like)
+    config = TrainConfig(epochs=6, batch_size=16, seed=1)
     model, history = train_detector(train_set, test_set, config, device="cpu", progress=False)
-    _, after = evaluate(model, *train_set.tensors())
+    torch.manual_seed(config.seed)
+    initial = BallNet(config.width, camera=model.camera)
+    in_view = label_masks(*train_set.tensors(), model.camera)[0]
+    _, before = evaluate(initial, *train_set.tensors(), in_view=in_view)
+    _, after = evaluate(model, *train_set.tensors(), in_view=in_view)
     assert after < 0.8 * before
-    assert len(history["train_mse"]) == len(history["test_mse"]) == 8
+    assert len(history["train_mse"]) == len(history["epoch_seconds"]) == 6
     path = save_checkpoint(tmp_path / "net.pt", model, config, history)
+    torch.load(path, weights_only=True)  # only tensors and plain data
     loaded, info = load_checkpoint(path)
     images = test_set.tensors()[0]
     assert np.array_equal(evaluate(loaded, images), evaluate(model, images))
-    assert info["config"]["epochs"] == 8 and info["history"] == history
+    assert info["config"]["epochs"] == 6 and info["history"] == history
+    assert info["camera"]["fy"] < 0 and loaded.camera == model.camera
 
 
-def test_coverage_floor_keeps_the_background_out_of_the_keypoint():
-    # A ball's worth of coverage at a known place plus a faint uniform background: with no
-    # floor the keypoint is pulled toward the image centre, with the floor it is not.
-    position = np.array([1.0, 0.6, 5.0])
-    image = torch.tensor(downsample(render_ball(position, image_seed(52, 0))))
+class _Planted:
+    """Unpickles as a call of ``Path.write_text``: code that runs on load."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.write_text, (self.marker, "pwned"))
+
+
+def test_a_checkpoint_with_a_pickled_callable_is_refused_and_not_run(tmp_path):
+    marker = tmp_path / "ran.txt"
+    path = tmp_path / "planted.pt"
+    torch.save({"format": 2, "state_dict": {}, "hook": _Planted(marker)}, path)
+    with pytest.raises(BadInputError, match="refused: not a weights-only checkpoint") as caught:
+        load_checkpoint(path)
+    assert "pset4 train --force" in str(caught.value)
+    assert not marker.exists()
+    # The same file does run code when loaded without weights_only: the test can fail.
+    torch.load(path, weights_only=False)
+    assert marker.read_text() == "pwned"
+
+
+def test_old_or_corrupt_checkpoints_name_the_command(tmp_path):
+    old = tmp_path / "old.pt"
+    torch.save({"state_dict": {}, "config": {}, "input_size": [160, 120]}, old)
+    with pytest.raises(BadInputError, match="format 2"):
+        load_checkpoint(old)
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(b"not a checkpoint")
+    with pytest.raises(BadInputError, match="pset4 train --force"):
+        load_checkpoint(broken)
+    with pytest.raises(MissingInputError, match="pset4 train"):
+        load_checkpoint(tmp_path / "none.pt")
+
+
+def test_the_network_needs_a_fitted_camera():
+    with pytest.raises(ValueError, match="camera: expected a fitted mapping"):
+        BallNet()
+
+
+def test_coverage_floor_keeps_the_background_out_of_the_keypoint(fitted):
+    position = np.array([1.0, 0.6, 5.0])  # label frame, y up
+    image = torch.tensor(downsample(render_labels(position[None], 52)[0]))
     images = image.permute(2, 0, 1)[None]
-    expected = project(position)
+    expected = [fitted["fx"] * 0.2 + fitted["cx"], fitted["fy"] * 0.12 + fitted["cy"]]
     errors = {}
     for floor in (0.0, 0.1):
-        net = BallNet(coverage_floor=floor).eval()
+        net = BallNet(coverage_floor=floor, camera=fitted).eval()
         with torch.no_grad():
             net.coverage.bias += 3.0  # lifts the background's coverage to ~1e-4 per pixel
-            u, v, _ = net.keypoints(1.0 - images.float() / 255.0)
+            u, v, _, _ = net.keypoints(1.0 - images.float() / 255.0)
         errors[floor] = float(np.hypot(u.item() - expected[0], v.item() - expected[1]))
-    assert errors[0.1] < 0.5 < errors[0.0], errors
-
-
-def test_checkpoints_without_a_coverage_floor_load_without_one(tiny_sets, tmp_path):
-    train_set, _ = tiny_sets
-    config = TrainConfig(epochs=1, batch_size=16, coverage_floor=0.0)
-    model, history = train_detector(train_set, None, config, device="cpu", progress=False)
-    path = save_checkpoint(tmp_path / "old.pt", model, config, history)
-    payload = torch.load(path, weights_only=False)
-    del payload["config"]["coverage_floor"]  # as written before the floor existed
-    torch.save(payload, path)
-    loaded, _ = load_checkpoint(path)
-    assert loaded.coverage_floor == 0.0
-    images = train_set.tensors()[0][:4]
-    assert np.array_equal(evaluate(loaded, images), evaluate(model, images))
+    assert errors[0.1] < 1.0 < errors[0.0], errors
 
 
 def test_wrong_image_size_is_rejected(tmp_path):
     path = tmp_path / "img_000_train.png"
     Image.fromarray(np.full((240, 320, 3), 255, np.uint8)).save(path)
-    with pytest.raises(ValueError, match="640 x 480"):
+    with pytest.raises(BadInputError, match="640 x 480"):
         load_small_images([path], progress=False)
     with pytest.raises(ValueError, match=r"positions: expected shape \(2, 3\)"):
         BallImageDataset(np.zeros((2, 120, 160, 3), np.uint8), np.zeros((3, 3)))
 
 
 def test_missing_data_names_the_command(tmp_path):
-    with pytest.raises(FileNotFoundError, match="pset4 data"):
+    with pytest.raises(MissingInputError, match="pset4 data"):
         BallImageDataset.from_folder("train", data_dir=tmp_path)
-    with pytest.raises(FileNotFoundError, match="pset4 train"):
-        load_checkpoint(tmp_path / "none.pt")
 
 
 def test_cache_is_used_only_when_fresh(tmp_path):
-    image = render_ball(np.array([0.0, 0.0, 5.0]), image_seed(51, 0))
+    image = render_labels(np.array([[0.0, 0.0, 5.0]]), 51)[0]
     write_png(tmp_path / "a.png", image)
     cache = tmp_path / "cache.npy"
     np.save(cache, np.zeros((1, 120, 160, 3), np.uint8))  # newer than the PNG
@@ -117,32 +222,24 @@ def test_cache_is_used_only_when_fresh(tmp_path):
     assert np.array_equal(fresh[0], downsample(image))
 
 
-def test_classical_baseline_on_clean_and_striped_images():
-    for i, p in enumerate(sample_positions(np.random.default_rng(6), 5)):
-        estimate = classical_detect(render_ball(p, image_seed(52, i), stripe_probability=1.0))
-        assert np.hypot(*(project(estimate) - project(p))) < 2.5  # pixels (a cut cap shifts it)
-        assert estimate[2] == pytest.approx(p[2], rel=0.05)
-    assert np.isnan(classical_detect(np.full((480, 640, 3), 255, np.uint8))).all()
-
-
-def test_distance_from_radius_inverts_the_apparent_radius():
-    p = sample_positions(np.random.default_rng(7), 50)
-    theta = np.arctan(np.hypot(p[:, 0], p[:, 1]) / p[:, 2])
-    assert np.allclose(distance_from_radius(apparent_radius(p), theta), np.linalg.norm(p, axis=1))
-
-
-def test_flips_move_the_label_with_the_image():
-    p = np.array([[1.0, -0.6, 4.0]])
-    image = downsample(render_ball(p[0], image_seed(53, 0), noise=0.0, stripe_probability=0.0))
-    images = torch.from_numpy(image.copy()).permute(2, 0, 1)[None].repeat(16, 1, 1, 1)
-    flipped, targets = random_flips(images, torch.tensor(p, dtype=torch.float32).repeat(16, 1),
-                                    torch.Generator().manual_seed(0))
+@pytest.mark.parametrize("y_sign", [-1.0, 1.0])
+def test_flips_move_the_label_with_the_image(y_sign):
+    labels = np.array([[1.0, -0.6, 4.0]])
+    full = render_labels(labels, 53, y_sign=y_sign)
+    camera = {"fx": FOCAL, "cx": CX, "fy": y_sign * FOCAL, "cy": CY, "k": 100.0}
+    images = torch.from_numpy(downsample(full[0]).copy()).permute(2, 0, 1)[None]
+    images = images.repeat(32, 1, 1, 1)
+    targets = torch.tensor(labels, dtype=torch.float32).repeat(32, 1)
+    flipped, targets = random_flips(images, targets, torch.Generator().manual_seed(0), camera)
     for img, target in zip(flipped, targets.double().numpy()):
         region = max(regionprops(label(img[1].numpy() < 128)), key=lambda r: r.area)
         v, u = region.centroid
         # A low-resolution pixel j covers full-resolution pixels 4j .. 4j + 3.
-        assert np.allclose(4 * np.array([u, v]) + 1.5, project(target), atol=2.0)
+        expected = [FOCAL * target[0] / target[2] + CX,
+                    y_sign * FOCAL * target[1] / target[2] + CY]
+        assert np.allclose(4 * np.array([u, v]) + 1.5, expected, atol=2.0)
         assert target[2] == pytest.approx(4.0)
+    assert len({tuple(t) for t in targets.numpy().round(4)}) == 4  # all four flips drawn
 
 
 def test_residual_covariance_is_the_per_axis_mean_square():
@@ -152,3 +249,42 @@ def test_residual_covariance_is_the_per_axis_mean_square():
     R = residual_covariance(predictions, truth)
     assert np.allclose(np.diag(R), [0.01**2, 0.02**2, 0.05**2], rtol=0.05)
     assert np.count_nonzero(R - np.diag(np.diag(R))) == 0
+
+
+@pytest.mark.parametrize("diagonal, gate, match", [
+    ([0.01, 0.01], 40.0, "R_diagonal_m2: expected 3 finite positive"),
+    ([0.01, float("nan"), 0.01], 40.0, "R_diagonal_m2"),
+    ([0.01, -0.01, 0.01], 40.0, "R_diagonal_m2"),
+    ([0.01, 0.0, 0.01], 40.0, "R_diagonal_m2"),
+    ("abc", 40.0, "R_diagonal_m2"),
+    ([0.01, 0.01, 0.01], 0.5, r"gate.nis: expected a finite NIS threshold >= 1"),
+    ([0.01, 0.01, 0.01], float("inf"), "gate.nis"),
+    ([0.01, 0.01, 0.01], "40", "gate.nis"),
+])
+def test_bad_noise_files_are_refused(tmp_path, diagonal, gate, match):
+    path = tmp_path / "noise.json"
+    payload = {"R_diagonal_m2": diagonal, "model": "x.pt", "gate": {"nis": gate}}
+    path.write_text(json.dumps(payload))
+    with pytest.raises(BadInputError, match=match) as caught:
+        read_noise_file(path)
+    assert "pset4 train" in str(caught.value)
+
+
+def test_noise_file_is_parsed_once_per_version(tmp_path, monkeypatch):
+    import common.ball_detector as detector
+
+    path = tmp_path / "noise.json"
+    save_noise(np.diag([1.0, 2.0, 3.0]), path, model="a.pt", gate={"nis": 50.0})
+    calls = []
+    parse = detector._parse_noise
+    monkeypatch.setattr(detector, "_parse_noise", lambda p: calls.append(p) or parse(p))
+    for _ in range(5):
+        noise = read_noise_file(path)
+        noise["R"][0, 0] = -1.0  # a caller's change does not reach the cache
+    assert len(calls) == 1 and read_noise_file(path)["R"][0, 0] == 1.0
+    save_noise(np.diag([4.0, 2.0, 3.0]), path, model="b.pt", gate={"nis": 60.0})
+    assert read_noise_file(path)["model"] == "b.pt" and len(calls) == 2
+    (tmp_path / "corrupt.json").write_text("{not json")
+    with pytest.raises(BadInputError, match="not a readable JSON"):
+        read_noise_file(tmp_path / "corrupt.json")
+    assert read_noise_file(tmp_path / "absent.json") is None

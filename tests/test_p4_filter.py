@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
@@ -148,12 +150,6 @@ def test_tracking_metrics_score_the_rejection_against_blank_frames(monkeypatch):
     assert np.allclose(m["B_detection_rmse_xyz"], np.sqrt(np.mean(error**2, axis=0)))
 
 
-def test_figures_refuse_detections_of_another_model(monkeypatch):
-    monkeypatch.setattr(p4, "noise_model", lambda: "Q4_detector_fast.pt")
-    with pytest.raises(FileNotFoundError, match="pset4 train`"):
-        p4.make_figures(fast=False)
-
-
 def test_gate_is_calibrated_on_the_detectors_largest_error():
     rng = np.random.default_rng(7)
     truth = rng.uniform(-1, 1, (500, 3))
@@ -178,3 +174,236 @@ def test_stored_gate_is_used_and_its_absence_warned(monkeypatch, tmp_path):
     save_noise(R_TEST, path, model="x.pt", gate={"nis": 123.0})
     assert p4.Q4_solution.outlier_gate() == 123.0
     np.testing.assert_allclose(p4.Q4_solution.observation_noise_covariance(), R_TEST)
+
+
+# ----------------------------------------------------------------------------- issue 12.8, 11.5
+
+
+def test_kf_refuses_a_batch_before_filtering(monkeypatch):
+    calls = []
+    monkeypatch.setattr(FixedR, "filter", lambda self, *a, **k: calls.append(1))
+    z = np.zeros((2, 5, 3)) + [0.5, 0.0, 5.0]
+    with pytest.raises(ValueError, match=r"observations: expected shape \(N, 3\) \(one "
+                                         r"trajectory\), got \(2, 5, 3\)"):
+        FixedR().KF(z, process.INITIAL_MEAN, process.INITIAL_COV, False)
+    assert not calls
+
+
+def test_frames_without_a_ball_become_missing_measurements():
+    detections = np.arange(15.0).reshape(5, 3)
+    visible = np.array([1.0, 0.2, 0.9, 0.5, 0.0])
+    gated = p4.measurements_for_filter(detections, visible, remove_outliers=True)
+    assert np.isnan(gated[[1, 3, 4]]).all() and np.array_equal(gated[[0, 2]], detections[[0, 2]])
+    # Part c uses the raw detections; without a visibility file the gate works alone.
+    assert np.array_equal(p4.measurements_for_filter(detections, visible, False), detections)
+    assert np.array_equal(p4.measurements_for_filter(detections, None, True), detections)
+
+
+def test_visibility_and_gate_together_find_the_blank_frames(monkeypatch):
+    monkeypatch.setattr(p4.Q4_solution, "observation_noise_covariance",
+                        staticmethod(lambda: R_TEST.copy()))
+    monkeypatch.setattr(p4.Q4_solution, "outlier_gate", staticmethod(lambda: GATE_TEST))
+    rng = np.random.default_rng(11)
+    states, z = process.simulate(FixedR(), rng, 400, process.INITIAL_MEAN)
+    truth = states[:, :3]
+    blank = np.zeros(400, bool)
+    blank[50:64] = blank[200:201] = blank[300:310] = True  # runs, as in the course's D
+    corrupted = z.copy()
+    corrupted[blank] = [0.3, -0.2, 30.0]  # a white frame's output, far off
+    visible = np.where(blank, 0.01, 0.99)
+    corrupted[120] = truth[120] + [2.0, 0.0, 0.0]  # a visible but wrong detection
+
+    def run(gate, visibility):
+        measurements = p4.measurements_for_filter(corrupted, visibility, gate)
+        result = FixedR().filter(measurements[1:], process.INITIAL_MEAN, process.INITIAL_COV,
+                                 gate)
+        means, covs = p4.with_initial_state(result, process.INITIAL_MEAN, process.INITIAL_COV)
+        return {"truth": truth, "detections": corrupted, "visible": visibility, "means": means,
+                "covs": covs, "accepted": result.accepted, "nis": result.nis,
+                "missing": np.isnan(measurements[1:]).all(axis=1)}
+
+    plain = run(False, visible)
+    m = p4.tracking_metrics(run(False, None), plain, run(True, visible), blank)
+    assert m["D_frames_missing_not_visible"] == blank.sum()
+    assert m["D_frames_over_gate"] == 1  # the wrong detection at t = 120
+    assert m["rejection_recall"] == 1.0
+    assert m["rejection_precision"] == pytest.approx(blank.sum() / (blank.sum() + 1))
+    alone = p4.tracking_metrics(run(False, None), plain, run(True, None), blank)
+    assert alone["rejection_recall"] == 1.0 and not alone["D_visibility_used"]
+    assert m["D_with_rejection_filtered_rmse"] < 0.5 * m["D_no_rejection_filtered_rmse"]
+
+
+# ----------------------------------------------------------------------------- issue 13.1
+
+
+def _fake_checkpoint(path, config):
+    from common.ball_detector import BallNet, save_checkpoint
+
+    camera = {"fx": 500.0, "cx": 320.0, "fy": -500.0, "cy": 240.0, "k": 100.0}
+    save_checkpoint(path, BallNet(config.width, camera=camera), config, {"epoch": []})
+
+
+@pytest.mark.parametrize("present", ["none", "fast", "full", "both"])
+@pytest.mark.parametrize("fast", [True, False])
+def test_one_function_decides_where_each_checkpoint_lives(tmp_path, monkeypatch, present, fast):
+    full_path, fast_path = tmp_path / "Q4_detector.pt", tmp_path / "Q4_detector_fast.pt"
+    monkeypatch.setattr(p4, "CHECKPOINT_PATH", full_path)
+    monkeypatch.setattr(p4, "FAST_CHECKPOINT_PATH", fast_path)
+    if present in ("fast", "both"):
+        _fake_checkpoint(fast_path, p4.FAST_CONFIG)
+    if present in ("full", "both"):
+        _fake_checkpoint(full_path, p4.FULL_CONFIG)
+    before = {p: p.read_bytes() for p in (full_path, fast_path) if p.exists()}
+    trained = []
+
+    def fake_train(config, progress=True, path=None):
+        trained.append((config, path))
+        _fake_checkpoint(path, config)
+        return {}
+
+    monkeypatch.setattr(p4, "train_and_save", fake_train)
+    own = fast_path if fast else full_path
+    assert p4.checkpoint_path(fast) == own
+    listed = [path for path, _ in p4.missing_inputs(fast)]
+    other = full_path if fast else fast_path
+    assert (own in listed) == (not own.exists()) and other not in listed
+    for _ in range(2):  # a second run reuses what the first trained: never trains twice
+        path, reused, _ = p4.fit_or_reuse(fast)
+        assert path == own
+    own_existed = present == "both" or present == ("fast" if fast else "full")
+    assert trained == ([] if own_existed else [(p4.config_for(fast), own)])
+    if other in before:  # the other configuration's checkpoint is never written
+        assert other.read_bytes() == before[other]
+    else:
+        assert not other.exists()
+
+
+def test_train_checks_writability_before_training(tmp_path, monkeypatch):
+    monkeypatch.setattr(p4, "CHECKPOINT_PATH", tmp_path / "Q4_detector.pt")
+    monkeypatch.setattr(p4, "NOISE_PATH", tmp_path / "noise.json")
+    (tmp_path / "Q4B_predictions.npy").mkdir()  # a folder where a file must be written
+    monkeypatch.setattr(p4, "PREDICTION_PATHS", {"B": tmp_path / "Q4B_predictions.npy",
+                                                 "D": tmp_path / "Q4D_predictions.npy"})
+    monkeypatch.setattr(p4, "train_and_save", lambda *a, **k: pytest.fail("trained"))
+    from common.errors import UnwritableError
+
+    with pytest.raises(UnwritableError, match="Q4B_predictions.npy"):
+        p4.train(fast=False)
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0,
+                    reason="root may write into a read-only folder")
+def test_train_refuses_a_read_only_data_folder(tmp_path, monkeypatch):
+    from common.errors import UnwritableError
+
+    data = tmp_path / "data"
+    data.mkdir()
+    monkeypatch.setattr(p4, "CHECKPOINT_PATH", data / "Q4_detector.pt")
+    monkeypatch.setattr(p4, "train_and_save", lambda *a, **k: pytest.fail("trained"))
+    data.chmod(0o555)
+    try:
+        with pytest.raises(UnwritableError):
+            p4.train(fast=False)
+    finally:
+        data.chmod(0o755)
+
+
+# ----------------------------------------------------------------------------- issue 12.5
+
+
+@pytest.fixture
+def data_root(tmp_path, monkeypatch):
+    """A complete, valid set of make_figures' inputs in tmp_path (empty PNG files)."""
+    from common import ball_render
+    from common.ball_detector import save_noise
+
+    layout = ball_render.dataset_layout(tmp_path)
+    for name in ("test", "B", "D"):
+        paths, positions_path, _ = layout[name]
+        positions_path.parent.mkdir(parents=True, exist_ok=True)
+        for path in paths:
+            path.touch()
+        np.save(positions_path, np.ones((len(paths), 3)))
+    monkeypatch.setattr(p4, "DATA_DIR", tmp_path)
+    monkeypatch.setattr(p4, "CHECKPOINT_PATH", tmp_path / "Q4_detector.pt")
+    monkeypatch.setattr(p4, "FAST_CHECKPOINT_PATH", tmp_path / "Q4_detector_fast.pt")
+    monkeypatch.setattr(p4, "NOISE_PATH", tmp_path / "Q4_observation_noise.json")
+    monkeypatch.setattr(p4, "PREDICTION_PATHS", {k: tmp_path / f"Q4{k}_predictions.npy"
+                                                 for k in "BD"})
+    monkeypatch.setattr(p4, "VISIBILITY_PATHS", {k: tmp_path / f"Q4{k}_visible.npy"
+                                                 for k in "BD"})
+    _fake_checkpoint(p4.CHECKPOINT_PATH, p4.FULL_CONFIG)
+    save_noise(R_TEST, p4.NOISE_PATH, model="Q4_detector.pt", gate={"nis": 40.0})
+    for k in "BD":
+        np.save(p4.PREDICTION_PATHS[k], np.ones((1000, 3), np.float32))
+        np.save(p4.VISIBILITY_PATHS[k], np.ones(1000, np.float32))
+    p4.validate_inputs(False)  # the fixture itself is valid
+    return tmp_path
+
+
+def test_validate_inputs_accepts_the_course_files_without_visibility(data_root):
+    for path in p4.VISIBILITY_PATHS.values():
+        path.unlink()
+    p4.validate_inputs(False)
+
+
+@pytest.mark.parametrize("case, error, match", [
+    ("ten_rows", "BadInputError", r"expected shape \(1000, 3\), got \(10, 3\)"),
+    ("strings", "BadInputError", "expected a real-valued detections"),
+    ("inf", "BadInputError", "expected finite values"),
+    ("visibility_range", "BadInputError", r"probabilities in \[0, 1\]"),
+    ("R_two", "BadInputError", "R_diagonal_m2: expected 3 finite positive"),
+    ("R_nan", "BadInputError", "R_diagonal_m2"),
+    ("R_negative", "BadInputError", "R_diagonal_m2"),
+    ("gate_low", "BadInputError", "gate.nis"),
+    ("gate_nan", "BadInputError", "gate.nis"),
+    ("other_model", "BadInputError", "not of Q4_detector.pt"),
+    ("no_noise", "MissingInputError", "Q4_observation_noise.json"),
+    ("no_checkpoint", "MissingInputError", "Q4_detector.pt"),
+    ("planted_checkpoint", "BadInputError", "refused: not a weights-only checkpoint"),
+    ("positions", "BadInputError", r"expected shape \(1000, 3\)"),
+    ("image", "MissingInputError", "img_"),
+])
+def test_validate_inputs_refuses_each_bad_input(data_root, case, error, match):
+    import json
+
+    from common import ball_render, errors
+
+    noise = json.loads(p4.NOISE_PATH.read_text())
+    D = p4.PREDICTION_PATHS["D"]
+    if case == "ten_rows":
+        np.save(D, np.ones((10, 3), np.float32))
+    elif case == "strings":
+        np.save(D, np.full((1000, 3), "a"))
+    elif case == "inf":
+        bad = np.ones((1000, 3))
+        bad[5, 1] = np.inf
+        np.save(D, bad)
+    elif case == "visibility_range":
+        np.save(p4.VISIBILITY_PATHS["B"], np.full(1000, 1.5, np.float32))
+    elif case.startswith("R_") or case.startswith("gate_") or case == "other_model":
+        value = {"R_two": ("R_diagonal_m2", [0.1, 0.1]), "R_nan": ("R_diagonal_m2", [0.1, None, 1]),
+                 "R_negative": ("R_diagonal_m2", [0.1, -0.1, 0.1]),
+                 "gate_low": ("gate", {"nis": 0.5}), "gate_nan": ("gate", {"nis": float("nan")}),
+                 "other_model": ("model", "Q4_detector_fast.pt")}[case]
+        noise[value[0]] = value[1]
+        p4.NOISE_PATH.write_text(json.dumps(noise))
+    elif case == "no_noise":
+        p4.NOISE_PATH.unlink()
+    elif case == "no_checkpoint":
+        p4.CHECKPOINT_PATH.unlink()
+    elif case == "planted_checkpoint":
+        import torch
+
+        torch.save({"format": 2, "x": _Hook()}, p4.CHECKPOINT_PATH)
+    elif case == "positions":
+        np.save(ball_render.dataset_layout(data_root)["B"][1], np.ones((999, 3)))
+    elif case == "image":
+        ball_render.dataset_layout(data_root)["D"][0][17].unlink()
+    with pytest.raises(getattr(errors, error), match=match):
+        p4.validate_inputs(False)
+
+
+class _Hook:
+    def __reduce__(self):
+        return (pytest.fail, ("the planted checkpoint ran",))
