@@ -74,7 +74,7 @@ BALL_RADIUS = 0.2
 BALL_COLOUR = np.array([0.92, 0.07, 0.05])
 #: Limb darkening: the shade at a surface point is mu ** LIMB_EXPONENT, mu the cosine
 #: between its normal and the ray back to the camera (tuned: clearly red radius 90 / z).
-LIMB_EXPONENT = 0.67
+LIMB_EXPONENT = 0.75
 #: The clearly red threshold on R - max(G, B) (of 255) that the tuning uses.
 CLEARLY_RED_EXCESS = 128
 #: Options (off by default): Gaussian pixel noise std on [0, 1], stripe probability and width.

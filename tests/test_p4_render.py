@@ -38,7 +38,6 @@ from common.ball_render import (
     sample_trajectory,
     silhouette_ellipse,
     simulate_trajectory,
-    trajectory_admissible,
     trajectory_rng,
 )
 from common.camera import FOCAL, project
@@ -67,7 +66,8 @@ def clearly_red_radius(image: np.ndarray) -> float:
 
 
 def distinct_colours(image: np.ndarray) -> int:
-    return len(np.unique(image.reshape(-1, 3), axis=0))
+    i = image.astype(np.int64)
+    return len(np.unique((i[..., 0] << 16) | (i[..., 1] << 8) | i[..., 2]))
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -176,24 +176,30 @@ def test_training_positions_are_uniform_in_the_courses_box():
 # ----------------------------------------------------------------------------- trajectory
 
 
-def reference_trajectory(seed_index: int, steps: int) -> np.ndarray:
-    """The documented recipe, written out: v <- 0.8 v + sqrt(0.05) n, p <- p + 0.1 v_old."""
-    noise = trajectory_rng(seed_index).standard_normal((steps - 1, 3)) * np.sqrt(0.05)
-    p, v = np.array([0.5, 0.0, 5.0]), np.zeros(3)
-    out = [np.concatenate([p, v])]
-    for n in noise:
-        p, v = p + 0.1 * v, 0.8 * v + n
-        out.append(np.concatenate([p, v]))
-    return np.array(out)
+def reference_trajectories(seed_indexes, steps: int) -> np.ndarray:
+    """The documented recipe, written out for several seeds at once (K, steps, 6):
+    v <- 0.8 v + sqrt(0.05) n_t, p <- p + 0.1 v_old, n from trajectory_rng(k)."""
+    noise = np.stack([trajectory_rng(k).standard_normal((steps - 1, 3)) for k in seed_indexes])
+    p = np.tile([0.5, 0.0, 5.0], (len(noise), 1))
+    v = np.zeros_like(p)
+    out = [np.concatenate([p, v], axis=-1)]
+    for t in range(steps - 1):
+        p, v = p + 0.1 * v, 0.8 * v + noise[:, t] * np.sqrt(0.05)
+        out.append(np.concatenate([p, v], axis=-1))
+    return np.stack(out, axis=1)
 
 
 def test_trajectory_is_the_pure_model_from_p0_and_the_first_admissible_seed():
     states, index = sample_trajectory(1000)
     assert np.array_equal(states[0], [0.5, 0.0, 5.0, 0.0, 0.0, 0.0])
-    np.testing.assert_allclose(states, reference_trajectory(index, 1000), atol=1e-9)
+    earlier = reference_trajectories(range(index + 1), 1000)
+    np.testing.assert_allclose(states, earlier[-1], atol=1e-9)
     camera = label_to_camera(states[:, :3])
     assert ((camera[:, 2] >= 4.0) & (camera[:, 2] <= 9.0)).all() and in_view(camera).all()
-    assert not any(trajectory_admissible(reference_trajectory(k, 1000)) for k in range(index))
+    # Every earlier seed leaves [4, 9] m or the view somewhere (an independent check).
+    cam = label_to_camera(earlier[:-1, :, :3])
+    depth_ok = ((cam[..., 2] >= 4.0) & (cam[..., 2] <= 9.0)).all(axis=1)
+    assert not (depth_ok & in_view(cam).all(axis=1)).any()
     assert np.ptp(states[:, :3], axis=0).min() > 1.0  # it moves in every axis
 
 
@@ -281,3 +287,76 @@ def test_noise_and_stripes_are_options_that_still_work():
     assert 5 < np.std(noisy[:50, :50].astype(float)) < 20  # clipped at white
     with pytest.raises(ValueError, match="rng"):
         render_ball(POSITIONS[1], noise=0.05)
+
+
+# ----------------------------------------------------------------------------- ball_stats
+
+
+def write_set(folder, positions, **options):
+    """PNGs of label-frame positions (N, 3) in ``folder``; their paths."""
+    from common.ball_render import write_png
+
+    folder.mkdir(exist_ok=True)
+    paths = []
+    for i, p in enumerate(positions):
+        paths.append(folder / f"img_{i:03d}.png")
+        write_png(paths[-1], render_label(p, image_seed(7, i), **options))
+    return paths
+
+
+def test_measure_images_finds_the_courses_statistics_in_our_renders(tmp_path):
+    from common.ball_render import POSITION_RANGE, SEED, SET_TRAIN
+    from common.ball_stats import measure_images
+
+    positions = sample_positions(np.random.default_rng([SEED, SET_TRAIN]), 40)
+    stats_ = measure_images(write_set(tmp_path, positions), positions)
+    assert stats_["images"] == 40 and 25 <= stats_["fitted"] < 40  # some are out of view
+    assert stats_["radius_k"] == pytest.approx(90.0, abs=3.0)
+    assert stats_["background_pure_images"] == 1.0
+    assert 170 <= stats_["distinct_colours_median"] <= 240
+    c = stats_["convention"]
+    assert c["fx"] == pytest.approx(500, abs=3) and c["fy"] == pytest.approx(-500, abs=3)
+    assert c["cx"] == pytest.approx(320, abs=1) and c["cy"] == pytest.approx(240, abs=1)
+    assert all(lo <= z <= hi for z in stats_["depth"] for lo, hi in [POSITION_RANGE[2]])
+
+
+def test_measure_images_sees_noise_and_another_label_convention(tmp_path):
+    from common.ball_stats import measure_images
+
+    positions = label_to_camera(in_view_positions(np.random.default_rng(8), 5))
+    noisy = measure_images(write_set(tmp_path / "noisy", positions, noise=0.05), positions)
+    assert noisy["background_pure_images"] == 0.0 and noisy["distinct_colours_median"] > 1000
+    flipped = positions * [1.0, -1.0, 1.0]  # labels y down: fy = +500
+    assert measure_images(write_set(tmp_path, positions), flipped)["convention"]["fy"] == (
+        pytest.approx(500, abs=3))
+
+
+def test_the_fits_recover_known_constants():
+    from common.ball_stats import fit_inverse_depth, fit_label_convention
+
+    z = np.linspace(4, 9, 20)
+    k, rms = fit_inverse_depth(77.0 / z, z)
+    assert k == pytest.approx(77.0) and rms == pytest.approx(0.0, abs=1e-9)
+    p = in_view_positions(np.random.default_rng(9), 20)
+    uv = np.stack([300 - 450 * p[:, 0] / p[:, 2], 250 + 520 * p[:, 1] / p[:, 2]], axis=-1)
+    c = fit_label_convention(uv, p)
+    assert (c["fx"], c["cx"], c["fy"], c["cy"]) == pytest.approx((-450, 300, 520, 250))
+    with pytest.raises(ValueError, match="positions"):
+        fit_label_convention(uv, p[:5])
+
+
+def test_comparison_figure_draws_crops_radius_and_colours(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from common.ball_stats import comparison_figure, measure_images
+
+    positions = label_to_camera(in_view_positions(np.random.default_rng(10), 8))
+    fig = comparison_figure(measure_images(write_set(tmp_path, positions), positions))
+    try:
+        crops, radius_ax, colour_ax = fig.axes[:4], fig.axes[4], fig.axes[5]
+        assert all(ax.images for ax in crops)
+        labels = [line.get_label() for line in radius_ax.get_lines()]
+        assert any("course 90 / z" in text for text in labels)
+        assert any(line.get_xdata()[0] == 200 for line in colour_ax.get_lines())
+    finally:
+        plt.close(fig)

@@ -1,0 +1,269 @@
+"""Measure a folder of problem-4 ball images against the course's measured facts.
+
+The facts (CONVENTIONS.md, measured on the course's own files) are in ``COURSE``:
+background exactly (255, 255, 255), about 200 distinct colours per image, a clearly red
+radius of about 90 / z px (the geometric radius is f r / z = 100 / z), and labels with
+u = 320 + 500 x / z, v = 240 - 500 y / z (fx = +500, fy = -500).
+
+*Clearly red* (``clearly_red``): a pixel whose red excess R - max(G, B) is at least
+``CLEARLY_RED_EXCESS`` = 128 (of 255). The excess is linear in a mix with white or grey
+(their excess is 0), so anti-aliased edge pixels and the dark limb fall below it; the
+clearly red radius of an image is sqrt(area / pi) of those pixels.
+
+``measure_images(paths, positions)`` returns the statistics and
+``comparison_figure(stats)`` draws them beside a few of the images.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.ball_render import BALL_RADIUS, read_png
+from common.camera import HEIGHT, WIDTH
+from common.checks import check_shape
+
+#: The course's measured facts (CONVENTIONS.md).
+COURSE = {"background": (255, 255, 255), "distinct_colours": 200, "clearly_red_k": 90.0,
+          "geometric_k": 100.0, "fx": 500.0, "fy": -500.0, "cx": 320.0, "cy": 240.0}
+#: Threshold of ``clearly_red`` on R - max(G, B), of 255.
+CLEARLY_RED_EXCESS = 128
+#: Images whose clearly red region has fewer pixels, or touches the image's outer
+#: BORDER_PX pixels, are left out of the radius and convention fits (cut off or absent).
+MIN_RED_PIXELS, BORDER_PX = 20, 2
+#: Side (px) of the example crops the figure shows.
+CROP = 96
+
+
+def clearly_red(image) -> np.ndarray:
+    """Bool mask (H, W) of the clearly red pixels of a uint8 RGB image (H, W, 3)."""
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[-1] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"image: expected uint8 (H, W, 3), got {image.dtype} {image.shape}")
+    i = image.astype(np.int16)
+    return i[..., 0] - np.maximum(i[..., 1], i[..., 2]) >= CLEARLY_RED_EXCESS
+
+
+def distinct_colours(image) -> int:
+    """Number of distinct RGB colours of a uint8 image (H, W, 3), white included."""
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[-1] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"image: expected uint8 (H, W, 3), got {image.dtype} {image.shape}")
+    packed = (image[..., 0].astype(np.uint32) << 16) | (image[..., 1].astype(np.uint32) << 8)
+    return int(np.unique(packed | image[..., 2]).size)
+
+
+def red_region(image) -> dict:
+    """The clearly red region of one image: {"count", "u", "v" (centroid, px; NaN when
+    empty), "radius" sqrt(count / pi) px, "inside" (enough pixels, off the border)}."""
+    mask = clearly_red(image)
+    rows, cols = np.nonzero(mask)
+    count = len(rows)
+    inside = (count >= MIN_RED_PIXELS and rows.min() >= BORDER_PX and cols.min() >= BORDER_PX
+              and rows.max() < mask.shape[0] - BORDER_PX and cols.max() < mask.shape[1] - BORDER_PX)
+    return {"count": count, "u": cols.mean() if count else np.nan,
+            "v": rows.mean() if count else np.nan, "radius": float(np.sqrt(count / np.pi)),
+            "inside": bool(inside)}
+
+
+def _background_fraction(non_white: np.ndarray, centre, radius: float, shape) -> float:
+    """``background_white_fraction`` from the (n, 2) (row, col) indices of non-white pixels."""
+    u, v = centre
+    total = shape[0] * shape[1]
+    if not (np.isfinite(u) and np.isfinite(v) and np.isfinite(radius)):
+        return 1.0 - len(non_white) / total
+    limit = 1.2 * radius + 3.0
+    vv, uu = np.ogrid[:shape[0], :shape[1]]
+    outside = total - int(np.sum((uu - u) ** 2 + (vv - v) ** 2 <= limit**2))
+    far = np.hypot(non_white[:, 1] - u, non_white[:, 0] - v) > limit
+    return 1.0 - int(np.sum(far)) / outside if outside else 1.0
+
+
+def background_white_fraction(image, centre, radius: float) -> float:
+    """Fraction of the background pixels of a uint8 image (H, W, 3) that are (255, 255, 255).
+
+    Background: outside the disc of radius 1.2 ``radius`` + 3 px about ``centre`` (u, v)
+    px, the ball's geometric image (``measure_images`` predicts it from the label with the
+    fitted convention, so partly visible balls are excluded too); the whole image when
+    ``centre`` or ``radius`` is not finite.
+    """
+    image = np.asarray(image)
+    return _background_fraction(np.argwhere((image != 255).any(axis=-1)), centre, radius,
+                                image.shape[:2])
+
+
+def fit_inverse_depth(radius, depth) -> tuple[float, float]:
+    """Least-squares k of r = k / z and the RMS residual (px): radius (N,) px, depth (N,) m."""
+    r, z = np.asarray(radius, float), np.asarray(depth, float)
+    if r.shape != z.shape or r.ndim != 1 or len(r) == 0:
+        raise ValueError(f"radius, depth: expected two equal (N,) arrays, N >= 1, got {r.shape}"
+                         f" and {z.shape}")
+    inverse = 1.0 / z
+    k = float(np.sum(r * inverse) / np.sum(inverse**2))
+    return k, float(np.sqrt(np.mean((r - k * inverse) ** 2)))
+
+
+def fit_label_convention(pixels, positions) -> dict:
+    """Fit u = cx + fx x / z and v = cy + fy y / z by least squares.
+
+    ``pixels`` (N, 2) (u, v) px, ``positions`` (N, 3) labels (m), N >= 2. Returns
+    {"fx", "cx", "fy", "cy", "rms_px"}; the course's labels give fx = +500, fy = -500.
+    """
+    uv = check_shape("pixels", pixels, (None, 2))
+    p = check_shape("positions", positions, (len(uv), 3))
+    if len(uv) < 2:
+        raise ValueError(f"pixels: expected at least 2 rows, got {len(uv)}")
+    out, residuals = {}, []
+    for axis, (f, c) in enumerate((("fx", "cx"), ("fy", "cy"))):
+        design = np.stack([p[:, axis] / p[:, 2], np.ones(len(p))], axis=-1)
+        (slope, offset), *_ = np.linalg.lstsq(design, uv[:, axis], rcond=None)
+        out[f], out[c] = float(slope), float(offset)
+        residuals.append(uv[:, axis] - design @ [slope, offset])
+    out["rms_px"] = float(np.sqrt(np.mean(np.square(residuals))))
+    return out
+
+
+def _crop(image: np.ndarray, u: float, v: float, side: int = CROP) -> np.ndarray:
+    """A side x side crop centred at (u, v), padded with white beyond the image."""
+    padded = np.pad(image, ((side, side), (side, side), (0, 0)), constant_values=255)
+    top, left = int(round(v)) + side - side // 2, int(round(u)) + side - side // 2
+    return padded[top:top + side, left:left + side].copy()
+
+
+def measure_images(paths, positions, examples: int = 4) -> dict:
+    """Statistics of ball images ``paths`` (N PNGs, 640 x 480 RGB) with their labels.
+
+    ``positions`` (N, 3): the labels of the positions file (m), any sign convention (it
+    is fitted). Returns a dict:
+    - "images": N; "distinct_colours" (N,) per image, "distinct_colours_whole" (M,) those
+      of the images with a whole ball (below) and their "distinct_colours_median";
+    - "background_white_fraction" (N,) (``background_white_fraction``), its minimum
+      "background_white_min" and "background_pure_images", the fraction of images whose
+      background (off the ball's geometric disc predicted from the label with the fitted
+      convention and radius |fx| 0.2 / z) is entirely (255, 255, 255);
+    - "fitted": M, the images whose clearly red region is whole (``red_region``);
+      "depth" (M,) m, "radius" (M,) px, "radius_k" (k of r = k / z, px m) and
+      "radius_rms_px";
+    - "convention": ``fit_label_convention`` of the red centroids;
+    - "examples": up to ``examples`` (crop (96, 96, 3) uint8, depth m), spread in depth;
+    - "course": ``COURSE``.
+    """
+    paths = list(paths)
+    positions = check_shape("positions", positions, (len(paths), 3))
+    colours = np.empty(len(paths), dtype=int)
+    regions, non_white = [], []
+    for path in paths:
+        image = read_png(path)
+        if image.shape != (HEIGHT, WIDTH, 3):
+            raise ValueError(f"{path}: expected a {WIDTH} x {HEIGHT} RGB image, got shape "
+                             f"{image.shape}")
+        regions.append(red_region(image))
+        colours[len(regions) - 1] = distinct_colours(image)
+        non_white.append(np.argwhere((image != 255).any(axis=-1)))  # (n, 2) rows, cols
+    used = np.array([i for i, r in enumerate(regions) if r["inside"]], dtype=int)
+    if len(used) < 2:
+        raise ValueError(f"paths: expected at least 2 images with a whole clearly red ball, got "
+                         f"{len(used)} of {len(paths)}")
+    radius = np.array([regions[i]["radius"] for i in used])
+    depth = positions[used, 2]
+    k, rms = fit_inverse_depth(radius, depth)
+    pixels = np.array([[regions[i]["u"], regions[i]["v"]] for i in used])
+    convention = fit_label_convention(pixels, positions[used])
+    # Background: every pixel off the ball's predicted geometric disc must be pure white.
+    p = positions
+    predicted_u = convention["cx"] + convention["fx"] * p[:, 0] / p[:, 2]
+    predicted_v = convention["cy"] + convention["fy"] * p[:, 1] / p[:, 2]
+    geometric = abs(convention["fx"]) * BALL_RADIUS / p[:, 2]
+    background = np.array([_background_fraction(nw, (u, v), r, (HEIGHT, WIDTH)) for nw, u, v, r
+                           in zip(non_white, predicted_u, predicted_v, geometric)])
+    images = {}
+    for i in used[np.argsort(depth)][np.round(np.linspace(0, len(used) - 1, examples))
+                                    .astype(int)]:
+        images[i] = read_png(paths[i])
+    return {
+        "images": len(paths),
+        "distinct_colours": colours,
+        "distinct_colours_median": float(np.median(colours[used])),
+        "background_white_fraction": background,
+        "background_white_min": float(background.min()),
+        "background_pure_images": float(np.mean(background == 1.0)),
+        "fitted": len(used),
+        "depth": depth,
+        "radius": radius,
+        "radius_k": k,
+        "radius_rms_px": rms,
+        "distinct_colours_whole": colours[used],
+        "convention": convention,
+        "examples": [(_crop(image, regions[i]["u"], regions[i]["v"]), float(positions[i, 2]))
+                     for i, image in images.items()],
+        "course": dict(COURSE),
+    }
+
+
+def comparison_figure(stats: dict, title: str = "our rendered images against the course's "
+                                                 "measured statistics"):
+    """Figure: example crops, clearly red radius against depth, distinct colours per image.
+
+    ``stats`` from ``measure_images``. The radius panel draws our points, our fit k / z,
+    the course's 90 / z and the geometric f r / z = 100 / z; the colour panel marks the
+    course's ~200. Returns the matplotlib Figure (not shown, not saved).
+    """
+    import matplotlib.pyplot as plt
+
+    course = stats["course"]
+    examples = stats["examples"]
+    fig = plt.figure(figsize=(13.0, 4.3), layout="constrained")
+    grid = fig.add_gridspec(2, 4, width_ratios=[0.9, 0.9, 2.2, 2.0])
+    for j, (crop, z) in enumerate(examples[:4]):
+        ax = fig.add_subplot(grid[j // 2, j % 2])
+        ax.imshow(crop, interpolation="nearest")
+        ax.set_title(f"z = {z:.1f} m", fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    if examples:
+        fig.axes[0].set_ylabel(f"{CROP} x {CROP} px crops", fontsize=8)
+
+    ax = fig.add_subplot(grid[:, 2])
+    z = np.linspace(min(stats["depth"].min(), 4.0), max(stats["depth"].max(), 9.0), 200)
+    ax.scatter(stats["depth"], stats["radius"], s=6, color="tab:red", alpha=0.5,
+               label=f"ours ({stats['fitted']} whole balls)")
+    ax.plot(z, stats["radius_k"] / z, color="tab:red",
+            label=f"our fit {stats['radius_k']:.1f} / z (rms {stats['radius_rms_px']:.2f} px)")
+    ax.plot(z, course["clearly_red_k"] / z, "k--",
+            label=f"course {course['clearly_red_k']:.0f} / z")
+    ax.plot(z, course["geometric_k"] / z, ":", color="grey",
+            label=f"geometric f r / z = {course['geometric_k']:.0f} / z")
+    ax.set_xlabel("depth z (m)")
+    ax.set_ylabel("clearly red radius sqrt(area / pi) (px)")
+    ax.set_title("ball radius against depth", fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+
+    ax = fig.add_subplot(grid[:, 3])
+    colours = stats["distinct_colours_whole"]
+    others = stats["images"] - len(colours)
+    ax.hist(colours, bins=30, color="tab:red", alpha=0.7,
+            label=f"ours ({len(colours)} images with a whole ball;\n{others} partly or wholly "
+                  "out of view left out)")
+    ax.axvline(course["distinct_colours"], color="k", ls="--",
+               label=f"course ~{course['distinct_colours']}")
+    ax.axvline(stats["distinct_colours_median"], color="tab:red",
+               label=f"our median {stats['distinct_colours_median']:.0f}")
+    ax.set_xlabel("distinct RGB colours per image")
+    ax.set_ylabel("images")
+    ax.set_title("colours per image", fontsize=10)
+    ax.set_ylim(0, ax.get_ylim()[1] * 1.45)  # room for the legend above the bars
+    ax.legend(fontsize=8, loc="upper left")
+
+    c = stats["convention"]
+
+    def term(offset: float, slope: float, axis: str) -> str:
+        return f"{offset:.1f} {'+' if slope >= 0 else '-'} {abs(slope):.1f} {axis}/z"
+
+    fig.suptitle(
+        f"{title}\nbackground exactly (255, 255, 255) in "
+        f"{100 * stats['background_pure_images']:.0f} % of the {stats['images']} images "
+        f"(course: all)\nlabels fitted to the ball's centroid: u = {term(c['cx'], c['fx'], 'x')},"
+        f" v = {term(c['cy'], c['fy'], 'y')} (rms {c['rms_px']:.2f} px; course: "
+        f"u = 320 + 500 x/z, v = 240 - 500 y/z)",
+        fontsize=10)
+    return fig
