@@ -345,20 +345,23 @@ def user_error_text(error: BaseException) -> str | None:
     return None
 
 
-def quiet_progress_bars(stream=None, interval_s: float = 60.0) -> bool:
+def quiet_progress_bars(stream=None, interval_s: float = 60.0, environ=None) -> bool:
     """Off a terminal (a log file, CI, nohup), make tqdm redraw a bar at most every
     ``interval_s`` seconds, so a log holds a few lines per bar, not one per update.
 
-    Sets tqdm's default through ``TQDM_MININTERVAL`` (unless the user set it), which every
-    bar of this process and of its worker processes reads; a terminal (``stream``, default
-    stderr, where tqdm writes) and notebooks keep live bars. Returns whether it did.
+    Sets tqdm's default through ``TQDM_MININTERVAL`` (unless the user set it), which tqdm
+    reads when it is imported: call this first (``main`` does), so that every bar of this
+    process and of its worker processes uses it (``environ``, default
+    ``os.environ``); a terminal (``stream``, default stderr, where tqdm writes) and
+    notebooks keep live bars. Returns whether it did.
     """
     import os
 
     stream = sys.stderr if stream is None else stream
+    environ = os.environ if environ is None else environ
     if getattr(stream, "isatty", lambda: False)():
         return False
-    os.environ.setdefault("TQDM_MININTERVAL", f"{interval_s:g}")
+    environ.setdefault("TQDM_MININTERVAL", f"{interval_s:g}")
     return True
 
 

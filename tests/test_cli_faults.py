@@ -1,0 +1,417 @@
+"""The ``pset4`` command under faults: every user error is one line naming the file and the
+command that fixes it (exit 2, no traceback), found before anything is written; a kill
+leaves nothing that the next run does not clean; concurrent runs in one root both succeed.
+
+Each test runs the real command in a subprocess under a temporary PSET4_ROOT, restricted
+to a few stages (``STAGES`` replaced before ``main`` runs): the real p2 and p4 where their
+inputs are at stake, and ``fake_stage`` below, a tiny stage that writes through the
+project's own I/O and logs each call, so a test can tell whether a stage ran at all.
+Nothing trains or renders.
+"""
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+RUNNER = """
+import json, sys
+import common.cli as cli
+cli.STAGES = json.loads(sys.argv[1])
+sys.exit(cli.main(sys.argv[2:]))
+"""
+
+FAKE_STAGE = '''
+"""A tiny stage: writes one data file, one figure and one metric through the project's I/O."""
+import os
+import time
+
+from common import paths
+from common.io import atomic_path, keep_existing
+
+
+def _log(what):
+    with open(os.environ["FAKE_LOG"], "a") as fh:
+        fh.write(f"{what} {os.getpid()}\\n")
+
+
+def generate_data(force, fast):
+    _log("data")
+    path = paths.DATA_DIR / "fake.bin"
+    if keep_existing(path, force):
+        return
+    with atomic_path(path, force=True) as tmp, open(tmp, "wb") as fh:
+        fh.write(b"a" * 1000)
+        fh.flush()
+        _log("writing")
+        time.sleep(float(os.environ.get("FAKE_WRITE_SECONDS", "0")))
+        fh.write(b"b" * 1000)
+
+
+def train(force, fast):
+    _log("train")
+    if os.environ.get("FAKE_BUG"):
+        return 1 / 0
+    return {"trained": 1}
+
+
+def make_figures(fast):
+    import matplotlib.pyplot as plt
+
+    from common.plotting import save_figure
+
+    _log("figures")
+    fig, ax = plt.subplots(figsize=(2, 2))
+    ax.plot([0, 1], [0, 1])
+    save_figure(fig, "fake", directory=paths.FIGURE_DIR, dpi=40)
+    return {"drawn": 1}
+'''
+FAKE = {"fake": "fake_stage"}
+
+
+@pytest.fixture
+def world(tmp_path):
+    """A scratch root, a folder for the fake stage, a log, and a clean environment."""
+    stages = tmp_path / "stages"
+    stages.mkdir()
+    (stages / "fake_stage.py").write_text(FAKE_STAGE)
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PSET4_", "TQDM_"))}
+    env.update(PSET4_ROOT=str(tmp_path / "root"), FAKE_LOG=str(tmp_path / "log"),
+               PYTHONPATH=os.pathsep.join([str(stages), str(REPO)]), MPLBACKEND="Agg")
+    return {"root": tmp_path / "root", "env": env, "cwd": cwd, "log": tmp_path / "log",
+            "tmp": tmp_path}
+
+
+def command(world, stages, *args, prefix=(), **env):
+    """The argv and environment that run ``pset4 <args>`` with only ``stages``."""
+    full = dict(world["env"], **env)
+    return [*prefix, sys.executable, "-c", RUNNER, json.dumps(stages), *args], full
+
+
+def pset4(world, stages, *args, prefix=(), **env):
+    argv, full = command(world, stages, *args, prefix=prefix, **env)
+    return subprocess.run(argv, capture_output=True, text=True, env=full, cwd=world["cwd"],
+                          timeout=120)
+
+
+def calls(world) -> list[str]:
+    """What the fake stage did, in order ("data", "train", "figures", ...)."""
+    log = world["log"]
+    return [line.split()[0] for line in log.read_text().splitlines()] if log.exists() else []
+
+
+def snapshot(root: Path) -> dict:
+    """Every file under ``root``: relative path -> (sha256, mtime in ns)."""
+    return {str(p.relative_to(root)): (hashlib.sha256(p.read_bytes()).hexdigest(),
+                                       p.stat().st_mtime_ns)
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def assert_one_line_error(result, *needles):
+    """Exit 2, one line on stdout starting with the error marker, no traceback anywhere."""
+    out = result.stdout + result.stderr
+    assert result.returncode == 2, out
+    assert "Traceback" not in out, out
+    errors = [line for line in result.stdout.splitlines() if line.startswith("[pset4] error:")]
+    assert len(errors) == 1, out
+    for needle in needles:
+        assert needle in errors[0], errors[0]
+    return errors[0]
+
+
+def old_outputs(root: Path) -> dict:
+    """Outputs of an earlier run (a complete figure and metrics); their snapshot."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figures = root / "outputs" / "figures"
+    figures.mkdir(parents=True)
+    fig, ax = plt.subplots(figsize=(2, 2))
+    fig.savefig(figures / "2c_simulation.png", dpi=30)
+    plt.close(fig)
+    (root / "outputs" / "metrics.json").write_text('{"p2": {"kept": 1}}\n')
+    return snapshot(root)
+
+
+# ---------------------------------------------------------------- inputs validated first
+
+
+def test_truncated_state_file_stops_figures_before_anything_is_written(world):
+    root = world["root"]
+    (root / "data").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    np.save(root / "data" / "Q2E_measurement.npy", rng.normal(size=(99, 2)))
+    state = root / "data" / "Q2E_state.npy"
+    np.save(state, rng.normal(size=(99, 6)))
+    state.write_bytes(state.read_bytes()[:300])  # truncated: the header and a few rows
+    before = old_outputs(root)
+    result = pset4(world, FAKE | {"p2": "p2"}, "figures")
+    assert_one_line_error(result, "Q2E_state.npy", "pset4 data --force")
+    assert snapshot(root) == before  # no figure, no metrics.json rewritten
+    assert calls(world) == []  # the stage before p2 did not run either
+
+
+def p4_inputs(root: Path, noise: str | None) -> None:
+    """The files problem 4's figures read, without training or rendering: white frames,
+    positions and detections of the right shapes, a checkpoint placeholder, ``noise``."""
+    from PIL import Image
+
+    from common.ball_render import dataset_layout
+
+    data = root / "data"
+    data.mkdir(parents=True)
+    buffer = data / "white.png"
+    Image.new("RGB", (640, 480), (255, 255, 255)).save(buffer)
+    white = buffer.read_bytes()
+    buffer.unlink()
+    rng = np.random.default_rng(0)
+    for name, (images, positions, _) in dataset_layout(data).items():
+        if name == "train":
+            continue
+        images[0].parent.mkdir(parents=True, exist_ok=True)
+        for image in images:
+            image.write_bytes(white)
+        truth = rng.uniform([-1, -1, 5], [1, 1, 8], (len(images), 3))
+        np.save(positions, truth)
+        if name in ("B", "D"):
+            np.save(data / f"Q4{name}_predictions.npy", truth.astype(np.float32))
+    (data / "Q4_detector.pt").write_bytes(b"placeholder")
+    if noise is not None:
+        (data / "Q4_observation_noise.json").write_text(noise)
+
+
+@pytest.mark.parametrize("noise", ['{"R": [[0.01, 0, 0], [0, 0.01', None],
+                         ids=["corrupt", "deleted"])
+def test_noise_file_is_checked_before_any_figure(world, noise):
+    root = world["root"]
+    p4_inputs(root, noise)
+    before = old_outputs(root)
+    start = time.perf_counter()
+    result = pset4(world, FAKE | {"p4": "p4"}, "figures")
+    seconds = time.perf_counter() - start
+    assert_one_line_error(result, "Q4_observation_noise.json", "pset4 train")
+    assert calls(world) == []  # refused before the first stage drew anything
+    assert snapshot(root) == before
+    assert seconds < 60  # not after the figures of the stages before it (18 s before)
+
+
+def test_corrupt_metrics_are_refused_before_figures_and_kept(world):
+    root = world["root"]
+    metrics = root / "outputs" / "metrics.json"
+    metrics.parent.mkdir(parents=True)
+    metrics.write_text('{"p2": {"rmse": 0.1}, "p3": {')
+    before = snapshot(root)
+    result = pset4(world, FAKE, "figures")
+    assert_one_line_error(result, "metrics.json", "not valid JSON", "mv ")
+    assert snapshot(root) == before and calls(world) == []
+
+
+def test_a_bug_keeps_its_traceback(world):
+    result = pset4(world, FAKE, "train", FAKE_BUG="1")
+    assert result.returncode == 1
+    assert "Traceback" in result.stderr and "ZeroDivisionError" in result.stderr
+
+
+# ---------------------------------------------------------------- unwritable places
+
+
+def read_only_prefix(folder: Path):
+    """A command prefix that runs the command with ``folder`` read-only, and its undo.
+
+    As root, permissions do not stop a write: there the folder is bind-mounted read-only
+    in a private mount namespace of the command (``unshare -m``); otherwise chmod 555.
+    """
+    if os.geteuid() != 0:
+        folder.chmod(0o555)
+        return (), lambda: folder.chmod(0o755)
+    script = ('mount --bind "$1" "$1" && mount -o remount,bind,ro "$1" "$1" && shift && '
+              'exec "$@"')
+    prefix = ("unshare", "-m", "sh", "-c", script, "sh", str(folder))
+    probe = subprocess.run([*prefix, "touch", str(folder / "probe")], capture_output=True)
+    if probe.returncode == 0 or (folder / "probe").exists() or shutil.which("unshare") is None:
+        pytest.skip("cannot make a folder read-only here (root without mount namespaces)")
+    return prefix, lambda: None
+
+
+@pytest.mark.parametrize("step, folder", [("train", "data"), ("data", "data"),
+                                          ("figures", "outputs")])
+def test_read_only_folder_is_refused_before_work(world, step, folder):
+    root = world["root"]
+    (root / "data").mkdir(parents=True)
+    (root / "outputs").mkdir()
+    prefix, undo = read_only_prefix(root / folder)
+    try:
+        result = pset4(world, FAKE, step, prefix=prefix)
+    finally:
+        undo()
+    assert_one_line_error(result, str(root / folder), "cannot write")
+    assert calls(world) == []  # checked before the stage started (training: 15 s before)
+    assert not (root / "outputs" / "metrics.json").exists()
+
+
+def test_figure_folder_that_is_a_file_is_refused_before_work(world):
+    root = world["root"]
+    (root / "outputs").mkdir(parents=True)
+    (root / "outputs" / "figures").write_text("a file where the figures go")
+    result = pset4(world, FAKE, "figures")
+    assert_one_line_error(result, "figures", "is a file")
+    assert calls(world) == []
+
+
+# ---------------------------------------------------------------- environment values
+
+
+@pytest.mark.parametrize("name, value", [
+    ("PSET4_THREADS", "abc"), ("PSET4_THREADS", "0"), ("PSET4_THREADS", "-1"),
+    ("PSET4_ROOT", ""), ("PSET4_ROOT", "FILE"), ("PSET4_FAST", "maybe")])
+def test_bad_environment_values_are_one_line(world, name, value):
+    if value == "FILE":
+        value = str(world["tmp"] / "a_file")
+        Path(value).write_text("")
+    result = pset4(world, FAKE, "figures", **{name: value})
+    assert_one_line_error(result, name)
+    assert calls(world) == []
+    assert list(world["cwd"].iterdir()) == []  # an empty root did not mean the current folder
+
+
+def test_root_with_a_tilde_is_the_home_folder(world):
+    home = world["tmp"] / "home"
+    home.mkdir()
+    result = pset4(world, FAKE, "data", PSET4_ROOT="~/scratch", HOME=str(home))
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert (home / "scratch" / "data" / "fake.bin").stat().st_size == 2000
+    assert list(world["cwd"].iterdir()) == []  # no folder literally named "~"
+
+
+# ---------------------------------------------------------------- kills and concurrent runs
+
+
+def start(world, stages, *args, **env):
+    argv, full = command(world, stages, *args, **env)
+    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=full, cwd=world["cwd"])
+
+
+def wait_for(predicate, what: str, seconds: float = 60.0):
+    deadline = time.time() + seconds
+    while not predicate():
+        assert time.time() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+def temporaries(folder: Path) -> list[Path]:
+    return sorted(folder.glob(".*.tmp"))
+
+
+def test_kill_during_write_leaves_a_temporary_that_the_next_run_sweeps(world):
+    data = world["root"] / "data"
+    writer = start(world, FAKE, "data", FAKE_WRITE_SECONDS="60")
+    try:
+        wait_for(lambda: "writing" in calls(world), "the writer to start writing")
+        left = temporaries(data)
+        assert len(left) == 1 and left[0].stat().st_size == 1000  # half written
+        writer.send_signal(signal.SIGKILL)
+        writer.wait(timeout=30)
+    finally:
+        writer.kill()
+    assert not (data / "fake.bin").exists()  # never a half-written file under the final name
+    assert temporaries(data) == left  # the kill left it: the next run must clean it
+    result = pset4(world, FAKE, "data")
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "removed 1 temporary" in result.stdout
+    assert temporaries(data) == []
+    assert (data / "fake.bin").read_bytes() == b"a" * 1000 + b"b" * 1000
+
+
+def test_concurrent_runs_keep_each_others_live_temporaries(world):
+    """A slow writer is mid-write while a second run in the same root starts (and sweeps),
+    writes the same file and ends; the first then finishes. Both succeed with the same bytes,
+    and only a dead run's leftover is swept."""
+    data = world["root"] / "data"
+    data.mkdir(parents=True)
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    leftover = data / f".fake.bin.{dead.pid}-1.0123abcd.tmp"
+    leftover.write_bytes(b"a" * 10)
+    slow = start(world, FAKE, "data", FAKE_WRITE_SECONDS="4")
+    try:
+        wait_for(lambda: "writing" in calls(world), "the slow writer to start writing")
+        live = [p for p in temporaries(data) if p != leftover]
+        assert len(live) == 1 and str(slow.pid) in live[0].name
+        fast = pset4(world, FAKE, "data", "--force")
+        assert fast.returncode == 0, fast.stdout + fast.stderr
+        assert live[0].exists(), "the second run swept the first one's live temporary"
+        first = (data / "fake.bin").read_bytes()
+        out, err = slow.communicate(timeout=60)
+    finally:
+        slow.kill()
+    assert slow.returncode == 0, out + err
+    assert (data / "fake.bin").read_bytes() == first == b"a" * 1000 + b"b" * 1000
+    assert temporaries(data) == []  # the dead run's leftover went, the live one was renamed
+
+
+def test_concurrent_real_data_runs_in_one_root_are_identical(world):
+    stages = {"p2": "p2", "p3": "p3"}
+    runs = [start(world, stages, "data") for _ in range(2)]
+    results = [run.communicate(timeout=120) for run in runs]
+    for run, (out, err) in zip(runs, results):
+        assert run.returncode == 0, out + err
+    data = world["root"] / "data"
+    together = snapshot(data)
+    alone = dict(world, root=world["tmp"] / "alone")
+    alone["env"] = dict(world["env"], PSET4_ROOT=str(alone["root"]))
+    assert pset4(alone, stages, "data").returncode == 0
+    assert {k: v[0] for k, v in together.items()} == \
+        {k: v[0] for k, v in snapshot(alone["root"] / "data").items()}
+    assert sorted(together) == ["Q2E_measurement.npy", "Q2E_state.npy", "Q3D_measurement.npy",
+                                "Q3D_state.npy"]
+
+
+# ---------------------------------------------------------------- progress bars in logs
+
+
+BARS = """
+import sys, time
+import common.cli as cli
+if sys.argv[1] == "quiet":
+    cli.quiet_progress_bars()  # stderr is a pipe here, as in `pset4 all > log 2>&1`
+from tqdm import tqdm
+for _ in tqdm(range(300)):
+    time.sleep(0.002)
+"""
+
+
+def test_progress_bars_off_a_terminal_redraw_rarely(world):
+    import io
+
+    from common.cli import quiet_progress_bars
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    environ = {}
+    assert quiet_progress_bars(Terminal(), environ=environ) is False and environ == {}
+    assert quiet_progress_bars(io.StringIO(), environ=environ) is True
+    assert float(environ["TQDM_MININTERVAL"]) >= 10
+    redraws = {}
+    for mode in ("quiet", "default"):
+        result = subprocess.run([sys.executable, "-c", BARS, mode], capture_output=True,
+                                env=world["env"], cwd=world["cwd"], timeout=60)  # bytes: "\r"
+        assert result.returncode == 0, result.stderr
+        redraws[mode] = result.stderr.count(b"\r")
+    assert redraws["quiet"] <= 3 < redraws["default"], redraws  # first and last state only

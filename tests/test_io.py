@@ -1,0 +1,284 @@
+"""Safe I/O: atomic writes, temporaries named after their writer and swept once it is gone,
+writability checks, the metrics file, PNG checks and the environment values."""
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from common import io  # noqa: E402
+from common.device import threads_value  # noqa: E402
+from common.errors import (  # noqa: E402
+    BadEnvironmentError,
+    BadInputError,
+    MissingInputError,
+    UnwritableError,
+    UserError,
+)
+from common.paths import check_environment, fast_value, work_root  # noqa: E402
+from common.plotting import save_figure  # noqa: E402
+
+SMALL = settings(max_examples=40, deadline=None)
+
+
+def dead_pid() -> int:
+    """The pid of a process that has exited and been reaped."""
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+# ---------------------------------------------------------------- temporaries and the sweep
+
+
+def test_temporary_names_its_writer(tmp_path):
+    with io.atomic_path(tmp_path / "a.npy") as tmp:
+        match = io.TEMP_PATTERN.match(tmp.name)
+        assert match and match["name"] == "a.npy"
+        assert int(match["pid"]) == os.getpid()
+        assert int(match["start"]) == (io.process_start_ticks(os.getpid()) or 0)
+        assert io.sweep_stale_temporaries(tmp_path) == []  # our own live temporary stays
+        assert tmp.exists()
+        tmp.write_bytes(b"x")
+    assert [p.name for p in tmp_path.iterdir()] == ["a.npy"]
+
+
+def test_start_ticks_match_proc(tmp_path):
+    if not Path("/proc/self/stat").exists():
+        pytest.skip("no /proc")
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        ticks = io.process_start_ticks(child.pid)
+        # ps reports the same start time in seconds after boot (lstart is coarser): compare
+        # with an independent reading of the field by its position.
+        fields = Path(f"/proc/{child.pid}/stat").read_text().split(") ")[1].split()
+        assert ticks == int(fields[19]) and ticks >= io.process_start_ticks(os.getpid())
+    finally:
+        child.kill()
+        child.wait()
+
+
+def test_sweep_removes_only_temporaries_of_gone_writers(tmp_path):
+    gone = dead_pid()
+    me, my_start = os.getpid(), io.process_start_ticks(os.getpid()) or 0
+    sub = tmp_path / "Q4A_data" / "training_set"
+    sub.mkdir(parents=True)
+    stale = [tmp_path / f".Q2E_state.npy.{gone}-123.0123abcd.tmp",
+             sub / f".img_001_train.png.{gone}-5.deadbeef.tmp",
+             # our pid, but another start time: a reused pid, its writer is gone
+             tmp_path / f".m.json.{me}-{my_start + 1}.00000000.tmp"]
+    live = [tmp_path / f".metrics.json.{me}-{my_start}.abcdef01.tmp"]
+    others = [tmp_path / "user.tmp", tmp_path / f".notes.{gone}.tmp", tmp_path / "a.npy"]
+    for path in stale + live + others:
+        path.write_bytes(b"")
+    if not io.process_start_ticks(me):
+        stale.remove(tmp_path / f".m.json.{me}-{my_start + 1}.00000000.tmp")
+        live.append(tmp_path / f".m.json.{me}-{my_start + 1}.00000000.tmp")
+    removed = io.sweep_stale_temporaries(tmp_path, tmp_path / "missing")
+    assert sorted(removed) == sorted(stale)
+    assert all(p.exists() for p in live + others)
+    assert not any(p.exists() for p in stale)
+
+
+def test_sweep_treats_a_zombie_writer_as_gone(tmp_path):
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    deadline = time.time() + 20
+    while Path(f"/proc/{child.pid}").exists() and not io._process_is_zombie(child.pid):
+        assert time.time() < deadline
+        time.sleep(0.02)
+    start = io.process_start_ticks(child.pid) or 0
+    path = tmp_path / f".a.npy.{child.pid}-{start}.01234567.tmp"
+    path.write_bytes(b"")
+    try:
+        assert io.sweep_stale_temporaries(tmp_path) == [path]  # exited, not yet reaped
+    finally:
+        child.wait()
+
+
+def test_sweep_of_the_earlier_naming_waits_for_age(tmp_path):
+    old, new = tmp_path / ".Q2E_state.npy.k3j_x9qa.tmp", tmp_path / ".a.npy.abcdefgh.tmp"
+    for path in (old, new):
+        path.write_bytes(b"")
+    past = time.time() - 2 * io.LEGACY_TEMP_AGE
+    os.utime(old, (past, past))
+    assert io.sweep_stale_temporaries(tmp_path) == [old]
+    assert new.exists()
+
+
+def test_sweep_never_follows_or_removes_links(tmp_path):
+    target = tmp_path / "keep.npy"
+    target.write_bytes(b"data")
+    link = tmp_path / f".x.npy.{dead_pid()}-1.01234567.tmp"
+    link.symlink_to(target)
+    assert io.sweep_stale_temporaries(tmp_path) == []
+    assert link.is_symlink() and target.read_bytes() == b"data"
+
+
+# ---------------------------------------------------------------- atomic writes
+
+
+def test_without_force_a_file_that_appears_meanwhile_is_not_replaced(tmp_path):
+    path = tmp_path / "a.npy"
+    with pytest.raises(io.ExistsError, match="appeared while"):
+        with io.atomic_path(path) as tmp:
+            tmp.write_bytes(b"mine")
+            path.write_bytes(b"theirs")  # another process finished first, other content
+    assert path.read_bytes() == b"theirs"
+    with io.atomic_path(tmp_path / "b.npy") as tmp:
+        tmp.write_bytes(b"same")
+        (tmp_path / "b.npy").write_bytes(b"same")  # identical bytes: the work is done
+    assert (tmp_path / "b.npy").read_bytes() == b"same"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npy", "b.npy"]
+
+
+def test_exists_error_is_a_user_error_and_a_file_exists_error(tmp_path):
+    (tmp_path / "a").write_text("x")
+    with pytest.raises(FileExistsError) as info:
+        io.refuse_overwrite(tmp_path / "a", force=False)
+    assert isinstance(info.value, UserError) and "--force" in str(info.value)
+
+
+def test_a_file_in_the_way_of_a_folder_is_unwritable(tmp_path):
+    (tmp_path / "figures").write_text("not a folder")
+    with pytest.raises(UnwritableError, match="figures"):
+        with io.atomic_path(tmp_path / "figures" / "a.png", force=True):
+            pass
+    with pytest.raises(UnwritableError, match="is a file"):
+        io.check_writable(tmp_path / "figures" / "sub")
+    io.check_writable(tmp_path / "new" / "deeper")  # creatable: fine, and nothing created
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["figures"]
+
+
+# ---------------------------------------------------------------- figures
+
+
+def test_save_figure_exception_half_way_keeps_the_old_png(tmp_path, monkeypatch):
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [0, 1])
+    path = save_figure(fig, "a", directory=tmp_path)
+    old = path.read_bytes()
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [1, 0])
+
+    def half_then_fail(target, **kwargs):
+        Path(target).write_bytes(old[: len(old) // 2])  # the first half of a PNG...
+        raise RuntimeError("killed half way")  # ...then the writer dies
+
+    monkeypatch.setattr(fig, "savefig", half_then_fail)
+    with pytest.raises(RuntimeError, match="half way"):
+        save_figure(fig, "a", directory=tmp_path)
+    assert path.read_bytes() == old  # the old figure, complete
+    with pytest.raises(RuntimeError):
+        save_figure(fig, "b", directory=tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png"]  # no b.png, no temporary
+    assert not plt.fignum_exists(fig.number)  # closed even so
+
+
+def test_saved_figure_is_a_complete_png(tmp_path):
+    from PIL import Image
+
+    fig, ax = plt.subplots(figsize=(2, 1))
+    path = save_figure(fig, "c", directory=tmp_path, dpi=50)
+    assert io.check_png(path, command="pset4 figures") == path
+    with Image.open(path) as image:
+        assert image.format == "PNG" and image.size[0] > 0
+    path.write_bytes(path.read_bytes()[:-20])
+    with pytest.raises(BadInputError, match="not a complete PNG.*pset4 figures"):
+        io.check_png(path, command="pset4 figures")
+    with pytest.raises(MissingInputError):
+        io.check_png(tmp_path / "none.png", command="pset4 figures")
+
+
+# ---------------------------------------------------------------- metrics
+
+
+@pytest.mark.parametrize("text", ["{\"p2\": {\"a\": 1", "[1, 2]", "{\"p2\": 5}", "\xff\xfe"])
+def test_corrupt_metrics_are_refused_and_kept(tmp_path, text):
+    path = tmp_path / "metrics.json"
+    path.write_bytes(text.encode("latin-1"))
+    for call in (lambda: io.load_metrics(path), lambda: io.update_metrics("p3", {"b": 1}, path)):
+        with pytest.raises(BadInputError, match="mv .*metrics.json.bad"):
+            call()
+    assert path.read_bytes() == text.encode("latin-1")  # the user's numbers are not dropped
+    assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]
+
+
+def test_metrics_default_path_is_read_at_call_time(tmp_path, monkeypatch):
+    import common.paths
+
+    monkeypatch.setattr(common.paths, "METRICS_PATH", tmp_path / "m.json")
+    io.update_metrics("p2", {"a": np.float64(2.0)})
+    assert json.loads((tmp_path / "m.json").read_text()) == {"p2": {"a": 2.0}}
+
+
+# ---------------------------------------------------------------- environment values
+
+
+def test_work_root_expands_home_and_refuses_empty_and_files(tmp_path, monkeypatch):
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert work_root("~/x") == tmp_path / "x"
+    assert work_root(" ~/x ") == tmp_path / "x"
+    monkeypatch.chdir(tmp_path)
+    assert work_root("rel") == tmp_path / "rel"
+    for empty in ("", "  "):
+        with pytest.raises(BadEnvironmentError, match="empty"):
+            work_root(empty)
+    (tmp_path / "f").write_text("")
+    with pytest.raises(BadEnvironmentError, match="is a file"):
+        work_root(str(tmp_path / "f"))
+
+
+@SMALL
+@given(st.integers(min_value=1, max_value=10**6), st.sampled_from(["", " ", "\t"]))
+def test_threads_value_accepts_positive_whole_numbers(n, pad):
+    assert threads_value(f"{pad}{n}{pad}") == n
+
+
+@SMALL
+@given(st.one_of(st.integers(max_value=0).map(str),
+                 st.floats(allow_nan=True).map(repr),
+                 st.text(min_size=1).filter(lambda t: t.strip() and not t.strip().isdigit())))
+def test_threads_value_refuses_anything_else(text):
+    try:
+        value = int(text.strip())
+    except ValueError:
+        value = None
+    if value is not None and value >= 1:  # e.g. "+3" or "٣" are whole numbers to int()
+        assert threads_value(text) == value
+        return
+    with pytest.raises(BadEnvironmentError, match="PSET4_THREADS"):
+        threads_value(text)
+
+
+@SMALL
+@given(st.text(max_size=8))
+def test_fast_value_is_on_off_or_refused(text):
+    key = text.strip().lower()
+    if key in {"1", "true", "yes", "on"}:
+        assert fast_value(text) is True
+    elif key in {"", "0", "false", "no", "off"}:
+        assert fast_value(text) is False
+    else:
+        with pytest.raises(BadEnvironmentError, match="PSET4_FAST"):
+            fast_value(text)
+
+
+def test_check_environment_reports_every_bad_value_at_once():
+    assert threads_value(None) is None and fast_value(None) is False
+    check_environment({})
+    with pytest.raises(UserError) as info:
+        check_environment({"PSET4_ROOT": "", "PSET4_FAST": "x", "PSET4_THREADS": "-1"})
+    text = str(info.value)
+    assert all(name in text for name in ("PSET4_ROOT", "PSET4_FAST", "PSET4_THREADS"))
+    assert "\n" not in text
