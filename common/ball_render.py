@@ -303,14 +303,14 @@ def blank_run_lengths(rng: np.random.Generator, total: int = BLANK_FRAME_COUNT,
 def planned_blank_frames(steps: int = TRAJECTORY_LENGTH) -> np.ndarray:
     """Which frames (steps,) bool of Q4D_data are rendered blank (pure white).
 
-    ``BLANK_RUN_COUNT`` runs with ``blank_run_lengths`` (seed (SEED, SET_TRAJECTORY, -1) as
-    [SEED, SET_TRAJECTORY, 10**6]) summing to ``BLANK_FRAME_COUNT``, in that order, are
+    ``BLANK_RUN_COUNT`` runs with ``blank_run_lengths`` (seed [SEED, SET_TRAJECTORY, 10**6])
+    summing to ``BLANK_FRAME_COUNT``, in that order, are
     separated by visible gaps: frame 0 and at least one frame between two runs are visible,
     and the 34 gaps (the last may be empty) are a uniformly random composition of the
     visible frames (stars and bars). So there are exactly that many runs.
     """
     rng = np.random.default_rng([SEED, SET_TRAJECTORY, 10**6])
-    lengths = blank_run_lengths(rng)
+    lengths = blank_run_lengths(rng, BLANK_FRAME_COUNT, BLANK_RUN_COUNT, BLANK_RUN_LENGTHS)
     runs = len(lengths)
     visible = steps - int(lengths.sum())
     spare = visible - runs  # each of the runs gaps before a run needs one visible frame
@@ -803,6 +803,12 @@ def generate_datasets(force: bool = False, data_dir: Path = DATA_DIR,
                 ours = np.array_equal(labels, expected[name])
             else:
                 ours = _images_are_ours(paths, expected[name], blank)
+                if not ours:
+                    raise MissingInputError(
+                        f"positions file is missing beside images of {name} that this version of "
+                        "`pset4 data` did not make, so it cannot write it: restore it, or "
+                        "re-render every data set, replacing these files", path=positions_path,
+                        command="pset4 data --force")
             broken = [i for i, p in enumerate(paths) if p.exists() and not png_is_sound(p)]
             if not ours and missing:
                 raise _not_ours(name, folder, "missing", paths[missing[0]], len(missing), True)
