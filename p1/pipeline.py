@@ -267,17 +267,14 @@ def check_pair(arrays: dict, path: Path = DATA_PATH, command: str = "pset4 data 
             raise BadInputError(f"{name}: expected B, H, W = {shape} like left_image, got "
                                 f"{array.shape}", path=path, command=command)
         shape = (array.shape[0], *array.shape[2:])
-        values = array[np.isfinite(array)]
         if name == "disparities":
-            bad = np.isinf(array).any() or (values < 0).any()
-            expected = "values >= 0 or NaN"
+            bad, expected = np.isinf(array) | (array < 0), "values >= 0 or NaN"
         else:
-            bad = values.size != array.size or (values < 0).any() or (values > 1).any()
-            expected = "finite values in [0, 1]"
-        if bad:
-            raise BadInputError(f"{name}: expected {expected}, got values in "
-                                f"[{np.nanmin(array)}, {np.nanmax(array)}]", path=path,
-                                command=command)
+            bad, expected = ~((array >= 0) & (array <= 1)), "finite values in [0, 1]"
+        if bad.any():
+            first = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise BadInputError(f"{name}: expected {expected}, got {array[first]} at index "
+                                f"{first}", path=path, command=command)
 
 
 def read_pair(path: Path = DATA_PATH) -> dict[str, np.ndarray]:
@@ -323,15 +320,16 @@ def make_figures(fast: bool) -> dict:
 
 
 def main() -> None:
-    """``python p1/problems.py``: draw the problem-1 figures and print the numbers."""
-    import matplotlib
+    """``python p1/problems.py``: the problem-1 data (kept if present) and figures, through
+    the same code path as ``pset4 data --only p1`` and ``pset4 figures --only p1`` (every
+    input checked first, a user error printed as one line and exit status 2); prints the
+    numbers."""
+    from common.cli import main as pset4
+    from common.io import load_metrics
 
-    matplotlib.use("Agg")
-    from common.io import update_metrics
-    from common.paths import FIGURE_DIR
-
-    metrics = make_figures(fast=False)
-    update_metrics("p1", metrics)
-    for key, value in metrics.items():
-        print(f"  {key}: {value:.4g}" if isinstance(value, float) else f"  {key}: {value}")
-    print(f"figures in {FIGURE_DIR}")
+    status = pset4(["data", "--only", "p1"]) or pset4(["figures", "--only", "p1"])
+    if status == 0:
+        for key, value in load_metrics().get("p1", {}).items():
+            print(f"  {key}: {value:.4g}" if isinstance(value, float) else f"  {key}: {value}")
+    if status:
+        raise SystemExit(status)

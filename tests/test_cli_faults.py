@@ -415,3 +415,93 @@ def test_progress_bars_off_a_terminal_redraw_rarely(world):
         assert result.returncode == 0, result.stderr
         redraws[mode] = result.stderr.count(b"\r")
     assert redraws["quiet"] <= 3 < redraws["default"], redraws  # first and last state only
+
+
+# ---------------------------------------------------------------- the problem-1 inputs
+
+
+def small_pair(rng, batch=1, height=4, width=6) -> dict:
+    """A pair in the format of p1/data.npz with some unknown (NaN) disparities."""
+    disparities = rng.uniform(0, 0.2, (batch, 2, height, width)).astype(np.float32)
+    disparities[0, 0, 0, :2] = np.nan
+    return {"left_image": rng.uniform(0, 1, (batch, 3, height, width)).astype(np.float32),
+            "right_image": rng.uniform(0, 1, (batch, 3, height, width)).astype(np.float32),
+            "disparities": disparities}
+
+
+def test_p1_pair_is_read_and_checked(tmp_path):
+    from common.errors import BadInputError, MissingInputError
+    from p1.pipeline import read_pair
+    from p1.stereo_pair import save_npz
+
+    rng = np.random.default_rng(1)
+    path = save_npz(tmp_path / "data.npz", small_pair(rng))
+    arrays = read_pair(path)
+    assert arrays["disparities"].shape == (1, 2, 4, 6)
+    with pytest.raises(MissingInputError, match="pset4 data"):
+        read_pair(tmp_path / "none.npz")
+    path.write_bytes(path.read_bytes()[:200])
+    with pytest.raises(BadInputError, match="not a readable .npz.*pset4 data --force"):
+        read_pair(path)
+    bad_cases = {
+        "missing": ({"left_image"}, "right_image"),
+        "channels": ({"left_image": np.zeros((1, 1, 4, 6), np.float32)}, r"\(B, 3, H, W\)"),
+        "size": ({"right_image": np.zeros((1, 3, 4, 5), np.float32)}, "like left_image"),
+        "nan image": ({"left_image": np.full((1, 3, 4, 6), np.nan, np.float32)}, r"\[0, 1\]"),
+        "inf disparity": ({"disparities": np.full((1, 2, 4, 6), np.inf, np.float32)}, ">= 0"),
+        "negative": ({"disparities": -np.ones((1, 2, 4, 6), np.float32)}, ">= 0"),
+        "strings": ({"disparities": np.full((1, 2, 4, 6), "a")}, "real"),
+    }
+    for name, (change, message) in bad_cases.items():
+        arrays = small_pair(rng)
+        if isinstance(change, set):
+            for key in change:
+                arrays.pop(key)
+        else:
+            arrays.update(change)
+        save_npz(tmp_path / f"{name}.npz", arrays)
+        with pytest.raises(BadInputError, match=message):
+            read_pair(tmp_path / f"{name}.npz")
+
+
+def test_depth_checkpoint_is_checked_without_unsafe_advice(tmp_path):
+    from common.errors import BadInputError
+    from p1 import depth_pipeline
+    from p1.train_depth import SHIPPED_CHECKPOINT
+
+    depth_pipeline.validate_inputs()  # the shipped checkpoints and seed study are readable
+    for content in (SHIPPED_CHECKPOINT.read_bytes()[:4000], b"not a checkpoint"):
+        bad = tmp_path / "depth_checkpoint.pt"
+        bad.write_bytes(content)
+        with pytest.raises(BadInputError, match="not a readable depth checkpoint") as info:
+            depth_pipeline.read_checkpoint(bad)
+        assert "weights_only=False" not in str(info.value)
+    with pytest.raises(BadInputError, match="plain.abs_rel"):
+        depth_pipeline.check_study([{"seed": 0, "lr_weight": 1.0}], tmp_path / "s.json")
+
+
+def test_report_refuses_a_truncated_figure(tmp_path, monkeypatch):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    import common.paths
+    from common import report
+    from common.errors import BadInputError
+
+    monkeypatch.setattr(common.paths, "FIGURE_DIR", tmp_path / "figures")
+    monkeypatch.setattr(common.paths, "METRICS_PATH", tmp_path / "metrics.json")
+    (tmp_path / "metrics.json").write_text(json.dumps({s: {} for s in report.SECTIONS}))
+    (tmp_path / "figures").mkdir()
+    fig, _ = plt.subplots(figsize=(1, 1))
+    fig.savefig(tmp_path / "figures" / "one.png", dpi=20)
+    plt.close(fig)
+    png = (tmp_path / "figures" / "one.png").read_bytes()
+    names = report.figures_in_template()
+    for name in names:
+        (tmp_path / "figures" / f"{name}.png").write_bytes(png)
+    report.check_inputs()
+    (tmp_path / "figures" / f"{names[-1]}.png").write_bytes(png[: len(png) // 2])
+    with pytest.raises(BadInputError, match=f"{names[-1]}.png.*not a complete PNG"):
+        report.check_inputs()
