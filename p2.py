@@ -50,7 +50,7 @@ class Q2_solution:
         """h(x) = (u, v) pixels, shape (..., 2), for states x (..., 6) with z > 0."""
         x = check_shape("x", x, (6,), allow_batch=True)
         check_in_front("x", x)
-        with np.errstate(over="ignore", invalid="ignore"):  # refused below, clearly
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # refused below
             pixels = project(x[..., :3])
         return check_finite_result("x", pixels, x)
 
@@ -60,7 +60,7 @@ class Q2_solution:
         x = check_shape("x", x, (6,), allow_batch=True)
         check_in_front("x", x)
         H = np.zeros(x.shape[:-1] + (2, 6))
-        with np.errstate(over="ignore", invalid="ignore"):  # refused below, clearly
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # refused below
             H[..., :3] = project_jacobian(x[..., :3])
         return check_finite_result("x", H, x)
 

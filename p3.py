@@ -120,7 +120,7 @@ class Q3_solution(Q2_solution):
         """h(x) = (u_L, v_L, d_L) = (f x/z + c_x, f y/z + c_y, f b/z) px, shape (..., 3)."""
         x = check_shape("x", x, (6,), allow_batch=True)
         check_in_front("x", x)
-        with np.errstate(over="ignore", invalid="ignore"):  # refused below, clearly
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # refused below
             pixels = stereo_project(x[..., :3])
         return check_finite_result("x", pixels, x)
 
@@ -130,7 +130,7 @@ class Q3_solution(Q2_solution):
         x = check_shape("x", x, (6,), allow_batch=True)
         check_in_front("x", x)
         H = np.zeros(x.shape[:-1] + (3, 6))
-        with np.errstate(over="ignore", invalid="ignore"):  # refused below, clearly
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # refused below
             H[..., :3] = stereo_project_jacobian(x[..., :3])
         return check_finite_result("x", H, x)
 

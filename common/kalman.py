@@ -184,6 +184,8 @@ def update(model, mean, cov, z, missing, R, threshold):
         z_hat, H = z_hat.T, np.ascontiguousarray(H.transpose(1, 2, 0))
     PHt = _matmul(cov, H.swapaxes(0, 1))
     S = _matmul(H, PHt) + R
+    lower, upper = _triangles(S.shape[0])
+    S[lower] = S[upper]  # exactly symmetric, as the returned predicted_obs_covs
     residual = z - z_hat
     if missing is not None:
         residual = np.where(missing, 0.0, residual)
