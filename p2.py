@@ -340,4 +340,12 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    from common.errors import UserError
+
+    try:
+        main()
+    except UserError as error:  # a user's mistake: one line, no traceback, nothing written
+        print(f"python p2.py: {error}", file=sys.stderr)
+        sys.exit(2)

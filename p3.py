@@ -553,10 +553,15 @@ if __name__ == "__main__":
     import matplotlib
 
     matplotlib.use("Agg")
+    from common.errors import UserError
     from common.io import update_metrics
 
-    generate_data(force=False)
-    validate_inputs()
-    numbers = make_figures(fast="--fast" in sys.argv)
-    update_metrics("p3", numbers)
+    try:
+        generate_data(force=False)
+        validate_inputs()  # every input checked before anything is written
+        numbers = make_figures(fast="--fast" in sys.argv)
+        update_metrics("p3", numbers)
+    except UserError as error:  # a user's mistake: one line, no traceback
+        print(f"python p3.py: {error}", file=sys.stderr)
+        sys.exit(2)
     print(json.dumps(numbers, indent=2))

@@ -6,6 +6,7 @@ import torch
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
+import common.paths
 import p2
 from common import process
 from common.kalman import run_filter
@@ -275,3 +276,59 @@ def test_partly_missing_row_raises():
     z[2, 1] = np.nan
     with pytest.raises(ValueError, match="whole row of NaN"):
         Q2().EKF(z)
+
+
+def test_prior_comparison_reports_both_priors_against_filterpy():
+    states, observations = p2.course_simulation(Q2, p2.DATA_SEED, 100)
+    states, z = states[1:], observations[1:]
+    numbers = p2.prior_comparison(Q2(), states, z)
+    starter, _ = filterpy_ekf(z)
+    handout, _ = filterpy_ekf(z, cov0=np.diag([0.1] * 3 + [0.0] * 3))
+    gap = np.linalg.norm(starter[:, :3] - handout[:, :3], axis=1)
+    assert numbers["max_position_difference_m"] == pytest.approx(gap.max(), rel=1e-8)
+    assert numbers["rms_position_difference_m"] == pytest.approx(np.sqrt(np.mean(gap**2)),
+                                                                 rel=1e-8)
+    for name, means in (("starter", starter), ("handout", handout)):
+        rmse = np.sqrt(np.mean((means[:, :3] - states[:, :3]) ** 2))
+        assert numbers[f"position_rmse_{name}_m"] == pytest.approx(rmse, rel=1e-8)
+    assert numbers["max_position_difference_m"] > 0
+
+
+def test_validate_inputs_checks_the_files_and_writes_nothing(tmp_path, monkeypatch):
+    from common.errors import BadInputError, MissingInputError
+
+    monkeypatch.setattr(common.paths, "DATA_DIR", tmp_path)
+    with pytest.raises(MissingInputError, match=r"Q2E_state.npy: Q2E state file is missing "
+                                                r"\(run `pset4 data"):
+        p2.validate_inputs()
+    state_path, measurement_path = p2.data_paths()
+    for states, measurements, message in (
+            (np.zeros((99, 3)), np.zeros((99, 2)), r"expected shape \(N, 6\), got \(99, 3\)"),
+            (np.zeros((99, 6)), np.full((99, 2), "x"), r"expected a real-valued"),
+            (np.zeros((99, 6)), np.zeros((98, 2)), r"expected shape \(99, 2\), got \(98, 2\)"),
+            (np.full((99, 6), np.nan), np.zeros((99, 2)), r"expected finite values")):
+        np.save(state_path, states)
+        np.save(measurement_path, measurements)
+        with pytest.raises(BadInputError, match=message):
+            p2.validate_inputs()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["Q2E_measurement.npy",
+                                                         "Q2E_state.npy"]
+
+
+def test_python_p2_refuses_a_bad_input_before_writing(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    (tmp_path / "data").mkdir()
+    np.save(tmp_path / "data" / "Q2E_state.npy", np.zeros((99, 3)))
+    np.save(tmp_path / "data" / "Q2E_measurement.npy", np.zeros((99, 2)))
+    env = dict(os.environ, PSET4_ROOT=str(tmp_path), MPLBACKEND="Agg")
+    result = subprocess.run([sys.executable, "p2.py"], cwd=Path(p2.__file__).parent, env=env,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        f"python p2.py: {tmp_path / 'data' / 'Q2E_state.npy'}: expected shape (N, 6), got "
+        "(99, 3) (run `pset4 data --force`)"]
+    assert not (tmp_path / "outputs").exists()

@@ -257,3 +257,19 @@ def test_make_figures_fast(tmp_path):
         assert set(metrics[key]) == {"x", "y", "z", "vx", "vy", "vz"}
         assert all(np.isfinite(v) and v > 0 for v in metrics[key].values())
     assert metrics["mono_over_stereo_rmse"]["z"] > 1.5
+
+
+def test_validate_inputs_checks_the_files_and_writes_nothing(tmp_path):
+    from common.errors import BadInputError, MissingInputError
+
+    with pytest.raises(MissingInputError, match=r"Q3D_state.npy: Q3D state file is missing"):
+        p3.validate_inputs(directory=tmp_path)
+    np.save(tmp_path / "Q3D_state.npy", np.zeros((99, 6)))
+    np.save(tmp_path / "Q3D_measurement.npy", np.zeros((99, 2)))
+    with pytest.raises(BadInputError, match=r"Q3D_measurement.npy: expected shape \(99, 3\), "
+                                            r"got \(99, 2\) \(run `pset4 data --force`\)"):
+        p3.validate_inputs(directory=tmp_path)
+    np.save(tmp_path / "Q3D_measurement.npy", np.array([["a"] * 3] * 99))
+    with pytest.raises(BadInputError, match="expected a real-valued"):
+        p3.make_figures(fast=True, data_dir=tmp_path, figure_dir=tmp_path / "figures")
+    assert not (tmp_path / "figures").exists()
