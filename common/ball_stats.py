@@ -43,13 +43,19 @@ def clearly_red(image) -> np.ndarray:
     return i[..., 0] - np.maximum(i[..., 1], i[..., 2]) >= CLEARLY_RED_EXCESS
 
 
+def _non_white(image: np.ndarray) -> np.ndarray:
+    """Bool (H, W): not (255, 255, 255) (a bitwise and of the channels is 255 only for white)."""
+    return (image[..., 0] & image[..., 1] & image[..., 2]) != 255
+
+
 def distinct_colours(image) -> int:
     """Number of distinct RGB colours of a uint8 image (H, W, 3), white included."""
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[-1] != 3 or image.dtype != np.uint8:
         raise ValueError(f"image: expected uint8 (H, W, 3), got {image.dtype} {image.shape}")
-    packed = (image[..., 0].astype(np.uint32) << 16) | (image[..., 1].astype(np.uint32) << 8)
-    return int(np.unique(packed | image[..., 2]).size)
+    non_white = image[_non_white(image)]  # (n, 3): sorting only these is fast
+    packed = (non_white[:, 0].astype(np.uint32) << 16) | (non_white[:, 1].astype(np.uint32) << 8)
+    return int(np.unique(packed | non_white[:, 2]).size) + int(len(non_white) < image[..., 0].size)
 
 
 def red_region(image) -> dict:
@@ -58,11 +64,12 @@ def red_region(image) -> dict:
     mask = clearly_red(image)
     rows, cols = np.nonzero(mask)
     count = len(rows)
+    if count == 0:
+        return {"count": 0, "u": np.nan, "v": np.nan, "radius": 0.0, "inside": False}
     inside = (count >= MIN_RED_PIXELS and rows.min() >= BORDER_PX and cols.min() >= BORDER_PX
               and rows.max() < mask.shape[0] - BORDER_PX and cols.max() < mask.shape[1] - BORDER_PX)
-    return {"count": count, "u": cols.mean() if count else np.nan,
-            "v": rows.mean() if count else np.nan, "radius": float(np.sqrt(count / np.pi)),
-            "inside": bool(inside)}
+    return {"count": count, "u": float(cols.mean()), "v": float(rows.mean()),
+            "radius": float(np.sqrt(count / np.pi)), "inside": bool(inside)}
 
 
 def _background_fraction(non_white: np.ndarray, centre, radius: float, shape) -> float:
@@ -87,7 +94,7 @@ def background_white_fraction(image, centre, radius: float) -> float:
     ``centre`` or ``radius`` is not finite.
     """
     image = np.asarray(image)
-    return _background_fraction(np.argwhere((image != 255).any(axis=-1)), centre, radius,
+    return _background_fraction(np.argwhere(_non_white(image)), centre, radius,
                                 image.shape[:2])
 
 
@@ -158,7 +165,7 @@ def measure_images(paths, positions, examples: int = 4) -> dict:
                              f"{image.shape}")
         regions.append(red_region(image))
         colours[len(regions) - 1] = distinct_colours(image)
-        non_white.append(np.argwhere((image != 255).any(axis=-1)))  # (n, 2) rows, cols
+        non_white.append(np.argwhere(_non_white(image)))  # (n, 2) rows, cols
     used = np.array([i for i, r in enumerate(regions) if r["inside"]], dtype=int)
     if len(used) < 2:
         raise ValueError(f"paths: expected at least 2 images with a whole clearly red ball, got "
@@ -226,7 +233,7 @@ def comparison_figure(stats: dict, title: str = "our rendered images against the
     z = np.linspace(min(stats["depth"].min(), 4.0), max(stats["depth"].max(), 9.0), 200)
     ax.scatter(stats["depth"], stats["radius"], s=6, color="tab:red", alpha=0.5,
                label=f"ours ({stats['fitted']} whole balls)")
-    ax.plot(z, stats["radius_k"] / z, color="tab:red",
+    ax.plot(z, stats["radius_k"] / z, color="tab:red", lw=3, alpha=0.6,
             label=f"our fit {stats['radius_k']:.1f} / z (rms {stats['radius_rms_px']:.2f} px)")
     ax.plot(z, course["clearly_red_k"] / z, "k--",
             label=f"course {course['clearly_red_k']:.0f} / z")
@@ -235,7 +242,7 @@ def comparison_figure(stats: dict, title: str = "our rendered images against the
     ax.set_xlabel("depth z (m)")
     ax.set_ylabel("clearly red radius sqrt(area / pi) (px)")
     ax.set_title("ball radius against depth", fontsize=10)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, framealpha=1.0)
     ax.grid(alpha=0.3)
 
     ax = fig.add_subplot(grid[:, 3])
@@ -252,7 +259,7 @@ def comparison_figure(stats: dict, title: str = "our rendered images against the
     ax.set_ylabel("images")
     ax.set_title("colours per image", fontsize=10)
     ax.set_ylim(0, ax.get_ylim()[1] * 1.45)  # room for the legend above the bars
-    ax.legend(fontsize=8, loc="upper left")
+    ax.legend(fontsize=8, loc="upper left", framealpha=1.0)
 
     c = stats["convention"]
 
