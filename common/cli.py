@@ -74,6 +74,15 @@ def _p1_folder():
     return _paths().CODE_ROOT / "p1"
 
 
+def _p1_writes(args) -> list:
+    """[the p1 folder] when ``pset4 data`` would write ``p1/data.npz`` there (missing, or
+    ``--force``), else []: a read-only installation with the pair in place is fine."""
+    if not _selected("p1", args):
+        return []
+    needed = args.force or not (_p1_folder() / "data.npz").exists()
+    return [_p1_folder()] if needed else []
+
+
 def _raise_all(command: str, problems: list) -> None:
     """Raise the one problem, or a ``UserErrors`` of all of them; nothing if none."""
     from common.errors import UserErrors
@@ -141,15 +150,16 @@ def validation_problems(fast: bool, only=None) -> list:
 
 def cmd_data(args) -> None:
     paths = _paths()
-    writes = [paths.DATA_DIR] + ([_p1_folder()] if _selected("p1", args) else [])
-    _raise_all("pset4 data", preflight_problems(writes, metrics=False))
+    _raise_all("pset4 data", preflight_problems([paths.DATA_DIR, *_p1_writes(args)],
+                                                metrics=False))
     for name, generate in _stage_functions("generate_data", args.only):
         _say(f"data: {name}")
         generate(force=args.force, fast=args.fast)
 
 
 def _selected(stage: str, args) -> bool:
-    return not args.only or stage in args.only
+    """Whether ``stage`` runs in this command (it is a stage and ``--only`` allows it)."""
+    return stage in STAGES and (not args.only or stage in args.only)
 
 
 def cmd_train(args) -> None:
@@ -266,7 +276,7 @@ def cmd_all(args) -> None:
     paths = _paths()
     # Every folder that some step writes, checked before the first step writes anything.
     _raise_all("pset4 all", preflight_problems(
-        [paths.DATA_DIR, _p1_folder(), paths.OUTPUT_DIR, paths.FIGURE_DIR]))
+        [paths.DATA_DIR, *_p1_writes(args), paths.OUTPUT_DIR, paths.FIGURE_DIR]))
     begin = time.perf_counter()
     for step in ALL_STEPS:
         start = time.perf_counter()
