@@ -31,7 +31,7 @@ def _filterpy_run(observations) -> None:
 
     model = Q2_solution
     ekf = ExtendedKalmanFilter(dim_x=6, dim_z=2)
-    ekf.x, ekf.P = process.INITIAL_MEAN.copy(), process.INITIAL_COV.copy()
+    ekf.x, ekf.P = process.INITIAL_MEAN.copy(), process.DEFAULT_INITIAL_COV.copy()
     ekf.F, ekf.Q = model.system_matrix(), model.process_noise_covariance()
     ekf.R = model.observation_noise_covariance()
     for z in observations:

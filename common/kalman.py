@@ -350,7 +350,8 @@ def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = Non
             mean, cov, z_hat, S, nis[t], accepted[t] = update(
                 model, mean, cov, z[t], None if missing is None else missing[t], R, threshold)
         except FilterDivergenceError as error:
-            raise _diverged(error, t, steps, last_prior, last_posterior, nis, batch) from None
+            raise _diverged(error, t, steps, last_prior, last_posterior, nis, batch,
+                            m) from None
         last_prior = prior
         means[t], covs[t] = batch_first(mean), batch_first(cov)
         obs_means[t], obs_covs[t] = batch_first(z_hat), batch_first(S)
@@ -373,12 +374,13 @@ def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = Non
 
 
 def _diverged(error: FilterDivergenceError, t: int, steps: int, last_prior, last_posterior,
-              nis, batch) -> FilterDivergenceError:
+              nis, batch, m: int) -> FilterDivergenceError:
     """``error`` at loop index ``t`` as a divergence at step t + 1 of 1..``steps``.
 
     Names the trajectory and, after the first step, what the previous update did: it
     moved the estimate from ``last_prior`` (x̂⁻ of step t) to ``last_posterior`` (x̂ of
-    step t), batch-last arrays (n, B) or (n,).
+    step t), batch-last arrays (n, B) or (n,). An NIS of that update far above chi²(m)
+    points at an outlier measurement, and the message says how to gate it.
     """
     b = error.trajectory
     if batch:
@@ -392,4 +394,7 @@ def _diverged(error: FilterDivergenceError, t: int, steps: int, last_prior, last
         message += (f"; the update at step t = {t} (NIS {float(score):.3g}) had moved the state "
                     f"estimate from {np.round(pick(last_prior), 4).tolist()} to "
                     f"{np.round(pick(last_posterior), 4).tolist()}")
+        if score > gate_threshold(m, 1 - 1e-9):
+            message += (f"; an NIS that large is an outlier measurement: "
+                        f"nis_gate=gate_threshold({m}, 0.999) rejects it")
     return FilterDivergenceError(message, step=t + 1, trajectory=b)

@@ -19,7 +19,7 @@ import p2
 import p3
 from common import process
 from common.errors import BadInputError
-from common.kalman import FilterDivergenceError, run_filter
+from common.kalman import FilterDivergenceError, gate_threshold, run_filter
 
 Q2, Q3 = p2.Q2_solution, p3.Q3_solution
 K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
@@ -341,6 +341,10 @@ def test_an_outlier_that_sends_the_estimate_behind_the_camera_names_step_and_tra
     assert (f"trajectory {trajectory} of {runs}" if runs else "the one trajectory") in text
     assert "in front of the camera (z > 0), got z = -" in text
     assert f"the update at step t = {row + 1} (NIS " in text
+    # The advice in the message works: the gate rejects the outlier and the filter goes on.
+    assert "nis_gate=gate_threshold(3, 0.999) rejects it" in text
+    result = run_filter(Q3(), z, X0, STARTER_P0, nis_gate=gate_threshold(3, 0.999))
+    assert not result.accepted[trajectory, row] and np.isfinite(result.means).all()
 
 
 def test_s_not_positive_definite_is_told_apart_from_a_non_finite_prediction():
