@@ -24,6 +24,7 @@ import argparse
 import importlib
 import sys
 import time
+from pathlib import Path
 
 #: Stage name -> module, in the handout's order.
 STAGES = {
@@ -48,14 +49,6 @@ def _stage_functions(function: str, only=None):
         module = importlib.import_module(module_name)
         if hasattr(module, function):
             yield name, getattr(module, function)
-
-
-def _common_parent(paths):
-    """The deepest folder that holds every one of ``paths``."""
-    import os
-    from pathlib import Path
-
-    return Path(os.path.commonpath([Path(p).parent for p in paths]))
 
 
 def _say(message: str) -> None:
@@ -125,11 +118,17 @@ def missing_problem(command: str, fast: bool, only=None):
             missing.setdefault(making, []).append(path)
     if not missing:
         return None
+    data_dir = _paths().DATA_DIR
     needs = []
     for making, paths in missing.items():
-        folder = _common_parent(paths)
-        names = ", ".join(str(p.relative_to(folder)) for p in paths)
-        needs.append(f"run `{making}` for {names} (in {folder})")
+        # One group per place: data/ first, then each other folder (p1/ of the code).
+        groups: dict = {}
+        for path in sorted(paths, key=lambda p: not Path(p).is_relative_to(data_dir)):
+            folder = data_dir if Path(path).is_relative_to(data_dir) else Path(path).parent
+            groups.setdefault(folder, []).append(Path(path).relative_to(folder))
+        places = [f"{', '.join(map(str, names))} (in {folder})"
+                  for folder, names in groups.items()]
+        needs.append(f"run `{making}` for {' and '.join(places)}")
     return MissingInputError(f"{command} needs files that are missing: " + "; ".join(needs))
 
 

@@ -505,3 +505,29 @@ def test_report_refuses_a_truncated_figure(tmp_path, monkeypatch):
     (tmp_path / "figures" / f"{names[-1]}.png").write_bytes(png[: len(png) // 2])
     with pytest.raises(BadInputError, match=f"{names[-1]}.png.*not a complete PNG"):
         report.check_inputs()
+
+
+def test_missing_inputs_are_named_per_folder_and_command(tmp_path, monkeypatch):
+    import types
+
+    import common.paths
+    from common import cli
+    from common.errors import MissingInputError
+
+    data, code = tmp_path / "root" / "data", tmp_path / "code" / "p1"
+    stage = types.ModuleType("missing_stage")
+    stage.missing_inputs = lambda fast: [(code / "data.npz", "pset4 data"),
+                                         (data / "Q2E_state.npy", "pset4 data"),
+                                         (data / "Q4B_data" / "x.npy", "pset4 data"),
+                                         (data / "Q4_detector.pt", "pset4 train")]
+    monkeypatch.setitem(sys.modules, "missing_stage", stage)
+    monkeypatch.setattr(cli, "STAGES", {"m": "missing_stage"})
+    monkeypatch.setattr(common.paths, "DATA_DIR", data)
+    error = cli.missing_problem("pset4 figures", fast=False)
+    assert isinstance(error, MissingInputError)
+    assert str(error) == (
+        "pset4 figures needs files that are missing: run `pset4 data` for Q2E_state.npy, "
+        f"Q4B_data/x.npy (in {data}) and data.npz (in {code}); run `pset4 train` for "
+        f"Q4_detector.pt (in {data})")
+    monkeypatch.setattr(stage, "missing_inputs", lambda fast: [])
+    assert cli.missing_problem("pset4 figures", fast=False) is None
