@@ -284,17 +284,26 @@ def blank_run_lengths(rng: np.random.Generator, total: int = BLANK_FRAME_COUNT,
 
     Rejection sampling: batches of 4096 rows of independent uniform lengths are drawn and
     the first row that sums to ``total`` and reaches both the shortest and the longest
-    length (the course's runs span exactly 1 to 14) is returned.
+    length (the course's runs span exactly 1 to 14) is returned; slow for totals near the
+    extremes (``RuntimeError`` after ``max_batches``). Raises ``ValueError`` for an
+    impossible total.
     """
-    lo, hi = int(lengths[0]), int(lengths[1])
-    if not (runs * lo <= total <= runs * hi and (runs >= 2 or lo == hi or runs * lo == total)):
-        raise ValueError(f"total: expected {runs} runs of {lo} to {hi} frames to sum to it, "
-                         f"got {total}")
+    lo, hi, runs, total = int(lengths[0]), int(lengths[1]), int(runs), int(total)
+    if runs < 1 or lo < 1 or hi < lo:
+        raise ValueError(f"runs, lengths: expected runs >= 1 and 1 <= lengths[0] <= lengths[1], "
+                         f"got {runs} and {tuple(lengths)}")
+    if runs == 1:
+        if not lo <= total <= hi:
+            raise ValueError(f"total: expected one run of {lo} to {hi} frames, got {total}")
+        return np.array([total])
+    least, most = (runs - 1) * lo + hi, lo + (runs - 1) * hi  # one run of each extreme length
+    if not least <= total <= most:
+        raise ValueError(f"total: expected {least} to {most} frames for {runs} runs of {lo} to "
+                         f"{hi} reaching both, got {total}")
     for _ in range(max_batches):
         draws = rng.integers(lo, hi + 1, size=(4096, runs))
-        good = (draws.sum(axis=1) == total)
-        if runs >= 2:
-            good &= (draws.min(axis=1) == lo) & (draws.max(axis=1) == hi)
+        good = ((draws.sum(axis=1) == total) & (draws.min(axis=1) == lo)
+                & (draws.max(axis=1) == hi))
         if good.any():
             return draws[np.argmax(good)]
     raise RuntimeError(f"no run lengths found in {max_batches} batches")

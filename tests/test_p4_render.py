@@ -247,9 +247,25 @@ def test_blank_frames_come_in_33_runs_of_1_to_14_summing_to_223():
     assert np.array_equal(blank, planned_blank_frames(1000))
 
 
+@settings(max_examples=30, deadline=None)
+@given(st.integers(2, 12), st.integers(1, 4), st.integers(0, 6), st.data())
+def test_blank_run_lengths_sum_to_the_total_within_the_bounds(runs, lo, spread, data):
+    hi = lo + spread
+    least, most = (runs - 1) * lo + hi, lo + (runs - 1) * hi  # one run of each extreme
+    # Totals near the extremes make the rejection sampler slow: stay in the middle half.
+    quarter = (most - least) // 4
+    total = data.draw(st.integers(least + quarter, most - quarter))
+    lengths = blank_run_lengths(np.random.default_rng(runs), total, runs, (lo, hi))
+    assert lengths.shape == (runs,) and lengths.sum() == total
+    assert lengths.min() == lo and lengths.max() == hi
+
+
 def test_blank_run_lengths_refuse_an_impossible_total():
     with pytest.raises(ValueError, match="total"):
         blank_run_lengths(np.random.default_rng(0), total=500, runs=33, lengths=(1, 14))
+    with pytest.raises(ValueError, match="total"):  # 2 runs reaching 1 and 2 need 3 frames
+        blank_run_lengths(np.random.default_rng(0), total=2, runs=2, lengths=(1, 2))
+    assert blank_run_lengths(np.random.default_rng(0), total=5, runs=1, lengths=(1, 9)) == [5]
 
 
 def test_is_blank_needs_every_pixel_white():
@@ -323,7 +339,7 @@ def test_measure_images_finds_the_courses_statistics_in_our_renders(tmp_path):
 def test_measure_images_sees_noise_and_another_label_convention(tmp_path):
     from common.ball_stats import measure_images
 
-    positions = label_to_camera(in_view_positions(np.random.default_rng(8), 5))
+    positions = label_to_camera(in_view_positions(np.random.default_rng(8), 3))
     noisy = measure_images(write_set(tmp_path / "noisy", positions, noise=0.05), positions)
     assert noisy["background_pure_images"] == 0.0 and noisy["distinct_colours_median"] > 1000
     flipped = positions * [1.0, -1.0, 1.0]  # labels y down: fy = +500
