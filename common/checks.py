@@ -107,7 +107,7 @@ def check_finite_result(name: str, values: np.ndarray, points: np.ndarray) -> np
     if not np.isfinite(values).all():
         bad = ~np.isfinite(values).reshape(points.shape[:-1] + (-1,)).all(axis=-1)
         index = tuple(int(i) for i in np.argwhere(np.atleast_1d(bad))[0]) if bad.ndim else ()
-        depth = points[index][2] if index or points.ndim == 1 else points[..., 2].min()
+        depth = points[index][2]
         raise ValueError(f"{name}: expected a point far enough in front of the camera for a "
                          f"finite result, got depth z = {depth:.4g}, which overflows")
     return values

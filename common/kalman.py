@@ -355,15 +355,7 @@ def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = Non
         last_prior = prior
         means[t], covs[t] = batch_first(mean), batch_first(cov)
         obs_means[t], obs_covs[t] = batch_first(z_hat), batch_first(S)
-    if steps and not (np.isfinite(means[-1]).all() and np.isfinite(covs[-1]).all()):
-        first = _first_non_finite(bool(batch), *(np.moveaxis(x, 0, -1) for x in
-                                                 (means[-1], covs[-1]))) if batch else 0
-        pick = (lambda x: x[first]) if batch else (lambda x: x)
-        raise FilterDivergenceError(
-            f"filter diverged at step t = {steps} of 1..{steps}"
-            f"{f' (trajectory {first} of {batch[0]})' if batch else ''}: the update gave a "
-            f"non-finite posterior, mean {np.round(pick(means[-1]), 4).tolist()}",
-            step=steps, trajectory=first)
+    _check_finite_outputs(means, covs, obs_means, obs_covs, batch)
     if missing is not None:
         nis[missing] = np.nan
     outputs = (means, covs, obs_means, obs_covs, nis, accepted)
@@ -371,6 +363,29 @@ def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = Non
         return FilterResult(*outputs)
     # A copy to batch-major order would cost about a third of the filter: return views.
     return FilterResult(*(x.swapaxes(0, 1) for x in outputs))
+
+
+def _check_finite_outputs(means, covs, obs_means, obs_covs, batch) -> None:
+    """Refuse a non-finite result (time-major arrays (N, [B,] ...)) that no step caught.
+
+    A non-finite posterior is normally refused by the next step's checks; this catches the
+    last step's, and a model whose h or H is non-finite without raising. Names the first
+    step t and trajectory.
+    """
+    arrays = {"posterior mean": means, "posterior covariance": covs,
+              "predicted measurement": obs_means, "predicted measurement covariance S": obs_covs}
+    if all(np.isfinite(x).all() for x in arrays.values()):
+        return
+    lead = 1 + len(batch)
+    for name, x in arrays.items():
+        bad = ~np.isfinite(x).reshape(x.shape[:lead] + (-1,)).all(axis=-1)
+        if bad.any():
+            first = tuple(int(i) for i in np.argwhere(bad)[0])
+            t, b = first[0] + 1, (first[1] if batch else 0)
+            where = f"trajectory {b} of {batch[0]}" if batch else "the one trajectory"
+            raise FilterDivergenceError(
+                f"filter diverged at step t = {t} of 1..{len(x)} ({where}): a non-finite "
+                f"{name}, {np.round(x[first], 4).tolist()}", step=t, trajectory=b)
 
 
 def _diverged(error: FilterDivergenceError, t: int, steps: int, last_prior, last_posterior,

@@ -363,10 +363,20 @@ def test_s_not_positive_definite_is_told_apart_from_a_non_finite_prediction():
         def observation(x):
             return np.full(np.shape(x)[:-1] + (2,), np.inf)
 
-    for z in (in_front_measurements(3), np.stack([in_front_measurements(3)] * 2)):
-        with pytest.raises(FilterDivergenceError, match=r"step t = 1 .*a non-finite predicted "
-                                                        r"measurement"):
-            run_filter(Overflowing(), z, X0, STARTER_P0)
+    class HugeJacobian(Q2):
+        @staticmethod
+        def observation_state_jacobian(x):
+            H = np.zeros(np.shape(x)[:-1] + (2, 6))
+            H[..., 0, 0], H[..., 1, 1] = 1e200, 1.0  # S = H P Hᵀ + R overflows to inf
+            return H
+
+    for model in (Overflowing(), HugeJacobian()):
+        for z in (in_front_measurements(3), np.stack([in_front_measurements(3)] * 2)):
+            with pytest.raises(FilterDivergenceError, match=r"step t = 1 .*a non-finite "
+                                                            r"predicted measurement") as caught:
+                with np.errstate(invalid="ignore", over="ignore"):
+                    run_filter(model, z, X0, STARTER_P0)
+            assert caught.value.step == 1 and caught.value.trajectory == 0
 
 
 # --------------------------------------------------------------------------- data files
