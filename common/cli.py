@@ -7,7 +7,8 @@ Each problem is a *stage* module that may define any of
 A stage may also define ``missing_inputs(fast) -> [(path, command)]`` and
 ``validate_inputs(fast: bool = False) -> None``, which reads and checks every input of its
 ``make_figures`` and raises a :class:`common.errors.UserError` kind: ``pset4 figures`` runs
-every stage's checks, and reports every problem together, before it writes anything.
+every stage's checks, and reports every problem together, before it writes anything
+(``validate_training_inputs(fast)``, the same for ``train``, runs before ``pset4 train``).
 Metrics go to ``outputs/metrics.json`` under the stage's name. Benchmarks are
 modules of ``benchmarks/`` with ``run(fast: bool) -> (table: str, numbers: dict)``.
 
@@ -132,12 +133,16 @@ def missing_problem(command: str, fast: bool, only=None):
     return MissingInputError(f"{command} needs files that are missing: " + "; ".join(needs))
 
 
-def validation_problems(fast: bool, only=None) -> list:
-    """The user errors that each stage's ``validate_inputs(fast)`` raises (every stage runs)."""
+def validation_problems(fast: bool, only=None, function: str = "validate_inputs") -> list:
+    """The user errors that each stage's ``validate_inputs(fast)`` raises (every stage runs).
+
+    ``function`` names another check of the same form: ``pset4 train`` runs each stage's
+    ``validate_training_inputs(fast)``, where a stage defines one.
+    """
     from common.errors import UserError, UserErrors
 
     problems = []
-    for _, validate in _stage_functions("validate_inputs", only):
+    for _, validate in _stage_functions(function, only):
         try:
             validate(fast=fast)
         except UserErrors as errors:
@@ -165,8 +170,11 @@ def cmd_train(args) -> None:
     from common.io import update_metrics
 
     paths = _paths()
-    # Check before training (minutes) that its checkpoints, predictions and metrics can be saved.
-    _raise_all("pset4 train", preflight_problems([paths.DATA_DIR, paths.OUTPUT_DIR]))
+    # Check before training (minutes) that its checkpoints, predictions and metrics can be
+    # saved, and the training inputs of each stage that can check them.
+    problems = preflight_problems([paths.DATA_DIR, paths.OUTPUT_DIR])
+    problems += validation_problems(args.fast, args.only, "validate_training_inputs")
+    _raise_all("pset4 train", problems)
     for name, train in _stage_functions("train", args.only):
         _say(f"train: {name}")
         update_metrics(name, train(force=args.force, fast=args.fast))

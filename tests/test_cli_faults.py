@@ -531,3 +531,14 @@ def test_missing_inputs_are_named_per_folder_and_command(tmp_path, monkeypatch):
         f"Q4_detector.pt (in {data})")
     monkeypatch.setattr(stage, "missing_inputs", lambda fast: [])
     assert cli.missing_problem("pset4 figures", fast=False) is None
+
+
+def test_train_checks_training_inputs_of_every_stage_first(world):
+    stage = world["tmp"] / "stages" / "picky_stage.py"
+    stage.write_text("from common.errors import BadInputError\n"
+                     "def validate_training_inputs(fast):\n"
+                     "    raise BadInputError('unreadable', path='/x/Q4A_positions_train.npy',"
+                     " command='pset4 data --force')\n")
+    result = pset4(world, FAKE | {"picky": "picky_stage"}, "train")
+    assert_one_line_error(result, "Q4A_positions_train.npy", "pset4 data --force")
+    assert calls(world) == []  # the fake stage listed first did not train
