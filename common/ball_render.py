@@ -22,7 +22,9 @@ acos(mu) with the ray back to the camera gets colour ``BALL_COLOUR`` * mu **
 (``common.ball_stats.clearly_red``) when its red excess R - max(G, B) is at least
 ``CLEARLY_RED_EXCESS`` = 128 of 255; the excess is linear in the mix with the white
 background, so anti-aliased edge pixels and the dark limb both fall below it.
-``LIMB_EXPONENT`` is tuned so that the clearly red area pi r² gives r = 90 / z px.
+``LIMB_EXPONENT`` = 0.75 is tuned so that the clearly red area pi r² gives r = 90 / z px:
+on our 1000 training images (875 with a whole ball) ``ball_stats.measure_images`` fits
+89.9 / z (rms 0.32 px; the off-axis stretch adds ~2 %) and a median of 213 colours.
 Noise (``PIXEL_NOISE``) and thin white occluding stripes (``STRIPE_PROBABILITY``) are
 options of ``render_ball``, off by default (the course's images have neither).
 
@@ -33,7 +35,8 @@ trajectory of the process model (``common.process``: A, Q) from p0 = (0.5, 0, 5)
 (label frame), row 0 is t = 0, *never bent*: trajectory k of the seed sequence
 (``SEED``, ``SET_TRAJECTORY``, k), k = 0, 1, 2, ..., is the pure simulation, and the
 first k whose every frame has z in ``Z_RANGE`` and the whole ball in view
-(``trajectory_admissible``) is taken. Q4D's frames are Q4B's except
+(``trajectory_admissible``) is taken (k = 285 for 1000 frames: about 1 in 300 pure
+trajectories stays in view that long). Q4D's frames are Q4B's except
 ``BLANK_FRAME_COUNT`` = 223 pure white ones in ``BLANK_RUN_COUNT`` = 33 runs of 1 to 14
 frames at seeded random, non-adjacent places, frame 0 visible
 (``planned_blank_frames``). No file says which frames are blank: ``blank_frames`` reads
@@ -41,6 +44,12 @@ it from the images.
 
 Bytes are deterministic: every random draw comes from a fixed seed, each image is
 rendered on its own, independent of the number of worker processes.
+
+Files (``generate_datasets``): a complete data set is kept, whoever made it (the course's
+own files are used unchanged); the PNGs are verified first and a broken one is
+re-rendered only when the set is ours (its positions file is ``expected_positions``).
+The downsampled copies live in data/.cache, out of the image folders. An old-layout
+folder (positions above the image folders, Q4D_blank.npy) is migrated without rendering.
 """
 
 from __future__ import annotations
@@ -742,6 +751,9 @@ def _run_jobs(jobs, description: str, workers: int) -> list:
     """Render ``jobs`` (in order) with ``workers`` processes; their small copies, in order.
 
     Workers exit with this process (``_exit_with_parent``), also when it is killed -9.
+    PR_SET_PDEATHSIG fires when the *thread* that forked a worker ends; the pool forks its
+    workers from this (the calling) thread, and no worker is replaced later
+    (no max_tasks_per_child), so that is this process's end.
     """
     if workers > 1 and len(jobs) >= POOL_MIN_JOBS:
         with ProcessPoolExecutor(workers, initializer=_exit_with_parent,

@@ -18,15 +18,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.ball_render import BALL_RADIUS, read_png
+from common.ball_render import BALL_RADIUS, CLEARLY_RED_EXCESS, read_png
 from common.camera import HEIGHT, WIDTH
 from common.checks import check_shape
 
 #: The course's measured facts (CONVENTIONS.md).
 COURSE = {"background": (255, 255, 255), "distinct_colours": 200, "clearly_red_k": 90.0,
           "geometric_k": 100.0, "fx": 500.0, "fy": -500.0, "cx": 320.0, "cy": 240.0}
-#: Threshold of ``clearly_red`` on R - max(G, B), of 255.
-CLEARLY_RED_EXCESS = 128
+#: ``clearly_red`` thresholds R - max(G, B) at ``ball_render.CLEARLY_RED_EXCESS`` = 128 of 255.
+__all__ = ["COURSE", "CLEARLY_RED_EXCESS", "clearly_red", "distinct_colours", "red_region",
+           "background_white_fraction", "fit_inverse_depth", "fit_label_convention",
+           "measure_images", "comparison_figure"]
 #: Images whose clearly red region has fewer pixels, or touches the image's outer
 #: BORDER_PX pixels, are left out of the radius and convention fits (cut off or absent).
 MIN_RED_PIXELS, BORDER_PX = 20, 2
