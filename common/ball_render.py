@@ -35,8 +35,8 @@ trajectory of the process model (``common.process``: A, Q) from p0 = (0.5, 0, 5)
 (label frame), row 0 is t = 0, *never bent*: trajectory k of the seed sequence
 (``SEED``, ``SET_TRAJECTORY``, k), k = 0, 1, 2, ..., is the pure simulation, and the
 first k whose every frame has z in ``Z_RANGE`` and the whole ball in view
-(``trajectory_admissible``) is taken (k = 285 for 1000 frames: about 1 in 300 pure
-trajectories stays in view that long). Q4D's frames are Q4B's except
+(``trajectory_admissible``) is taken (k = 285 for 1000 frames; 34 of the first 4000
+pure trajectories, 0.85 %, stay in view that long). Q4D's frames are Q4B's except
 ``BLANK_FRAME_COUNT`` = 223 pure white ones in ``BLANK_RUN_COUNT`` = 33 runs of 1 to 14
 frames at seeded random, non-adjacent places, frame 0 visible
 (``planned_blank_frames``). No file says which frames are blank: ``blank_frames`` reads
