@@ -1,16 +1,22 @@
 """Benchmark: ``p1.problems.bilinear_sampler`` against a bare ``torch.nn.functional.grid_sample``.
 
-Both run in this process, interleaved repeat by repeat, on the same image (B, C, H, W) =
-(8, 3, 256, 512) and the same disparity field (up to 10 % of W): the sampler with its
-input checks and gather, grid_sample (bilinear, zeros padding, align_corners=True) on the
-equivalent precomputed grid (source column x + d W, source row y), so the memory access
-pattern is the same. Each timing is one forward and one backward pass (gradients to the
-image and to the disparity / grid); the table gives the median over the repeats in ms
-and the ratio sampler / grid_sample. Goal: at most 1.2.
+Both run in this process on the same image (B, C, H, W) = (8, 3, 256, 512) and the same
+disparity field (up to 10 % of W): the sampler with its input checks and its grid built
+from the disparity, grid_sample (bilinear, zeros padding, align_corners=True) on the
+equivalent grid precomputed outside the timing (source column x + d W, source row y).
+Each timing is one forward and one backward pass (gradients to the image and to the
+disparity / grid), or the forward pass alone. Goal: forward + backward at most 1.0 times
+grid_sample, at one thread and at the default thread count.
 
-The sampler is a handful of memory-bound passes where grid_sample is one fused kernel, so
-on a CPU shared with other jobs (load above the core count) its ratio grows: every pass
-waits for its slowest thread. The table prints the torch thread count and the load.
+The two are interleaved call by call (their order alternating from repeat to repeat), and
+each repeat gives one ratio sampler / grid_sample of two neighbouring calls, so a load
+change of this shared machine hits both; the table gives the median ms of each and the
+median ratio with its spread (10th to 90th percentile of the per-repeat ratios).
+
+The sampler is grid_sample itself plus a few small passes (the grid from the disparity),
+so on a CPU shared with other jobs (load above the core count) each extra multi-threaded
+pass can wait for a descheduled thread: its ratio grows with the load at two threads. The
+table prints the torch thread count and the load.
 """
 
 from __future__ import annotations
@@ -43,8 +49,9 @@ def _equivalent_grid(disp: torch.Tensor) -> torch.Tensor:
     return torch.stack([x, y], dim=-1)
 
 
-def _medians(shape, repeats: int, device: torch.device) -> dict:
-    """Median seconds of {("sampler" | "grid_sample", backward 0 | 1)}, interleaved repeats."""
+def _timings(shape, repeats: int, device: torch.device) -> dict:
+    """Seconds per call of {("sampler" | "grid_sample", backward 0 | 1): [repeats]},
+    interleaved call by call, the order alternating between repeats."""
     generator = torch.Generator().manual_seed(0)
     batch, _, height, width = shape
     img = torch.rand(shape, generator=generator).to(device).requires_grad_()
@@ -63,28 +70,30 @@ def _medians(shape, repeats: int, device: torch.device) -> dict:
         if backward:
             out.backward(upstream)
 
+    functions = [(sampler, "sampler"), (baseline, "grid_sample")]
     times = {(name, backward): [] for name in ("sampler", "grid_sample") for backward in (0, 1)}
-    for function in (sampler, baseline):
+    for function, _ in functions:
         function(True)  # warm-up
-    for _ in range(repeats):
+    for repeat in range(repeats):
         for backward in (0, 1):
-            for function, name in ((sampler, "sampler"), (baseline, "grid_sample")):
+            for function, name in functions[:: 1 if repeat % 2 == 0 else -1]:
                 img.grad = disp.grad = grid.grad = None
                 _sync(device)
                 start = time.perf_counter()
                 function(bool(backward))
                 _sync(device)
                 times[(name, backward)].append(time.perf_counter() - start)
-    return {key: float(np.median(value)) for key, value in times.items()}
+    return times
 
 
 def run(fast: bool = False, device: torch.device | None = None):
-    """Time both; return ``(table, numbers)``: median ms and the sampler / grid_sample ratios.
+    """Time both; return ``(table, numbers)``: median ms, the median sampler / grid_sample
+    ratio of the repeats and its 10th / 90th percentiles (``ratio_*_p10``, ``ratio_*_p90``).
 
     On the CPU with several torch threads it measures twice: with the default thread count
     (keys without suffix) and with one thread (suffix ``_1thread``), restoring the count.
     """
-    shape, repeats = ((2, 3, 128, 256), 5) if fast else ((8, 3, 256, 512), 15)
+    shape, repeats = ((2, 3, 128, 256), 5) if fast else ((8, 3, 256, 512), 21)
     device = device or choose_device()
     threads = torch.get_num_threads()
     configurations = [("", threads)]
@@ -94,24 +103,29 @@ def run(fast: bool = False, device: torch.device | None = None):
     numbers = {"shape": list(shape), "device": str(device), "repeats": repeats,
                "torch_threads": threads, "load_average_1min": load}
     lines = [f"bilinear_sampler vs grid_sample at {tuple(shape)} on {device}, 1-min load "
-             f"{load} (median of {repeats} interleaved repeats; goal: ratio <= 1.2 "
-             "forward+backward)",
+             f"{load} ({repeats} interleaved repeats; goal: ratio <= 1.0 forward+backward)",
              f"{'threads':>7s} {'pass':20s} {'sampler ms':>11s} {'grid_sample ms':>15s} "
-             f"{'ratio':>7s}"]
+             f"{'ratio':>7s} {'(p10 - p90)':>14s}"]
     for suffix, count in configurations:
         torch.set_num_threads(count)
         try:
-            median = _medians(shape, repeats, device)
+            times = _timings(shape, repeats, device)
         finally:
             torch.set_num_threads(threads)
         for backward, key, name in ((1, "forward_backward", "forward + backward"),
                                     (0, "forward", "forward only")):
-            sampler, baseline = median[("sampler", backward)], median[("grid_sample", backward)]
-            numbers[f"sampler_{key}_ms{suffix}"] = 1e3 * sampler
-            numbers[f"grid_sample_{key}_ms{suffix}"] = 1e3 * baseline
-            numbers[f"ratio_{key}{suffix}"] = sampler / baseline
-            lines.append(f"{count:7d} {name:20s} {1e3 * sampler:11.2f} {1e3 * baseline:15.2f} "
-                         f"{sampler / baseline:6.2f}x")
+            sampler = np.asarray(times[("sampler", backward)])
+            baseline = np.asarray(times[("grid_sample", backward)])
+            ratios = sampler / baseline
+            median, p10, p90 = (float(v) for v in np.percentile(ratios, [50, 10, 90]))
+            numbers[f"sampler_{key}_ms{suffix}"] = 1e3 * float(np.median(sampler))
+            numbers[f"grid_sample_{key}_ms{suffix}"] = 1e3 * float(np.median(baseline))
+            numbers[f"ratio_{key}{suffix}"] = median
+            numbers[f"ratio_{key}_p10{suffix}"] = p10
+            numbers[f"ratio_{key}_p90{suffix}"] = p90
+            lines.append(f"{count:7d} {name:20s} {1e3 * np.median(sampler):11.2f} "
+                         f"{1e3 * np.median(baseline):15.2f} {median:6.2f}x "
+                         f"({p10:.2f} - {p90:.2f})")
     return "\n".join(lines), numbers
 
 

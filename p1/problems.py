@@ -13,37 +13,72 @@ Run ``python p1/problems.py`` (or ``python problems.py`` inside p1/) for figures
 
 from __future__ import annotations
 
-import numpy as np
-import torch
-import torch.nn.functional as F
-from torch.autograd.function import once_differentiable
+from functools import lru_cache
 
-from common.checks import check_shape
+import torch
+
+# Only torch (and, for PIL images, pillow): the course's notebook imports this file as
+# ``from problems import ...`` from inside p1/, without the package and without ``common``.
 
 __all__ = ["StereoRandomFlip", "bilinear_sampler", "generate_image_left", "generate_image_right"]
 
 
-def _check_tensor_shape(name: str, tensor: torch.Tensor, expected: tuple) -> None:
-    """``check_shape`` on a tensor's shape only (no copy, works for CUDA and grad tensors)."""
+def _check_tensor_shape(name: str, tensor, expected: tuple) -> None:
+    """ValueError unless ``tensor`` is a torch.Tensor whose shape matches ``expected``.
+
+    ``expected`` lists every dimension: an int is a required size, ``None`` or a name such
+    as ``"H"`` matches any size (``None`` is shown as ``N``). The message names the
+    argument, the expected and the actual shape: ``"img: expected shape (B, C, H, W), got
+    (3, 4, 5)"`` (the same style as ``common.checks.check_shape``, which this file must not
+    import). Reads the shape only: no copy, fine for CUDA, meta and grad tensors.
+    """
     if not isinstance(tensor, torch.Tensor):
         raise ValueError(f"{name}: expected a torch.Tensor, got {type(tensor).__name__}")
-    check_shape(name, np.broadcast_to(np.float64(0.0), tuple(tensor.shape)), expected)
+    shape = tuple(tensor.shape)
+    if len(shape) == len(expected) and all(
+        not isinstance(want, int) or want == size for want, size in zip(expected, shape)
+    ):
+        return
+    names = ", ".join("N" if want is None else str(want) for want in expected)
+    wanted = f"({names},)" if len(expected) == 1 else f"({names})"
+    raise ValueError(f"{name}: expected shape {wanted}, got {shape}")
+
+
+def _image_kind(name: str, image) -> tuple:
+    """``("tensor", shape)`` for a (C, H, W) / (B, C, H, W) tensor, ``("PIL", (W, H))`` for
+    a PIL image; ValueError naming ``name`` for anything else."""
+    if isinstance(image, torch.Tensor):
+        if image.dim() not in (3, 4):
+            raise ValueError(f"{name}: expected a tensor of shape (C, H, W) or (B, C, H, W), "
+                             f"got shape {tuple(image.shape)}")
+        return "tensor", tuple(image.shape)
+    try:
+        from PIL import Image
+    except ImportError:  # pragma: no cover - pillow is a dependency
+        Image = None
+    if Image is not None and isinstance(image, Image.Image):
+        return "PIL", image.size
+    raise ValueError(f"{name}: expected a torch.Tensor (C, H, W) / (B, C, H, W) or a PIL image, "
+                     f"got {type(image).__name__}")
+
+
+def _check_pair(left_name: str, left, right_name: str, right) -> tuple:
+    """Check that ``left`` and ``right`` are images of the same kind and size; return the
+    kind of ``left`` (see :func:`_image_kind`)."""
+    left_kind, right_kind = _image_kind(left_name, left), _image_kind(right_name, right)
+    if left_kind != right_kind:
+        raise ValueError(f"{left_name}, {right_name}: expected the same kind and size, got "
+                         f"{left_kind[0]} {left_kind[1]} and {right_kind[0]} {right_kind[1]}")
+    return left_kind
 
 
 def _horizontal_flip(image):
     """Mirror an image left-right: a tensor (..., H, W) along its last dim, or a PIL image."""
     if isinstance(image, torch.Tensor):
         return torch.flip(image, dims=(-1,))
-    try:
-        from PIL import Image
-    except ImportError:  # pragma: no cover - pillow is a dependency
-        Image = None
-    if Image is not None and isinstance(image, Image.Image):
-        return image.transpose(Image.Transpose.FLIP_LEFT_RIGHT)
-    raise ValueError(
-        "expected a torch.Tensor (C, H, W) / (B, C, H, W) or a PIL image, "
-        f"got {type(image).__name__}"
-    )
+    from PIL import Image  # _image_kind has checked that it is a PIL image
+
+    return image.transpose(Image.Transpose.FLIP_LEFT_RIGHT)
 
 
 class StereoRandomFlip:
@@ -53,7 +88,13 @@ class StereoRandomFlip:
     image sees the scene as a right camera would. So the flip mirrors both images AND
     swaps them (new left = mirrored old right, new right = mirrored old left); then
     d = x_left - x_right stays >= 0. Disparity maps, when present, follow the same rule
-    (new left disparity = mirrored old right disparity).
+    (new left disparity = mirrored old right disparity), so a datum must hold both of
+    them or neither: a lone left disparity has no flipped counterpart (the new left
+    disparity would be the mirrored old RIGHT one), and it is refused with ValueError.
+
+    Every call checks the datum, flip or not: both images present, both tensors (C, H, W)
+    or (B, C, H, W) of one shape, or both PIL images of one size; disparities likewise,
+    of the images' height and width.
     """
 
     #: Keys flipped and swapped together; other keys of a datum are copied unchanged.
@@ -61,28 +102,65 @@ class StereoRandomFlip:
 
     def __init__(self, probability: float = 0.5, generator: torch.Generator | None = None):
         """``probability`` of flipping per call; ``generator`` makes the draws reproducible."""
-        if not 0.0 <= probability <= 1.0:
-            raise ValueError(f"probability: expected a value in [0, 1], got {probability}")
-        self.probability = probability
+        try:
+            in_range = 0.0 <= float(probability) <= 1.0
+        except (TypeError, ValueError):
+            in_range = False
+        if not in_range:
+            raise ValueError(f"probability: expected a value in [0, 1], got {probability!r}")
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise ValueError(
+                f"generator: expected a torch.Generator or None, got {type(generator).__name__}"
+            )
+        self.probability = float(probability)
         self.generator = generator
 
     @staticmethod
     def _flip(left_image, right_image):
         """Return ``(mirror(right_image), mirror(left_image))``: tensors (C, H, W), (B, C, H, W)
-        (flipped along the width, the last dim) or PIL images."""
+        (flipped along the width, the last dim) or PIL images, both of one kind and size."""
+        _check_pair("left_image", left_image, "right_image", right_image)
         return _horizontal_flip(right_image), _horizontal_flip(left_image)
 
-    def __call__(self, datum: dict) -> dict:
-        """With probability 0.5 a new dict holding the flipped pair, else ``datum`` itself."""
+    @classmethod
+    def _check_datum(cls, datum) -> None:
+        """ValueError unless ``datum`` is a valid stereo datum (see the class docstring)."""
+        if not isinstance(datum, dict):
+            raise ValueError(f"datum: expected a dict, got {type(datum).__name__}")
         if "left_image" not in datum or "right_image" not in datum:
             raise ValueError(
                 f"datum: expected keys 'left_image' and 'right_image', got {list(datum)}"
             )
+        kind, size = _check_pair("left_image", datum["left_image"],
+                                 "right_image", datum["right_image"])
+        height_width = size[-2:] if kind == "tensor" else size[::-1]
+        present = [key in datum for key in ("left_disparity", "right_disparity")]
+        if present == [False, False]:
+            return
+        if present != [True, True]:
+            lone, missing = (("left_disparity", "right_disparity") if present[0]
+                             else ("right_disparity", "left_disparity"))
+            raise ValueError(
+                f"datum: expected both 'left_disparity' and 'right_disparity' or neither, got "
+                f"'{lone}' without '{missing}' (a flip makes the new left disparity the "
+                "mirrored old right one, so a lone disparity cannot be flipped)"
+            )
+        disp_kind, disp_size = _check_pair("left_disparity", datum["left_disparity"],
+                                           "right_disparity", datum["right_disparity"])
+        disp_hw = disp_size[-2:] if disp_kind == "tensor" else disp_size[::-1]
+        if disp_hw != height_width:
+            raise ValueError(f"left_disparity: expected height and width {height_width} "
+                             f"(those of left_image), got {disp_hw}")
+
+    def __call__(self, datum: dict) -> dict:
+        """With probability ``probability`` a new dict holding the flipped pair (and the
+        flipped and swapped disparities), else ``datum`` itself; ``datum`` is never modified."""
+        self._check_datum(datum)
         if torch.rand((), generator=self.generator).item() >= self.probability:
             return datum
         flipped = dict(datum)
         for left_key, right_key in self.PAIRS:
-            if left_key in datum and right_key in datum:
+            if left_key in datum:
                 flipped[left_key], flipped[right_key] = self._flip(
                     datum[left_key], datum[right_key]
                 )
@@ -90,15 +168,18 @@ class StereoRandomFlip:
 
 
 def _check_sampler_inputs(img: torch.Tensor, disp: torch.Tensor) -> None:
-    """ValueError unless img is (B, C, H, W) and disp (B or 1, 1, H, W), same dtype and device."""
+    """ValueError unless img is (B, C, H, W) and disp (B or 1, 1 or C, H, W) (or img batch 1
+    and any disp batch), both of one floating dtype and one device."""
     _check_tensor_shape("img", img, ("B", "C", "H", "W"))
-    _, _, height, width = img.shape
-    _check_tensor_shape("disp", disp, ("B", 1, height, width))
-    if disp.shape[0] not in (1, img.shape[0]) and img.shape[0] != 1:
-        raise ValueError(
-            f"disp: expected shape ({img.shape[0]} or 1, 1, {height}, {width}), "
-            f"got {tuple(disp.shape)}"
-        )
+    _check_tensor_shape("disp", disp, (None, None, None, None))
+    batch, channels, height, width = img.shape
+    if tuple(disp.shape[2:]) != (height, width) or disp.shape[1] not in (1, channels):
+        either = f" or (B, {channels}, {height}, {width})" if channels != 1 else ""
+        raise ValueError(f"disp: expected shape (B, 1, {height}, {width}){either}, "
+                         f"got {tuple(disp.shape)}")
+    if disp.shape[0] not in (1, batch) and batch != 1:
+        raise ValueError(f"disp: expected shape ({batch} or 1, {disp.shape[1]}, {height}, "
+                         f"{width}), got {tuple(disp.shape)}")
     if not img.is_floating_point() or disp.dtype != img.dtype:
         raise ValueError(f"disp, img: expected the same floating dtype, got {disp.dtype} "
                          f"and {img.dtype}")
@@ -106,77 +187,153 @@ def _check_sampler_inputs(img: torch.Tensor, disp: torch.Tensor) -> None:
         raise ValueError(f"disp, img: expected the same device, got {disp.device} and {img.device}")
 
 
-class _LinearAlongX(torch.autograd.Function):
-    """Forward and backward of :func:`bilinear_sampler` (inputs already checked).
+#: A normalised grid coordinate of this size lies over one image width outside the image.
+_OUTSIDE = 3.0
 
-    Written out by hand so that one forward and one backward pass cost about as much as
-    one ``grid_sample`` (see ``benchmarks/bench_sampler.py``); first order only.
+
+def _power_of_two_at_least(size: int) -> int:
+    """The smallest power of two >= ``size`` (1 for 0 or 1)."""
+    return 1 << max(size - 1, 0).bit_length()
+
+
+@lru_cache(maxsize=64)
+def _centres(count: int, padded: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """(count,) normalised coordinates (2 i + 1) / padded - 1 of pixel centres i = 0 .. count-1
+    of an axis of ``padded`` pixels (grid_sample, align_corners=False); exact for a power of
+    two ``padded``, and grid_sample maps each back to exactly i."""
+    index = torch.arange(count, dtype=torch.float64)
+    return ((2 * index + 1) / padded - 1).to(dtype=dtype, device=device)
+
+
+@lru_cache(maxsize=64)
+def _grid_template(height: int, width: int, padded_height: int, padded_width: int,
+                   dtype: torch.dtype, device: torch.device) -> tuple:
+    """``(template (H, 2, W), factor (2, 1))`` of :class:`_ShiftRows`' grid planes: row h
+    of the template holds the column centres (x) and row h's centre (y; 0 when
+    ``padded_height`` is 1, an input of height 1); ``factor`` is (scale / v, 0) with
+    scale = 2 W / padded_width and v = 2 padded_width."""
+    x = _centres(width, padded_width, dtype, device)
+    y = (torch.zeros(height, dtype=dtype, device=device) if padded_height == 1
+         else _centres(height, padded_height, dtype, device))
+    template = torch.stack([x.expand(height, width), y.view(height, 1).expand(height, width)],
+                           dim=1).contiguous()
+    factor = torch.tensor([[width / padded_width ** 2], [0.0]], dtype=dtype, device=device)
+    return template, factor
+
+
+class _ShiftRows(torch.autograd.Function):
+    """out[n, c, y, x] = img[n, c, y, x + disp[n, y, x] W], linear along x, zeros outside.
+
+    One ``grid_sample`` call forward and one ``grid_sampler_2d_backward`` call backward, so
+    it costs about as much as a bare ``grid_sample`` (``benchmarks/bench_sampler.py``).
+    Exactness: the input is seen through a power-of-two geometry (padded with zero columns
+    and rows when needed) and ``align_corners=False``, where the normalised coordinate of
+    pixel centre i is (2 i + 1) / P - 1 with P a power of two. Every step of grid_sample's
+    un-normalisation ((g + 1) P / 2 - 1/2) is then exact for an integer source column, and the
+    source row is exactly y: its vertical weight is exactly 0. So zero disparity returns img
+    exactly and a whole-pixel shift shifts exactly. With one channel the rows are folded
+    into the batch (an input of height 1), so no other row is ever read. NaN, infinite and
+    huge disparities are moved over a width outside the image: output 0, gradients 0.
+
+    Inputs (already checked, float32 or float64): img (N, C, H, W), disp (N, H, W).
     """
 
     @staticmethod
     def forward(ctx, img, disp):
-        batch = max(img.shape[0], disp.shape[0])
-        channels, height, width = img.shape[1:]
-        shape = (batch, channels, height, width)
-        columns = torch.arange(width, dtype=img.dtype, device=img.device)
-        source = torch.add(columns, disp, alpha=width)  # (B, 1, H, W): source column, pixels
-        left = torch.floor(source)
-        weight_right = source.sub_(left)  # in [0, 1)
-        # Indices into the image padded with one zero column on each side; clamping sends
-        # every tap left of column 0 to the left zero column, right of W-1 to the right one.
-        # (Few, in-place passes: on a busy CPU each multi-threaded pass costs a time slice.)
-        index = left.nan_to_num_(nan=-1.0).clamp_(-2, width).to(torch.long)
-        index_left = index.clamp(min=-1).add_(1).expand(shape)
-        index_right = index.add_(2).clamp_(max=width + 1).expand(shape)
-        padded = F.pad(img, (1, 1)).expand(batch, channels, height, width + 2)
-        value_left = torch.gather(padded, 3, index_left)
-        difference = torch.gather(padded, 3, index_right).sub_(value_left)
-        ctx.save_for_backward(index_left, index_right, weight_right, difference)
-        ctx.input_shapes = (img.shape, disp.shape)
-        return torch.addcmul(value_left, weight_right, difference)
+        count, channels, height, width = img.shape
+        padded_width = _power_of_two_at_least(width)
+        fold = channels == 1  # rows into the batch: a (N H, 1, 1, W) input
+        padded_height = height if fold else _power_of_two_at_least(height)
+        source = img
+        if (padded_height, padded_width) != (height, width):
+            source = torch.nn.functional.pad(img, (0, padded_width - width,
+                                                   0, padded_height - height))
+        # The grid as two planes per row, (N, H, 2, W): x = centre + scale disp and y = the
+        # row's centre (0 for an input of height 1) + 0 disp, built by one addcmul as
+        # template + (v disp) (scale / v): v = 2 padded_width (a power of two, so the
+        # product is the one rounding of scale disp) makes every disparity that would
+        # overflow grid_sample's un-normalisation overflow here, to +-inf. NaN and +-inf
+        # then become -3 and +-3, over a width outside the image: output 0, gradients 0.
+        scale = 2.0 * width / padded_width  # d(grid x) / d(disp): exact (a power of two times W)
+        overflow = 2.0 * padded_width
+        template, factor = _grid_template(height, width, 1 if fold else padded_height,
+                                          padded_width, img.dtype, img.device)
+        planes = torch.addcmul(template, disp.unsqueeze(2), factor, value=overflow)
+        planes.nan_to_num_(nan=-_OUTSIDE, posinf=_OUTSIDE, neginf=-_OUTSIDE)
+        grid = planes.permute(0, 1, 3, 2)  # (N, H, W, 2), W contiguous: grid_sample reads planes
+        if fold:
+            source = source.reshape(count * height, 1, 1, padded_width)
+            grid = grid.reshape(count * height, 1, width, 2)  # a view: (N H, 1, W, 2)
+        ctx.save_for_backward(source, grid)
+        ctx.geometry = (count, channels, height, width, padded_height, padded_width, scale)
+        return torch.grid_sampler_2d(source, grid, 0, 0, False).view(count, channels, height,
+                                                                     width)
 
     @staticmethod
-    @once_differentiable
+    @torch.autograd.function.once_differentiable
     def backward(ctx, grad):
-        index_left, index_right, weight_right, difference = ctx.saved_tensors
-        img_shape, disp_shape = ctx.input_shapes
+        source, grid = ctx.saved_tensors
+        count, channels, height, width, padded_height, padded_width, scale = ctx.geometry
+        need_img, need_disp = ctx.needs_input_grad[:2]
+        grad = grad.contiguous().view(count * height, 1, 1, width) if channels == 1 else grad
+        grad_source, grad_grid = torch.ops.aten.grid_sampler_2d_backward(
+            grad, source, grid, 0, 0, False, [need_img, True]
+        )
         grad_img = grad_disp = None
-        if ctx.needs_input_grad[0]:
-            grad_right = grad * weight_right
-            padded = grad.new_zeros(grad.shape[:3] + (img_shape[3] + 2,))
-            padded.scatter_add_(3, index_left, grad - grad_right)
-            padded.scatter_add_(3, index_right, grad_right)
-            grad_img = padded[..., 1:-1]
-            if img_shape[0] != grad.shape[0]:
-                grad_img = grad_img.sum(0, keepdim=True)
-        if ctx.needs_input_grad[1]:
-            grad_disp = (grad * difference).sum(1, keepdim=True) * img_shape[3]
-            if disp_shape[0] != grad.shape[0]:
-                grad_disp = grad_disp.sum(0, keepdim=True)
+        if need_img:
+            grad_img = grad_source.view(count, channels, padded_height, padded_width)
+            if (padded_height, padded_width) != (height, width):
+                grad_img = grad_img[..., :height, :width]
+        if need_disp:
+            grad_disp = grad_grid.view(count, height, width, 2)[..., 0] * scale
         return grad_img, grad_disp
 
 
 def bilinear_sampler(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
     """Shift ``img`` along x by a per-pixel disparity: out[..., y, x] = img[..., y, x + disp W].
 
-    img: (B, C, H, W) float; disp: (B, 1, H, W) (or batch 1, broadcast over the batch and
-    the channels), a fraction of the width W, same dtype and device. The source column
-    s = x + disp[y, x] W is interpolated linearly between its two neighbouring pixel
-    centres (integer columns) of the same row y: with x0 = floor(s),
+    img: (B, C, H, W) float (float16 / bfloat16 are computed in float32 and returned in
+    their own dtype); disp: (B, 1, H, W) (one disparity for every channel) or (B, C, H, W)
+    (one per channel, as the starter's ``bilinear_sampler(img, torch.ones_like(img) * 0.5)``),
+    either batch being 1 to broadcast over the other; disp is a fraction of the width W,
+    same dtype and device as img. The source column s = x + disp[y, x] W is interpolated
+    linearly between its two neighbouring pixel centres (integer columns) of the same row y:
+    with x0 = floor(s),
 
         out[y, x] = (1 - (s - x0)) img[y, x0] + (s - x0) img[y, x0 + 1],
 
     the image being zero outside columns 0 .. W-1, so zeros enter from the border. Zero
-    disparity returns ``img`` exactly, and a disparity k / W shifts by k whole pixels.
-    Gradients flow to ``img`` and to ``disp`` (d out / d disp = W (img[x0 + 1] - img[x0])).
-    Returns (B, C, H, W) (B the larger of the two batch sizes).
+    disparity returns ``img`` exactly, and a disparity k / W (k an integer, k / W exact)
+    shifts by exactly k pixels. Gradients flow to ``img`` and to ``disp`` (d out / d disp =
+    W (img[x0 + 1] - img[x0]), the right derivative at integer s). A NaN or infinite
+    disparity samples outside the image: output 0 there, and zero gradients from there to
+    both inputs. img should be finite: as in any linear interpolation, a non-finite pixel
+    times a weight of exactly 0 gives NaN (the pixel to its left with zero disparity, and,
+    with several channels and one disparity, the pixel above). Returns (B, C, H, W), B the
+    larger batch; a zero-size input gives a zero-size output.
 
-    This is the linear-along-x-only case of ``grid_sample(..., mode="bilinear",
-    padding_mode="zeros", align_corners=True)`` with the source row fixed at y, written as
-    a gather so that no rounding of normalised coordinates ever mixes rows or columns.
+    This is the linear-along-x case of ``grid_sample(mode="bilinear", padding_mode="zeros")``
+    with the source row fixed at y, computed by grid_sample itself on a geometry where no
+    rounding of normalised coordinates mixes rows or moves a whole-pixel column (first
+    derivatives only).
     """
     _check_sampler_inputs(img, disp)
-    return _LinearAlongX.apply(img, disp)
+    batch = img.shape[0] if disp.shape[0] == 1 else disp.shape[0]
+    channels, height, width = img.shape[1:]
+    shape = (batch, channels, height, width)
+    if 0 in shape:  # nothing to sample; keeps the autograd graph (a zero-size gradient)
+        return img.expand(shape) * disp.expand(shape)
+    compute = img.dtype if img.dtype in (torch.float32, torch.float64) else torch.float32
+    source, shift = img.to(compute), disp.to(compute)
+    if disp.shape[1] == 1:
+        # (reshape, not shift[:, 0]: a view whose backward is a view, no zero-filled copy)
+        shift = shift.reshape(disp.shape[0], height, width).expand(batch, height, width)
+        out = _ShiftRows.apply(source.expand(shape), shift)
+    else:  # one disparity per channel: every channel its own single-channel image
+        out = _ShiftRows.apply(source.expand(shape).reshape(batch * channels, 1, height, width),
+                               shift.expand(shape).reshape(batch * channels, height, width))
+        out = out.view(shape)
+    return out.to(img.dtype)
 
 
 def generate_image_left(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:

@@ -139,15 +139,18 @@ def test_bad_shapes_raise_value_errors_naming_expected_and_actual():
     message = _error(lambda: bilinear_sampler(torch.zeros(3, 4, 5), torch.zeros(1, 1, 4, 5)))
     assert "img" in message and "expected shape (B, C, H, W)" in message and "(3, 4, 5)" in message
     message = _error(lambda: bilinear_sampler(img, torch.zeros(2, 1, 4, 6)))
-    assert "disp" in message and "(B, 1, 4, 5)" in message and "(2, 1, 4, 6)" in message
+    assert "disp" in message and "(B, 1, 4, 5) or (B, 3, 4, 5)" in message
+    assert "(2, 1, 4, 6)" in message
     message = _error(lambda: bilinear_sampler(img, torch.zeros(2, 1, 3, 5)))
     assert "(B, 1, 4, 5)" in message and "(2, 1, 3, 5)" in message
-    message = _error(lambda: bilinear_sampler(img, torch.zeros(2, 3, 4, 5)))
-    assert "(2, 3, 4, 5)" in message
+    message = _error(lambda: bilinear_sampler(img, torch.zeros(2, 2, 4, 5)))  # 2 of 3 channels
+    assert "(B, 1, 4, 5) or (B, 3, 4, 5)" in message and "(2, 2, 4, 5)" in message
     message = _error(lambda: bilinear_sampler(img, torch.zeros(4, 1, 4, 5)))
     assert "(2 or 1, 1, 4, 5)" in message and "(4, 1, 4, 5)" in message
+    message = _error(lambda: bilinear_sampler(img, torch.zeros(4, 3, 4, 5)))
+    assert "(2 or 1, 3, 4, 5)" in message and "(4, 3, 4, 5)" in message
     message = _error(lambda: bilinear_sampler(img, torch.zeros(4, 5)))
-    assert "(4, 5)" in message
+    assert "disp" in message and "(4, 5)" in message
 
 
 def test_mismatched_dtype_or_device_raise_value_errors():
@@ -158,3 +161,218 @@ def test_mismatched_dtype_or_device_raise_value_errors():
     assert "meta" in message and "cpu" in message
     message = _error(lambda: bilinear_sampler(img.numpy(), torch.zeros(1, 1, 4, 5)))
     assert "torch.Tensor" in message
+
+
+# ------------------------------------------------- shapes, dtypes, non-finite, speed path
+
+
+def _reference(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
+    """An independent autograd reference: gathers on the zero-padded row, float64.
+
+    disp (B or 1, 1 or C, H, W); out[b, c, y, x] = lerp of img[b, c, y] at x + disp W.
+    """
+    batch = max(img.shape[0], disp.shape[0])
+    channels, height, width = img.shape[1:]
+    shape = (batch, channels, height, width)
+    source = torch.arange(width, dtype=torch.float64) + disp.double().expand(shape) * width
+    left = torch.floor(source).detach()
+    weight = source - left
+    index_left = (left.clamp(-1, width) + 1).long()
+    index_right = (left + 1).clamp(-1, width).long() + 1
+    padded = F.pad(img.double(), (1, 1)).expand(batch, channels, height, width + 2)
+    value_left = torch.gather(padded, 3, index_left)
+    value_right = torch.gather(padded, 3, index_right)
+    return value_left + weight * (value_right - value_left)
+
+
+def _kink_free_disparity(shape, width, seed):
+    """Disparities whose source columns sit 0.13 .. 0.83 px past an integer (no kinks)."""
+    generator = torch.Generator().manual_seed(seed)
+    shift = torch.tensor([0.13, 0.37, 0.61, 0.83], dtype=torch.float64)
+    index = torch.randint(0, 4, shape, generator=generator)
+    whole = torch.randint(-4, 4, shape, generator=generator)
+    return (whole + shift[index]) / width
+
+
+@pytest.mark.parametrize("img_shape, disp_shape", [
+    ((2, 3, 5, 7), (2, 3, 5, 7)),   # one disparity per channel
+    ((1, 3, 5, 7), (2, 3, 5, 7)),   # per channel, image batch broadcast
+    ((2, 3, 5, 7), (1, 3, 5, 7)),   # per channel, disparity batch broadcast
+    ((2, 1, 5, 7), (2, 1, 5, 7)),   # one channel: rows folded into the batch
+    ((1, 2, 6, 16), (3, 1, 6, 16)),  # power-of-two width, image broadcast
+    ((3, 2, 4, 9), (1, 1, 4, 9)),   # disparity broadcast over batch and channels
+])
+def test_every_shape_matches_the_reference_forward_and_backward(img_shape, disp_shape):
+    img = _random(img_shape, seed=20, dtype=torch.float64).requires_grad_()
+    disp = _kink_free_disparity(disp_shape, img_shape[-1], seed=21).requires_grad_()
+    out = bilinear_sampler(img, disp)
+    expected = _reference(img, disp)
+    assert out.shape == expected.shape
+    torch.testing.assert_close(out, expected, rtol=0, atol=1e-12)
+    upstream = _random(out.shape, seed=22, dtype=torch.float64)
+    grads = torch.autograd.grad(out, (img, disp), upstream)
+    expected_grads = torch.autograd.grad(expected, (img, disp), upstream)
+    for grad, expected_grad in zip(grads, expected_grads):
+        assert grad.shape == expected_grad.shape
+        torch.testing.assert_close(grad, expected_grad, rtol=1e-12, atol=1e-10)
+    assert torch.autograd.gradcheck(bilinear_sampler, (img, disp), eps=1e-6, atol=1e-8)
+
+
+def test_one_disparity_per_channel_matches_grid_sample_channel_by_channel():
+    height, width = 6, 12
+    img = _random((2, 3, height, width), seed=23, dtype=torch.float64)
+    disp = _random((2, 3, height, width), seed=24, dtype=torch.float64, scale=0.5, offset=-0.25)
+    out = bilinear_sampler(img, disp)
+    y = (2 * torch.arange(height, dtype=torch.float64) / (height - 1) - 1).view(1, -1, 1)
+    for c in range(3):
+        x = 2 * (torch.arange(width, dtype=torch.float64) + disp[:, c] * width) / (width - 1) - 1
+        grid = torch.stack([x, y.expand_as(x)], dim=-1)
+        expected = F.grid_sample(img[:, c:c + 1], grid, mode="bilinear", padding_mode="zeros",
+                                 align_corners=True)
+        torch.testing.assert_close(out[:, c:c + 1], expected, rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("shape", [(2, 3, 7, 13), (1, 1, 5, 11), (2, 3, 256, 512), (1, 2, 3, 1)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_exact_whole_pixel_shifts_on_any_size(shape, dtype):
+    """Zero disparity returns img exactly; k / W with W a power of two shifts exactly; on
+    other widths the shift by k / W is exact wherever (k / W) W rounds to k."""
+    img = _random(shape, seed=25, dtype=dtype)
+    width = shape[-1]
+    assert torch.equal(bilinear_sampler(img, torch.zeros_like(img[:, :1])), img)
+    assert torch.equal(bilinear_sampler(img, torch.zeros_like(img)), img)
+    for k in (1, -2, 3):
+        d = torch.tensor(k / width, dtype=dtype)
+        if float(d * width) != k:
+            continue
+        out = bilinear_sampler(img, d.expand_as(img[:, :1]).contiguous())
+        expected = torch.zeros_like(img)
+        if k >= 0:
+            expected[..., : max(width - k, 0)] = img[..., k:]
+        else:
+            expected[..., -k:] = img[..., : width + k]
+        assert torch.equal(out, expected), k
+
+
+def test_rows_never_mix():
+    """Huge values in the other rows change nothing: the source row is exactly y."""
+    img = _random((1, 3, 6, 10), seed=26, dtype=torch.float32)
+    disp = _random((1, 1, 6, 10), seed=27, dtype=torch.float32, scale=0.4, offset=-0.2)
+    out = bilinear_sampler(img, disp)
+    loud = img.clone()
+    loud[:, :, 1::2] = 1e30  # every other row
+    out_loud = bilinear_sampler(loud, disp)
+    assert torch.equal(out_loud[:, :, 0::2], out[:, :, 0::2])
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_precision_is_correct(dtype):
+    """Coordinates in float32: zero disparity exact, fractional shifts within the
+    precision of the dtype, gradients in the dtype (the old fp16 source column changed
+    476 of 3000 pixels at zero disparity)."""
+    img = _random((2, 3, 20, 50), seed=28).to(dtype)
+    zero = torch.zeros((2, 1, 20, 50), dtype=dtype)
+    assert torch.equal(bilinear_sampler(img, zero), img)
+    disp = _random((2, 1, 20, 50), seed=29, scale=0.4, offset=-0.2).to(dtype)
+    img.requires_grad_()
+    disp.requires_grad_()
+    out = bilinear_sampler(img, disp)
+    assert out.dtype == dtype
+    expected = _reference(img.detach(), disp.detach())  # float64 from the same inputs
+    eps = torch.finfo(dtype).eps
+    torch.testing.assert_close(out.double(), expected, rtol=0, atol=4 * eps)
+    out.backward(torch.ones_like(out))
+    assert img.grad.dtype == dtype and disp.grad.dtype == dtype
+    reference_img = img.detach().double().requires_grad_()
+    _reference(reference_img, disp.detach()).sum().backward()
+    torch.testing.assert_close(img.grad.double(), reference_img.grad, rtol=0, atol=8 * eps)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_non_finite_and_huge_disparities_sample_outside(dtype):
+    """NaN, +-inf and huge disparities: output 0, and no NaN into either gradient."""
+    big = torch.finfo(dtype).max
+    values = [float("nan"), float("inf"), -float("inf"), big, -big, big / 1e6, 1e9, 0.0]
+    width = len(values)
+    img = _random((2, 3, 1, width), seed=30, dtype=dtype).requires_grad_()
+    for channels in (1, 3):
+        disp = torch.tensor(values, dtype=dtype).view(1, 1, 1, width).repeat(2, channels, 1, 1)
+        disp.requires_grad_()
+        out = bilinear_sampler(img, disp)
+        assert torch.equal(out[..., :-1], torch.zeros_like(out[..., :-1]))
+        assert torch.equal(out[..., -1], img[..., -1].detach())
+        out.backward(torch.ones_like(out))
+        assert torch.isfinite(img.grad).all() and torch.isfinite(disp.grad).all()
+        assert torch.equal(img.grad[..., :-1], torch.zeros_like(img.grad[..., :-1]))
+        assert torch.equal(disp.grad[..., :-1], torch.zeros_like(disp.grad[..., :-1]))
+        img.grad = None
+    # a NaN disparity among finite ones: only its own pixel goes to 0
+    img = _random((1, 2, 3, 8), seed=31, dtype=dtype)
+    disp = _random((1, 1, 3, 8), seed=32, dtype=dtype, scale=0.2)
+    holed = disp.clone()
+    holed[0, 0, 1, 4] = float("nan")
+    out, out_holed = bilinear_sampler(img, disp), bilinear_sampler(img, holed)
+    assert torch.equal(out_holed[..., 1, 4], torch.zeros_like(out_holed[..., 1, 4]))
+    out_holed[..., 1, 4] = out[..., 1, 4]
+    assert torch.equal(out_holed, out)
+
+
+@pytest.mark.parametrize("img_shape, disp_shape, out_shape", [
+    ((0, 3, 4, 5), (0, 1, 4, 5), (0, 3, 4, 5)),
+    ((0, 3, 4, 5), (1, 1, 4, 5), (0, 3, 4, 5)),
+    ((1, 3, 4, 5), (0, 3, 4, 5), (0, 3, 4, 5)),
+    ((2, 0, 4, 5), (2, 1, 4, 5), (2, 0, 4, 5)),
+    ((2, 3, 0, 5), (2, 1, 0, 5), (2, 3, 0, 5)),
+    ((2, 3, 4, 0), (2, 3, 4, 0), (2, 3, 4, 0)),
+])
+def test_zero_size_inputs_give_zero_size_outputs(img_shape, disp_shape, out_shape):
+    img = torch.zeros(img_shape, requires_grad=True)
+    disp = torch.zeros(disp_shape, requires_grad=True)
+    out = bilinear_sampler(img, disp)
+    assert out.shape == out_shape and out.dtype == img.dtype
+    out.sum().backward()
+    assert img.grad.shape == img.shape and disp.grad.shape == disp.shape
+
+
+def test_problems_imports_alone_inside_p1_without_common(tmp_path):
+    """The course's notebook: ``from problems import ...`` from inside p1/, with a clean
+    path (-I: no PYTHONPATH, no user site) and a ``common`` that refuses to be imported."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    blocker = tmp_path / "common"
+    blocker.mkdir()
+    (blocker / "__init__.py").write_text("raise ImportError('problems.py imported common')\n")
+    script = (
+        "import sys; sys.path.insert(0, '.'); sys.path.insert(0, sys.argv[1])\n"
+        "import torch\n"
+        "from problems import (StereoRandomFlip, bilinear_sampler, generate_image_left,\n"
+        "                      generate_image_right)\n"
+        "img = torch.rand(2, 3, 4, 8)\n"
+        "out = bilinear_sampler(img, torch.ones_like(img) * 0.5)\n"
+        "assert torch.equal(out[..., :4], img[..., 4:]) and torch.all(out[..., 4:] == 0)\n"
+        "disp = torch.full((2, 1, 4, 8), 0.25)\n"
+        "assert torch.equal(generate_image_left(img, disp)[..., 2:], img[..., :6])\n"
+        "assert torch.equal(generate_image_right(img, disp)[..., :6], img[..., 2:])\n"
+        "left, right = StereoRandomFlip._flip(img[0], img[1])\n"
+        "assert torch.equal(left, img[1].flip(-1)) and torch.equal(right, img[0].flip(-1))\n"
+        "out = StereoRandomFlip(probability=1.0)({'left_image': img[0], 'right_image': img[1]})\n"
+        "assert torch.equal(out['left_image'], img[1].flip(-1))\n"
+        "try:\n"
+        "    bilinear_sampler(img, torch.zeros(2, 2, 4, 8))\n"
+        "except ValueError as error:\n"
+        "    assert 'disp: expected shape' in str(error), error\n"
+        "else:\n"
+        "    raise AssertionError('no ValueError')\n"
+        "print('calls ok')\n"
+        "try:\n"
+        "    import common  # the blocker is first on the path, so problems never imported it\n"
+        "except ImportError as error:\n"
+        "    print('blocked:', error)\n"
+    )
+    p1 = Path(__file__).resolve().parents[1] / "p1"
+    result = subprocess.run([sys.executable, "-I", "-c", script, str(tmp_path)], cwd=p1,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.split("\n")[:2] == ["calls ok", "blocked: problems.py imported common"]
