@@ -441,8 +441,8 @@ def blank_image() -> np.ndarray:
 def is_blank(image) -> bool:
     """Whether an RGB image (H, W, 3) (any size, e.g. a downsampled copy) is pure white.
 
-    True iff every value is 255 (uint8) or 1.0 (a float image on [0, 1] is refused: pass
-    uint8). Raises ``ValueError`` for another shape or dtype.
+    True iff every value is 255 (and the image is not empty). Only uint8 is accepted:
+    ``ValueError`` for another dtype (a float image on [0, 1], say) or shape.
     """
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[-1] != 3 or image.dtype != np.uint8:
