@@ -72,7 +72,7 @@ from common.device import choose_device
 from common.errors import BadInputError, MissingInputError, UnwritableError
 from common.io import load_array, save_npy
 from common.kalman import gate_threshold, run_filter
-from common.paths import DATA_DIR
+from common.paths import DATA_DIR, FIGURE_DIR
 from common.plotting import new_3d_axes, save_figure, set_equal_3d
 
 #: The gate: a detection is rejected when its NIS exceeds GATE_MARGIN times the largest
@@ -505,7 +505,8 @@ def track(name: str, remove_outliers: bool) -> dict:
 
     Keys: truth (1000, 3), detections (1000, 3), visible (1000,) or None, means (1000,
     6), covs (1000, 6, 6) (row 0 = mu_0, sigma_0), accepted (999,), nis (999,),
-    missing (999,) (frames the visibility head dropped).
+    missing (999,) (frames the visibility head dropped), detection_nis (999,)
+    (``detection_nis``).
     """
     truth, detections, visible = load_trajectory_inputs(name)
     z = measurements_for_filter(detections, visible, remove_outliers)
@@ -515,7 +516,30 @@ def track(name: str, remove_outliers: bool) -> dict:
     means, covs = with_initial_state(result, mu_0, sigma_0)
     return {"truth": truth, "detections": detections, "visible": visible, "means": means,
             "covs": covs, "accepted": result.accepted, "nis": result.nis,
-            "missing": np.isnan(z[1:]).all(axis=1)}
+            "missing": np.isnan(z[1:]).all(axis=1),
+            "detection_nis": detection_nis(detections[1:], result)}
+
+
+def detection_nis(detections, result) -> np.ndarray:
+    """NIS (N,) of each raw detection (N, 3) m against the filter's prediction of its step,
+    also where the filter did not use it (a frame without a ball: what the gate would see)."""
+    r = np.asarray(detections, dtype=float) - result.predicted_obs_means
+    solved = np.linalg.solve(result.predicted_obs_covs, r[..., None])[..., 0]
+    return np.einsum("ni,ni->n", r, solved)
+
+
+def occlusion_bound(truth: np.ndarray, blank: np.ndarray) -> float:
+    """3D RMSE (m, t = 1..N-1) of the filter fed the *exact* positions on visible frames.
+
+    ``truth`` (N, 3) m, ``blank`` (N,) bool. Frames t >= 1 that are blank are missing
+    (predict only), the others measure the true position with the detector's R. No
+    detector can do better on average with this filter: what remains is the
+    prediction error of the process model across the blank runs.
+    """
+    z = np.array(truth[1:], dtype=float)
+    z[np.asarray(blank)[1:]] = np.nan
+    result = Q4_solution().filter(z, process.INITIAL_MEAN, process.INITIAL_COV, False)
+    return rmse(result.means[:, :3] - truth[1:])[1]
 
 
 def tracking_metrics(B: dict, D_plain: dict, D_gated: dict, blank: np.ndarray) -> dict:
@@ -536,6 +560,15 @@ def tracking_metrics(B: dict, D_plain: dict, D_gated: dict, blank: np.ndarray) -
     axes, total = rmse(D_plain["detections"][1:] - D_plain["truth"][1:])
     out["D_detection_rmse_all_xyz"], out["D_detection_rmse_all"] = axes, total
     out["B_filtered_to_detection_ratio"] = out["B_filtered_rmse"] / out["B_detection_rmse"]
+    gated_error = D_gated["means"][1:, :3] - D_gated["truth"][1:]
+    out["D_with_rejection_rmse_visible_frames"] = rmse(gated_error[visible])[1]
+    out["D_with_rejection_rmse_blank_frames"] = (rmse(gated_error[~visible])[1]
+                                                 if (~visible).any() else None)
+    gated_std = np.sqrt(np.trace(D_gated["covs"][1:, :3, :3], axis1=1, axis2=2))
+    out["D_with_rejection_predicted_std_blank_frames"] = (
+        float(np.sqrt(np.mean(gated_std[~visible] ** 2))) if (~visible).any() else None)
+    out["D_bound_exact_detections_rmse"] = occlusion_bound(D_gated["truth"], blank)
+    out["D_bound_to_B_ratio"] = out["D_bound_exact_detections_rmse"] / out["B_filtered_rmse"]
     out["D_with_rejection_to_B_ratio"] = out["D_with_rejection_filtered_rmse"] / out[
         "B_filtered_rmse"]
     # Consistency: the filter's own predicted standard deviation against its error.
@@ -561,7 +594,9 @@ def tracking_metrics(B: dict, D_plain: dict, D_gated: dict, blank: np.ndarray) -
     out["blank_frames"] = int(is_blank.sum())
     out["gate_threshold_nis"] = gate
     out["gate_chi2_floor"] = gate_threshold(3, GATE_PROBABILITY)
-    nis = D_gated["nis"]
+    # The NIS of the raw detections against the gated filter's predictions, blank frames
+    # included (where the visibility head made them missing, this is what the gate would see).
+    nis = D_gated.get("detection_nis", D_gated["nis"])
     seen = ~is_blank & np.isfinite(nis)
     out["D_max_visible_nis"] = float(np.max(nis[seen])) if seen.any() else None
     hidden = is_blank & np.isfinite(nis)
@@ -627,7 +662,7 @@ def show_test_examples(count: int = 6, start: int = 0, fast: bool = False):
     fig, axes = plt.subplots(rows, columns, figsize=(3.6 * columns, 4.1 * rows), squeeze=False)
     plot_test_examples(axes.ravel()[:count], images, test_set.positions.numpy()[index],
                        predictions, model.camera)
-    fig.suptitle("Test images whose ball is in view (crops): the true centre and the CNN's")
+    fig.suptitle("Test images whose ball is in view (crops): true centre (+), CNN's estimate (×)")
     fig.tight_layout()
     return fig
 
@@ -652,6 +687,7 @@ def _plot_tracks(fig, run: dict, title: str, rejected: np.ndarray | None = None,
     hi = np.maximum(truth.max(axis=0), est.max(axis=0)) + 0.3
     outside = ~np.all((det >= lo) & (det <= hi), axis=1)
     ax3 = new_3d_axes(fig, 131)
+    ax3.set_ylabel(f"y (m, {y_dir})")
     ax3.plot(*truth.T, color="black", lw=1.0, label="ground truth")
     shown = det[1:][~outside[1:]] if zoom else det[1:]
     ax3.scatter(*shown.T, s=2, color="tab:orange", alpha=0.4, label="detections")
@@ -703,6 +739,7 @@ def plot_trajectory_b(run: dict, metrics: dict, y_dir: str = "up"):
     ``y_dir``: which way the labels' y points in the image (``y_direction``)."""
     fig = plt.figure(figsize=(15, 5.5))
     ax3 = new_3d_axes(fig, 121)
+    ax3.set_ylabel(f"y (m, {y_dir})")
     truth, det, est = run["truth"], run["detections"], run["means"][:, :3]
     ax3.plot(*truth.T, color="black", lw=1.0, label="ground truth")
     ax3.scatter(*det[1:].T, s=2, color="tab:orange", alpha=0.4, label="detections (CNN)")
@@ -759,24 +796,24 @@ def make_figures(fast: bool = False) -> dict:
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     plot_learning_curve(ax, info["history"], baseline)
     ax.set_title("Q4A: ball detector learning curve (test: balls wholly in view)")
-    save_figure(fig, "4a_learning_curve")
-    save_figure(show_test_examples(6, fast=fast), "4a_test_examples")
-    save_figure(plot_trajectory_b(B, metrics, y_dir), "4b_trajectory")
+    save_figure(fig, "4a_learning_curve", FIGURE_DIR)
+    save_figure(show_test_examples(6, fast=fast), "4a_test_examples", FIGURE_DIR)
+    save_figure(plot_trajectory_b(B, metrics, y_dir), "4b_trajectory", FIGURE_DIR)
 
     fig = plt.figure(figsize=(16, 5))
     _plot_tracks(fig, D_plain, "Q4D without outlier rejection: RMSE "
                  f"{metrics['D_no_rejection_filtered_rmse']:.2f} m", blank=blank, y_dir=y_dir)
     fig.tight_layout()
-    save_figure(fig, "4c_no_rejection")
+    save_figure(fig, "4c_no_rejection", FIGURE_DIR)
     fig = plt.figure(figsize=(16, 5))
     how = "visibility + NIS gate" if metrics["D_visibility_used"] else "NIS gate"
     _plot_tracks(fig, D_gated, f"Q4D with rejection ({how} {metrics['gate_threshold_nis']:.0f}):"
                  f" RMSE {metrics['D_with_rejection_filtered_rmse']:.3f} m",
                  rejected=~D_gated["accepted"], zoom=True, y_dir=y_dir)
     fig.tight_layout()
-    save_figure(fig, "4d_with_rejection")
+    save_figure(fig, "4d_with_rejection", FIGURE_DIR)
     try:
-        save_figure(render_comparison_figure(), "4_render_vs_course")
+        save_figure(render_comparison_figure(), "4_render_vs_course", FIGURE_DIR)
     except ImportError as error:  # common.ball_stats is the renderer's; say so, keep going
         warnings.warn(f"figure 4_render_vs_course not drawn: {error}", stacklevel=2)
     metrics["label_y_direction"] = y_dir

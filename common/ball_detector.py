@@ -443,7 +443,8 @@ class BallNet(nn.Module):
 class TrainConfig:
     """Hyper-parameters of ``train_detector`` (the default is ``pset4 train``'s)."""
 
-    epochs: int = 25
+    #: 15 epochs: about 1 min on 2 idle CPU cores, under 3 min with the machine shared.
+    epochs: int = 15
     batch_size: int = 32
     learning_rate: float = 3e-3
     weight_decay: float = 1e-4
