@@ -184,8 +184,7 @@ def update(model, mean, cov, z, missing, R, threshold):
         z_hat, H = z_hat.T, np.ascontiguousarray(H.transpose(1, 2, 0))
     PHt = _matmul(cov, H.swapaxes(0, 1))
     S = _matmul(H, PHt) + R
-    lower, upper = _triangles(S.shape[0])
-    S[lower] = S[upper]  # exactly symmetric, as the returned predicted_obs_covs
+    _mirror_upper(S)  # exactly symmetric, as the returned predicted_obs_covs
     residual = z - z_hat
     if missing is not None:
         residual = np.where(missing, 0.0, residual)
@@ -212,10 +211,8 @@ def update(model, mean, cov, z, missing, R, threshold):
     cov_post = _matmul(_matmul(gain, R) - _matmul(X, H.swapaxes(0, 1)), gain.swapaxes(0, 1))
     cov_post += X
     # Symmetrise: rounding leaves an asymmetry that later steps amplify when R is tiny
-    # (R = 1e-12 I broke S's positive-definiteness after ~360 steps). Mirroring the upper
-    # triangle costs a fifteenth of averaging with the transpose (batch-last arrays).
-    lower, upper = _triangles(cov_post.shape[0])
-    cov_post[lower] = cov_post[upper]
+    # (R = 1e-12 I broke S's positive-definiteness after ~360 steps).
+    _mirror_upper(cov_post)
     # A non-finite posterior is caught by the next step's checks (or, after the last
     # step, by run_filter's), which name this step as the one that produced it.
     mean_post = mean + _matvec(gain, residual)
@@ -238,10 +235,24 @@ def _check_finite_innovation(mean, z_hat, S, residual, batched: bool) -> None:
 
 
 @functools.cache
-def _triangles(n: int) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
-    """Index pairs of the strict lower triangle of an n x n matrix and of its mirror image."""
+def _triangles(n: int):
+    """Index pairs of the strict lower triangle of an n x n matrix and of its mirror image,
+    and the boolean mask (n, n) of the strict upper triangle."""
     rows, cols = np.tril_indices(n, -1)
-    return (rows, cols), (cols, rows)
+    return (rows, cols), (cols, rows), np.triu(np.ones((n, n), dtype=bool), 1)
+
+
+def _mirror_upper(X: np.ndarray) -> None:
+    """Copy the strict upper triangle of X (n, n) or batch-last (n, n, B) onto the lower, in place.
+
+    Exactly symmetric afterwards. Batch-last, this costs a fifteenth of averaging with the
+    transpose (a strided copy); for one matrix a masked copy is the cheapest (~0.7 µs).
+    """
+    lower, upper, upper_mask = _triangles(X.shape[0])
+    if X.ndim == 2:
+        np.copyto(X.T, X, where=upper_mask)
+    else:
+        X[lower] = X[upper]
 
 
 def _column(x: np.ndarray, trajectory: int | None, batched: bool) -> list:
@@ -368,23 +379,26 @@ def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = Non
 def _check_finite_outputs(means, covs, obs_means, obs_covs, batch) -> None:
     """Refuse a non-finite result (time-major arrays (N, [B,] ...)) that no step caught.
 
-    A non-finite posterior is normally refused by the next step's checks; this catches the
-    last step's, and a model whose h or H is non-finite without raising. Names the first
-    step t and trajectory.
+    A non-finite posterior is refused by the next step's checks, so only the last step's
+    is checked here, with every predicted measurement and S (small arrays): that catches
+    a model whose h or H is non-finite without raising. Names the first step t and
+    trajectory.
     """
-    arrays = {"posterior mean": means, "posterior covariance": covs,
-              "predicted measurement": obs_means, "predicted measurement covariance S": obs_covs}
-    if all(np.isfinite(x).all() for x in arrays.values()):
+    steps = len(means)
+    arrays = (("posterior mean", means[-1:], steps), ("posterior covariance", covs[-1:], steps),
+              ("predicted measurement", obs_means, 1),
+              ("predicted measurement covariance S", obs_covs, 1))
+    if all(np.isfinite(x).all() for _, x, _ in arrays):
         return
     lead = 1 + len(batch)
-    for name, x in arrays.items():
+    for name, x, first_step in arrays:
         bad = ~np.isfinite(x).reshape(x.shape[:lead] + (-1,)).all(axis=-1)
         if bad.any():
             first = tuple(int(i) for i in np.argwhere(bad)[0])
-            t, b = first[0] + 1, (first[1] if batch else 0)
+            t, b = first_step + first[0], (first[1] if batch else 0)
             where = f"trajectory {b} of {batch[0]}" if batch else "the one trajectory"
             raise FilterDivergenceError(
-                f"filter diverged at step t = {t} of 1..{len(x)} ({where}): a non-finite "
+                f"filter diverged at step t = {t} of 1..{steps} ({where}): a non-finite "
                 f"{name}, {np.round(x[first], 4).tolist()}", step=t, trajectory=b)
 
 
