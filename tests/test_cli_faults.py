@@ -55,6 +55,10 @@ def generate_data(force, fast):
         fh.flush()
         _log("writing")
         time.sleep(float(os.environ.get("FAKE_WRITE_SECONDS", "0")))
+        go = os.environ.get("FAKE_WAIT_FOR")  # hold the write open until this file exists
+        deadline = time.time() + 60
+        while go and not os.path.exists(go) and time.time() < deadline:
+            time.sleep(0.02)
         fh.write(b"b" * 1000)
 
 
@@ -347,7 +351,8 @@ def test_concurrent_runs_keep_each_others_live_temporaries(world):
     dead.wait()
     leftover = data / f".fake.bin.{dead.pid}-1.0123abcd.tmp"
     leftover.write_bytes(b"a" * 10)
-    slow = start(world, FAKE, "data", FAKE_WRITE_SECONDS="4")
+    go = world["tmp"] / "go"
+    slow = start(world, FAKE, "data", FAKE_WAIT_FOR=str(go))
     try:
         wait_for(lambda: "writing" in calls(world), "the slow writer to start writing")
         live = [p for p in temporaries(data) if p != leftover]
@@ -355,7 +360,9 @@ def test_concurrent_runs_keep_each_others_live_temporaries(world):
         fast = pset4(world, FAKE, "data", "--force")
         assert fast.returncode == 0, fast.stdout + fast.stderr
         assert live[0].exists(), "the second run swept the first one's live temporary"
+        assert slow.poll() is None  # still writing
         first = (data / "fake.bin").read_bytes()
+        go.write_text("")
         out, err = slow.communicate(timeout=60)
     finally:
         slow.kill()
@@ -366,17 +373,16 @@ def test_concurrent_runs_keep_each_others_live_temporaries(world):
 
 def test_concurrent_real_data_runs_in_one_root_are_identical(world):
     stages = {"p2": "p2", "p3": "p3"}
+    alone = world["tmp"] / "alone"
+    # Two runs in one root, and at the same time a reference run alone in another root.
     runs = [start(world, stages, "data") for _ in range(2)]
+    runs.append(start(world, stages, "data", PSET4_ROOT=str(alone)))
     results = [run.communicate(timeout=120) for run in runs]
     for run, (out, err) in zip(runs, results):
         assert run.returncode == 0, out + err
-    data = world["root"] / "data"
-    together = snapshot(data)
-    alone = dict(world, root=world["tmp"] / "alone")
-    alone["env"] = dict(world["env"], PSET4_ROOT=str(alone["root"]))
-    assert pset4(alone, stages, "data").returncode == 0
+    together = snapshot(world["root"] / "data")
     assert {k: v[0] for k, v in together.items()} == \
-        {k: v[0] for k, v in snapshot(alone["root"] / "data").items()}
+        {k: v[0] for k, v in snapshot(alone / "data").items()}
     assert sorted(together) == ["Q2E_measurement.npy", "Q2E_state.npy", "Q3D_measurement.npy",
                                 "Q3D_state.npy"]
 
