@@ -130,3 +130,76 @@ def test_bad_input():
         StereoRandomFlip._flip(np.zeros((3, 2, 2)), np.zeros((3, 2, 2)))
     with pytest.raises(ValueError, match="probability"):
         StereoRandomFlip(probability=1.5)
+
+
+@pytest.mark.parametrize("probability", [0.0, 1.0])
+@pytest.mark.parametrize("lone, missing", [("left_disparity", "right_disparity"),
+                                           ("right_disparity", "left_disparity")])
+def test_a_lone_disparity_is_refused_whether_or_not_it_flips(probability, lone, missing):
+    """Flipping the images and keeping a lone disparity would be silently wrong (the new
+    left disparity is the mirrored old RIGHT one), so it is refused on both branches."""
+    left, right = _images((3, 4, 6))
+    datum = {"left_image": left, "right_image": right, lone: torch.rand(1, 4, 6)}
+    with pytest.raises(ValueError) as info:
+        StereoRandomFlip(probability=probability)(datum)
+    message = str(info.value)
+    assert lone in message and missing in message and "both" in message
+
+
+_TENSOR = torch.zeros(3, 4, 6)
+_PIL = Image.fromarray(np.zeros((4, 6, 3), dtype=np.uint8))
+
+
+@pytest.mark.parametrize("probability", [0.0, 1.0])
+@pytest.mark.parametrize("left, right, names", [
+    (np.zeros((3, 4, 6)), np.zeros((3, 4, 6)), ["left_image", "PIL", "ndarray"]),
+    (_TENSOR, np.zeros((3, 4, 6)), ["right_image", "ndarray"]),
+    (_TENSOR, _PIL, ["left_image", "right_image", "tensor", "PIL"]),
+    (_TENSOR, torch.zeros(3, 4, 7), ["left_image", "right_image", "(3, 4, 6)", "(3, 4, 7)"]),
+    (_PIL, Image.fromarray(np.zeros((5, 6, 3), dtype=np.uint8)),
+     ["left_image", "right_image", "(6, 4)", "(6, 5)"]),
+    (torch.zeros(4, 6), torch.zeros(4, 6), ["left_image", "(C, H, W)", "(4, 6)"]),
+    ("left.png", "right.png", ["left_image", "str"]),
+])
+def test_bad_images_are_refused_whether_or_not_they_flip(probability, left, right, names):
+    with pytest.raises(ValueError) as info:
+        StereoRandomFlip(probability=probability)({"left_image": left, "right_image": right})
+    assert all(name in str(info.value) for name in names), str(info.value)
+
+
+@pytest.mark.parametrize("probability", [0.0, 1.0])
+def test_bad_disparities_are_refused_whether_or_not_they_flip(probability):
+    left, right = _images((3, 4, 6))
+    flip = StereoRandomFlip(probability=probability)
+    bad = [
+        ({"left_disparity": torch.zeros(1, 4, 6), "right_disparity": torch.zeros(1, 4, 5)},
+         ["left_disparity", "right_disparity", "(1, 4, 5)"]),
+        ({"left_disparity": torch.zeros(1, 5, 6), "right_disparity": torch.zeros(1, 5, 6)},
+         ["left_disparity", "(4, 6)", "(5, 6)"]),
+        ({"left_disparity": np.zeros((1, 4, 6)), "right_disparity": np.zeros((1, 4, 6))},
+         ["left_disparity", "ndarray"]),
+    ]
+    for disparities, names in bad:
+        with pytest.raises(ValueError) as info:
+            flip({"left_image": left, "right_image": right, **disparities})
+        assert all(name in str(info.value) for name in names), str(info.value)
+    for datum in (None, [left, right], "pair"):
+        with pytest.raises(ValueError, match="datum: expected a dict"):
+            flip(datum)
+
+
+def test_bad_probability_or_generator():
+    for probability in (-0.1, 1.5, float("nan"), "half", None):
+        with pytest.raises(ValueError, match="probability: expected a value in"):
+            StereoRandomFlip(probability=probability)
+    with pytest.raises(ValueError, match="generator: expected a torch.Generator"):
+        StereoRandomFlip(generator=3)
+
+
+def test_valid_input_that_does_not_flip_is_returned_itself():
+    left, right = _images((2, 3, 4, 6))
+    datum = {"left_image": left, "right_image": right, "left_disparity": torch.rand(2, 1, 4, 6),
+             "right_disparity": torch.rand(2, 1, 4, 6)}
+    assert StereoRandomFlip(probability=0.0)(datum) is datum
+    pil = {"left_image": _PIL, "right_image": _PIL.copy()}
+    assert StereoRandomFlip(probability=0.0)(pil) is pil
