@@ -4,19 +4,25 @@ from __future__ import annotations
 
 import json
 
-from common.io import jsonable, update_metrics
+from common.errors import MissingInputError
+from common.io import check_png, jsonable, update_metrics
 from common.paths import FIGURE_DIR
 
 
 def show(*names: str) -> None:
-    """Display ``outputs/figures/<name>.png`` for each name, in order."""
+    """Display ``outputs/figures/<name>.png`` for each name, in order.
+
+    A missing figure raises ``MissingInputError`` (a ``FileNotFoundError``), a truncated
+    or corrupt one ``BadInputError``, each naming the file and what remakes it.
+    """
     from IPython.display import Image, display
 
     for name in names:
         path = FIGURE_DIR / f"{name}.png"
         if not path.exists():
-            raise FileNotFoundError(f"{path} is missing: run the cell that makes the figures")
-        display(Image(filename=str(path)))
+            raise MissingInputError("figure is missing: run the cell that makes the figures",
+                                    path=path)
+        display(Image(filename=str(check_png(path, command="pset4 figures"))))
 
 
 def print_metrics(metrics: dict, digits: int = 4) -> None:
