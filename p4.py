@@ -356,14 +356,51 @@ def detector_metrics(model, test_set: BallImageDataset, train_set: BallImageData
     }
 
 
-def write_detections(model) -> None:
-    """The detector's (1000, 3) float32 positions and (1000,) visibility of Q4B and Q4D."""
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def foreign_predictions(name: str) -> bool:
+    """Whether data set ``name``'s predictions file exists but was not written by ``train``.
+
+    Ours are recorded (sha256) in the noise file; a file there with no noise file at all
+    is someone else's (e.g. the course's own predictions dropped into data/). A noise
+    file of an older version (no record) counts as ours.
+    """
+    path = PREDICTION_PATHS[name]
+    if not path.exists():
+        return False
+    noise = _noise()
+    if noise is None:
+        return True
+    recorded = noise["raw"].get("predictions_sha256")
+    return recorded is not None and recorded.get(name) != _sha256(path)
+
+
+def write_detections(model, force: bool = False) -> dict:
+    """The detector's (1000, 3) float32 positions and (1000,) visibility of Q4B and Q4D.
+
+    A predictions file that ``train`` did not write (``foreign_predictions``) is kept,
+    and no visibility is written beside it (the filter then gates alone), unless
+    ``force``. Returns {name: sha256} of the predictions files written.
+    """
+    written = {}
     for name, prediction_path in PREDICTION_PATHS.items():
+        if not force and foreign_predictions(name):
+            print(f"  kept {prediction_path}: pset4 train did not write it (the course's own "
+                  "detections?); the filter gates them without visibility (pass --force to "
+                  "replace it)", flush=True)
+            VISIBILITY_PATHS[name].unlink(missing_ok=True)  # ours, of other detections
+            continue
         images = BallImageDataset.from_folder(name, data_dir=DATA_DIR).images
         positions, visible = detect(model, images)
         save_npy(prediction_path, positions.astype(np.float32), force=True)
         save_npy(VISIBILITY_PATHS[name], visible.astype(np.float32), force=True)
+        written[name] = _sha256(prediction_path)
         print(f"  wrote {prediction_path} and {VISIBILITY_PATHS[name].name}", flush=True)
+    return written
 
 
 def train(force: bool = False, fast: bool = False) -> dict:
@@ -373,7 +410,10 @@ def train(force: bool = False, fast: bool = False) -> dict:
     trained with the same configuration is reused unless ``force``. Writes
     data/Q4_observation_noise.json (R and the outlier gate from the in-view test
     residuals) and the detections and visibility of Q4B_data and Q4D_data (derived
-    files, rewritten each time). Returns part a's metrics (``detector_metrics``).
+    files, rewritten each time; a predictions file that train did not write, such as
+    the course's own, is kept unless ``force``: ``write_detections``). Returns part a's
+    metrics (``detector_metrics``) with ``kept_predictions``, the data sets whose
+    predictions file was kept.
     """
     check_writable(train_outputs(fast))
     path, reused, seconds = fit_or_reuse(fast, force)
@@ -381,12 +421,13 @@ def train(force: bool = False, fast: bool = False) -> dict:
     train_set = BallImageDataset.from_folder("train", data_dir=DATA_DIR)
     test_set = BallImageDataset.from_folder("test", data_dir=DATA_DIR)
     metrics = detector_metrics(model, test_set, train_set)
+    written = write_detections(model, force)
     save_noise(metrics.pop("R"), NOISE_PATH, model=path.name, gate=metrics["gate_calibration"],
                note="diagonal mean squared residual of the detector on the test images whose "
                     f"ball is wholly in view ({metrics['test_images'] - metrics['test_excluded']}"
                     f" of {metrics['test_images']})",
-               extra={"baseline_test_mse": metrics["baseline_test_mse"]})
-    write_detections(model)
+               extra={"baseline_test_mse": metrics["baseline_test_mse"],
+                      "predictions_sha256": written})
     history = info["history"]
     return {
         **metrics,
@@ -400,6 +441,7 @@ def train(force: bool = False, fast: bool = False) -> dict:
         "train_step_seconds": seconds,
         "training_device": history.get("device", "?"),
         "reused_checkpoint": reused,
+        "kept_predictions": sorted(set(PREDICTION_PATHS) - set(written)),
         "fast": fast,
     }
 

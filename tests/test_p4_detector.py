@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from PIL import Image
 from skimage.measure import label, regionprops
 
@@ -288,3 +290,26 @@ def test_noise_file_is_parsed_once_per_version(tmp_path, monkeypatch):
     with pytest.raises(BadInputError, match="not a readable JSON"):
         read_noise_file(tmp_path / "corrupt.json")
     assert read_noise_file(tmp_path / "absent.json") is None
+
+
+@settings(max_examples=30, deadline=None)
+@given(fx=st.floats(300, 800), fy=st.floats(300, 800), sx=st.sampled_from([-1.0, 1.0]),
+       sy=st.sampled_from([-1.0, 1.0]), cx=st.floats(250, 390), cy=st.floats(180, 300),
+       k=st.floats(50, 150), seed=st.integers(0, 2**16))
+def test_camera_fit_recovers_any_mapping_despite_outliers(fx, fy, sx, sy, cx, cy, k, seed):
+    # Exact blob measurements of a known mapping, 0.2 px of noise and 10 % gross errors
+    # (a wrong blob): the robust fit recovers the mapping, whatever the signs.
+    rng = np.random.default_rng(seed)
+    p = course_positions(rng, 200)
+    uv = np.stack([sx * fx * p[:, 0] / p[:, 2] + cx, sy * fy * p[:, 1] / p[:, 2] + cy], axis=1)
+    rho = k / p[:, 2]
+    uv += rng.normal(0, 0.2, uv.shape)
+    wrong = rng.random(200) < 0.1
+    uv[wrong] += rng.uniform(20, 80, (wrong.sum(), 2)) * rng.choice([-1, 1], (wrong.sum(), 2))
+    rho[wrong] *= 2.0
+    blobs = {"uv": uv, "rho": rho, "found": np.ones(200, bool), "complete": np.ones(200, bool)}
+    fit = fit_label_camera(blobs, p)
+    assert fit["fx"] == pytest.approx(sx * fx, rel=0.01)
+    assert fit["fy"] == pytest.approx(sy * fy, rel=0.01)
+    assert fit["cx"] == pytest.approx(cx, abs=0.5) and fit["cy"] == pytest.approx(cy, abs=0.5)
+    assert fit["k"] == pytest.approx(k, rel=0.01)

@@ -147,8 +147,13 @@ def test_train_and_figures_run_on_course_files_and_never_write_over_them(tmp_pat
     def digest(path):
         return hashlib.sha256(path.read_bytes()).hexdigest()
 
+    # The course's own detections of B, dropped into data/: kept, gated without visibility.
+    truth_b = np.load(data / "Q4B_data" / "Q4B_positions_gt.npy")
+    course_b = truth_b + np.random.default_rng(6).normal(0, 0.05, truth_b.shape)
+    np.save(data / "Q4B_predictions.npy", course_b.astype(np.float32))
     before = {p: digest(p) for p in data.rglob("*") if p.is_file()}
     metrics = p4.train(fast=True)
+    assert metrics["kept_predictions"] == ["B"]
     assert metrics["camera_fit"]["fy"] < 0 and metrics["test_excluded"] >= 1
     assert p4.load_trajectory_inputs("D")[1].shape == (sizes["trajectory"], 3)
     with pytest.warns(UserWarning) if _no_ball_stats() else contextlib.nullcontext():
@@ -157,11 +162,13 @@ def test_train_and_figures_run_on_course_files_and_never_write_over_them(tmp_pat
     assert all(after[p] == h for p, h in before.items())  # no course file changed
     written = {p.relative_to(data).as_posix() for p in set(after) - set(before)}
     assert written == {"Q4_detector_fast.pt", "Q4_observation_noise.json",
-                       "Q4B_predictions.npy", "Q4D_predictions.npy", "Q4B_visible.npy",
-                       "Q4D_visible.npy"}
+                       "Q4D_predictions.npy", "Q4D_visible.npy"}
     assert figures["label_y_direction"] == "up"
     assert figures["blank_frames"] == blank[1:].sum()
     assert figures["D_visibility_used"]
+    assert figures["B_detection_rmse"] == pytest.approx(
+        np.sqrt(np.mean(np.sum((course_b[1:].astype(np.float32) - truth_b[1:]) ** 2, axis=1))),
+        rel=1e-5)
     for name in ("4a_learning_curve", "4a_test_examples", "4b_trajectory", "4c_no_rejection",
                  "4d_with_rejection"):
         assert (tmp_path / "figures" / f"{name}.png").stat().st_size > 10_000
