@@ -84,7 +84,8 @@ class Q2_solution:
         initial state is not included. A row of NaN is a missing measurement (predict only).
         """
         cov0 = process.DEFAULT_INITIAL_COV if sigma_0 is None else sigma_0
-        result = run_filter(self, observations, process.INITIAL_MEAN, cov0)
+        result = run_filter(self, observations, process.INITIAL_MEAN, cov0,
+                            prior_names=("mean0", "sigma_0"))
         return result.means, result.covs, result.predicted_obs_means, result.predicted_obs_covs
 
 

@@ -304,7 +304,8 @@ def check_model(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return A, Q, R
 
 
-def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = None):
+def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = None,
+               prior_names: tuple[str, str] = ("mean0", "cov0")):
     """Filter ``observations`` (N, m) or (B, N, m) from the prior N(mean0, cov0).
 
     ``mean0`` (n,) or (B, n) and ``cov0`` (n, n) or (B, n, n) describe the state at
@@ -316,6 +317,8 @@ def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = Non
     The inputs are checked first (``ValueError`` naming the argument, the expected and the
     actual value): observations as in :func:`check_observations`; ``mean0`` finite;
     ``cov0``, Q and R finite, symmetric and positive semi-definite (:func:`check_covariance`).
+    ``prior_names`` are the names of mean0 and cov0 in those messages (a caller's own
+    argument names, such as ``("mu_0", "sigma_0")``).
     A filter that cannot go on raises :class:`FilterDivergenceError` naming the step t,
     the trajectory and what went wrong.
     """
@@ -323,14 +326,15 @@ def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = Non
     n, m = A.shape[0], R.shape[0]
     z, missing = check_observations(observations, m)
     batch, steps = z.shape[:-2], z.shape[-2]
-    mean0 = check_finite("mean0", check_shape("mean0", mean0, (n,), allow_batch=True))
-    cov0 = check_covariance("cov0", cov0, n, allow_batch=True)
+    mean_name, cov_name = prior_names
+    mean0 = check_finite(mean_name, check_shape(mean_name, mean0, (n,), allow_batch=True))
+    cov0 = check_covariance(cov_name, cov0, n, allow_batch=True)
     try:
         mean = np.broadcast_to(mean0, batch + (n,))
         cov = np.broadcast_to(cov0, batch + (n, n))
     except ValueError:
-        raise ValueError(f"mean0, cov0: expected shapes ({n},) and ({n}, {n}), or a batch "
-                         f"{batch} like the observations, got {mean0.shape} and "
+        raise ValueError(f"{mean_name}, {cov_name}: expected shapes ({n},) and ({n}, {n}), "
+                         f"or a batch {batch} like the observations, got {mean0.shape} and "
                          f"{cov0.shape}") from None
     threshold = np.inf if nis_gate is None else float(nis_gate)
     if not threshold >= 1:  # also catches NaN

@@ -316,6 +316,15 @@ def test_an_empty_batch_is_refused_clearly(steps, m):
         run_filter(model, np.zeros((0, steps, m)), X0, STARTER_P0)
 
 
+@given(st.sampled_from([Q2, Q3]), st.sampled_from(["indefinite", "asymmetric", "shape"]))
+def test_ekf_names_its_own_argument_sigma_0(model, how):
+    sigma_0 = {"indefinite": np.diag([1.0, 1, 1, 0, 0, -1]),
+               "asymmetric": np.eye(6) + np.eye(6, k=1), "shape": np.eye(3)}[how]
+    _, z = model(0).simulation(4)
+    with pytest.raises(ValueError, match=r"^sigma_0: expected "):
+        model().EKF(z[1:], sigma_0=sigma_0)
+
+
 def test_observations_that_are_not_numbers_are_refused():
     with pytest.raises(ValueError, match="observations: expected an array of real numbers"):
         Q2().EKF(np.array([["a", "b"]] * 4))
