@@ -27,8 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from common.checks import check_shape
-from common.kalman import check_observations
+from common.checks import check_covariance, check_finite, check_shape
+from common.kalman import check_model, check_observations
 
 
 @dataclass(frozen=True)
@@ -145,13 +145,13 @@ def bootstrap_filter(
     """
     if particles < 1:
         raise ValueError(f"particles: expected a positive count, got {particles}")
-    A = np.asarray(model.system_matrix(), dtype=float)
-    n = A.shape[0]
-    m = np.asarray(model.observation_noise_covariance()).shape[0]
+    A, _, R = check_model(model)  # A finite, Q and R symmetric PSD, as for run_filter
+    n, m = A.shape[0], R.shape[0]
     z, missing = check_observations(observations, m)
     batch, steps = z.shape[:-2], z.shape[-2]
-    mean0 = np.broadcast_to(check_shape("mean0", mean0, (n,), allow_batch=True), batch + (n,))
-    cov0 = np.broadcast_to(check_shape("cov0", cov0, (n, n), allow_batch=True), batch + (n, n))
+    mean0 = check_finite("mean0", check_shape("mean0", mean0, (n,), allow_batch=True))
+    cov0 = check_covariance("cov0", cov0, n, allow_batch=True)
+    mean0, cov0 = np.broadcast_to(mean0, batch + (n,)), np.broadcast_to(cov0, batch + (n, n))
     runs = int(np.prod(batch, dtype=int))
     z, missing = z.reshape(runs, steps, m), missing.reshape(runs, steps)
     mean0, cov0 = mean0.reshape(runs, n), cov0.reshape(runs, n, n)

@@ -172,5 +172,12 @@ def test_bad_input():
         bootstrap_filter(model, np.zeros((5, 2)), process.INITIAL_MEAN, process.INITIAL_COV, 10)
     with pytest.raises(ValueError, match="mean0"):
         bootstrap_filter(model, z, np.zeros(5), process.INITIAL_COV, 10)
+    # The prior is checked like run_filter's: finite, symmetric, positive semi-definite.
+    with pytest.raises(ValueError, match=r"mean0: expected finite values"):
+        bootstrap_filter(model, z, np.full(6, np.nan), process.INITIAL_COV, 10)
+    with pytest.raises(ValueError, match=r"cov0: expected a positive semi-definite matrix"):
+        bootstrap_filter(model, z, process.INITIAL_MEAN, -np.eye(6), 10)
+    with pytest.raises(ValueError, match=r"cov0: expected a symmetric matrix"):
+        bootstrap_filter(model, z, process.INITIAL_MEAN, np.eye(6) + np.eye(6, k=2), 10)
     with pytest.raises(ValueError, match="weights"):
         systematic_resample(np.ones(4) / 4, np.zeros(1))
