@@ -611,6 +611,8 @@ def tracking_metrics(B: dict, D_plain: dict, D_gated: dict, blank: np.ndarray) -
         float(np.sqrt(np.mean(gated_std[~visible] ** 2))) if (~visible).any() else None)
     out["D_bound_exact_detections_rmse"] = occlusion_bound(D_gated["truth"], blank)
     out["D_bound_to_B_ratio"] = out["D_bound_exact_detections_rmse"] / out["B_filtered_rmse"]
+    out["D_with_rejection_to_bound_ratio"] = (out["D_with_rejection_filtered_rmse"]
+                                              / out["D_bound_exact_detections_rmse"])
     out["D_with_rejection_to_B_ratio"] = out["D_with_rejection_filtered_rmse"] / out[
         "B_filtered_rmse"]
     # Consistency: the filter's own predicted standard deviation against its error.

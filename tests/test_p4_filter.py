@@ -407,3 +407,26 @@ def test_validate_inputs_refuses_each_bad_input(data_root, case, error, match):
 class _Hook:
     def __reduce__(self):
         return (pytest.fail, ("the planted checkpoint ran",))
+
+
+def test_occlusion_bound_is_filterpy_fed_exact_positions(monkeypatch):
+    monkeypatch.setattr(p4.Q4_solution, "observation_noise_covariance",
+                        staticmethod(lambda: R_TEST.copy()))
+    rng = np.random.default_rng(12)
+    states, _ = process.simulate(FixedR(), rng, 120, process.INITIAL_MEAN)
+    truth = states[:, :3]
+    blank = np.zeros(120, bool)
+    blank[30:44] = blank[80:83] = True
+    kf = KalmanFilter(dim_x=6, dim_z=3)
+    kf.x, kf.P = process.INITIAL_MEAN.copy(), process.INITIAL_COV.copy()
+    kf.F, kf.Q = process.system_matrix(), process.process_noise_covariance()
+    kf.H, kf.R = np.eye(3, 6), R_TEST
+    estimates = []
+    for t in range(1, 120):
+        kf.predict()
+        kf.update(None if blank[t] else truth[t])
+        estimates.append(kf.x[:3].copy())
+    expected = np.sqrt(np.mean(np.sum((np.array(estimates) - truth[1:]) ** 2, axis=1)))
+    assert p4.occlusion_bound(truth, blank) == pytest.approx(expected, rel=1e-9)
+    # Occlusions cost accuracy: the bound exceeds the same filter without them.
+    assert p4.occlusion_bound(truth, blank) > 2 * p4.occlusion_bound(truth, np.zeros(120, bool))
