@@ -207,25 +207,22 @@ def check_writable(folder: Path, *, command: str | None = None) -> None:
     Tries it: creates and removes a temporary in ``folder``, or in its deepest existing
     ancestor when it does not exist yet (nothing else is created). A file where a folder
     of the path should be, a read-only folder or file system, all fail here, before a
-    command has written anything.
+    command has written anything. The error names that place (the same for every folder
+    it blocks, so that a list of problems holds it once).
     """
-    folder = Path(folder)
-    probe = folder
-    while not probe.exists():
-        if probe.parent == probe:
-            break
+    probe = Path(folder)
+    while not probe.exists() and probe.parent != probe:
         probe = probe.parent
     if probe.exists() and not probe.is_dir():
-        raise UnwritableError(f"cannot write in {folder}: {probe} is a file, not a folder; "
-                              "move it away", path=probe, command=command)
+        raise UnwritableError("is a file where a folder must be: move it away, or point "
+                              "PSET4_ROOT at another folder", path=probe, command=command)
     try:
         tmp = probe / _temp_name("write-check")
         os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
         os.unlink(tmp)
     except OSError as error:
-        place = folder if probe == folder else f"{folder} (in {probe})"
-        raise UnwritableError(f"cannot write in {place}: {error.strerror or error}; make it "
-                              "writable or point PSET4_ROOT at a writable folder",
+        raise UnwritableError(f"cannot write here ({error.strerror or error}): make it "
+                              "writable, or point PSET4_ROOT at a writable folder",
                               path=probe, command=command) from None
 
 

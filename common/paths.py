@@ -27,8 +27,8 @@ def work_root(value: str | None) -> Path:
 
     Unset means the repository. ``~`` and environment variables are expanded and a relative
     path is made absolute (against the current folder). Raises ``BadEnvironmentError`` for
-    an empty value (it would silently mean the current folder) and for a path that exists
-    but is not a folder; a folder that does not exist yet is fine (it is created on write).
+    an empty value (it would silently mean the current folder) and for a path that is, or
+    lies inside, a file; a folder that does not exist yet is fine (it is created on write).
     """
     if value is None:
         return CODE_ROOT
@@ -37,9 +37,13 @@ def work_root(value: str | None) -> Path:
         raise BadEnvironmentError("PSET4_ROOT is set but empty: unset it (data/ and outputs/ "
                                   "then live in the repository) or name a folder")
     root = Path(os.path.abspath(os.path.expandvars(os.path.expanduser(text))))
-    if root.exists() and not root.is_dir():
-        raise BadEnvironmentError(f"PSET4_ROOT={value!r} is {root}, which is a file, not a "
-                                  "folder: name a folder (it is created if missing)")
+    existing = root
+    while not existing.exists() and existing.parent != existing:
+        existing = existing.parent
+    if existing.exists() and not existing.is_dir():
+        where = "is" if existing == root else f"is inside {existing}, which is"
+        raise BadEnvironmentError(f"PSET4_ROOT={value!r} {where} a file, not a folder: name "
+                                  "a folder (it is created if missing)")
     return root
 
 

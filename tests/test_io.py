@@ -158,6 +158,12 @@ def test_a_file_in_the_way_of_a_folder_is_unwritable(tmp_path):
         io.check_writable(tmp_path / "figures" / "sub")
     io.check_writable(tmp_path / "new" / "deeper")  # creatable: fine, and nothing created
     assert sorted(p.name for p in tmp_path.iterdir()) == ["figures"]
+    errors = []
+    for folder in (tmp_path / "figures" / "a", tmp_path / "figures" / "b" / "c"):
+        with pytest.raises(UnwritableError) as info:
+            io.check_writable(folder)
+        errors.append(str(info.value))
+    assert errors[0] == errors[1]  # one blocking file, one message (listed once by the CLI)
 
 
 # ---------------------------------------------------------------- figures
@@ -237,6 +243,8 @@ def test_work_root_expands_home_and_refuses_empty_and_files(tmp_path, monkeypatc
     (tmp_path / "f").write_text("")
     with pytest.raises(BadEnvironmentError, match="is a file"):
         work_root(str(tmp_path / "f"))
+    with pytest.raises(BadEnvironmentError, match=f"inside {tmp_path / 'f'}, which is a file"):
+        work_root(str(tmp_path / "f" / "deeper"))
 
 
 @SMALL
