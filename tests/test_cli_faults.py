@@ -548,3 +548,41 @@ def test_train_checks_training_inputs_of_every_stage_first(world):
     result = pset4(world, FAKE | {"picky": "picky_stage"}, "train")
     assert_one_line_error(result, "Q4A_positions_train.npy", "pset4 data --force")
     assert calls(world) == []  # the fake stage listed first did not train
+
+
+def test_ctrl_c_during_a_write_leaves_nothing(world):
+    data = world["root"] / "data"
+    writer = start(world, FAKE, "data", FAKE_WAIT_FOR=str(world["tmp"] / "never"))
+    try:
+        wait_for(lambda: "writing" in calls(world), "the writer to start writing")
+        assert len(temporaries(data)) == 1
+        writer.send_signal(signal.SIGINT)
+        writer.communicate(timeout=30)
+    finally:
+        writer.kill()
+    assert writer.returncode != 0
+    assert sorted(data.iterdir()) == []  # neither the temporary nor a partial fake.bin
+
+
+def test_user_errors_and_bugs_are_told_apart():
+    import errno
+
+    from common.cli import user_error_text
+    from common.errors import BadInputError
+    from common.io import ExistsError
+
+    assert user_error_text(BadInputError("bad", path="/d/a.npy", command="pset4 data")) == \
+        "/d/a.npy: bad (run `pset4 data`)"
+    assert user_error_text(ExistsError("/d/a.npy exists")) == "/d/a.npy exists"
+    assert user_error_text(FileNotFoundError("/d/x is missing; run `pset4 train`")) == \
+        "/d/x is missing; run `pset4 train`"
+    denied = PermissionError(errno.EACCES, "Permission denied", "/d/outputs/a.png")
+    assert user_error_text(denied).startswith("/d/outputs/a.png: Permission denied")
+    full = OSError(errno.ENOSPC, "No space left on device", "/d/data/x.npy")
+    assert "No space left" in user_error_text(full)
+    # Bugs: a missing file of the code (errno set by the OS), a ValueError, an OSError
+    # without a file, a KeyError.
+    assert user_error_text(FileNotFoundError(errno.ENOENT, "No such file", "/code/x.py")) is None
+    assert user_error_text(ValueError("shapes (3,) and (2,) not aligned")) is None
+    assert user_error_text(OSError(errno.EACCES, "Permission denied")) is None
+    assert user_error_text(KeyError("p4")) is None
