@@ -290,3 +290,35 @@ def test_check_environment_reports_every_bad_value_at_once():
     text = str(info.value)
     assert all(name in text for name in ("PSET4_ROOT", "PSET4_FAST", "PSET4_THREADS"))
     assert "\n" not in text
+
+
+_DEAD_PID = dead_pid()
+NAMES = st.text(alphabet="abcdefghijklmnopqrstuvwxyz0123456789_.-", min_size=1, max_size=20)
+
+
+@SMALL
+@given(st.lists(st.tuples(NAMES, st.sampled_from(["live", "dead", "reused", "other", "young"]),
+                          st.integers(0, 2)), min_size=1, max_size=12, unique_by=lambda e: e[0]))
+def test_sweep_removes_exactly_the_temporaries_of_gone_writers(entries):
+    import tempfile
+
+    me = os.getpid()
+    start = io.process_start_ticks(me) or 0
+    names = {"live": lambda n: f".{n}.{me}-{start}.0123abcd.tmp",
+             "dead": lambda n: f".{n}.{_DEAD_PID}-{start}.0123abcd.tmp",
+             "reused": lambda n: f".{n}.{me}-{start + 7}.0123abcd.tmp",
+             "other": lambda n: f"{n}.npy",
+             "young": lambda n: f".{n}.abcd_123.tmp"}
+    with tempfile.TemporaryDirectory() as folder:
+        expected = set()
+        for name, kind, depth in entries:
+            directory = Path(folder, *[f"sub{i}" for i in range(depth)])
+            directory.mkdir(parents=True, exist_ok=True)
+            path = directory / names[kind](name)
+            path.write_bytes(b"")
+            if kind == "dead" or (kind == "reused" and start):
+                expected.add(path)
+        removed = set(io.sweep_stale_temporaries(Path(folder)))
+        assert removed == expected
+        left = {p for p in Path(folder).rglob("*") if p.is_file()}
+        assert not (left & expected) and len(left) == len(entries) - len(expected)
