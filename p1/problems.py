@@ -205,22 +205,6 @@ def _centres(count: int, padded: int, dtype: torch.dtype, device: torch.device) 
     return ((2 * index + 1) / padded - 1).to(dtype=dtype, device=device)
 
 
-@lru_cache(maxsize=64)
-def _grid_template(height: int, width: int, padded_height: int, padded_width: int,
-                   dtype: torch.dtype, device: torch.device) -> tuple:
-    """``(template (H, 2, W), factor (2, 1))`` of :class:`_ShiftRows`' grid planes: row h
-    of the template holds the column centres (x) and row h's centre (y; 0 when
-    ``padded_height`` is 1, an input of height 1); ``factor`` is (scale / v, 0) with
-    scale = 2 W / padded_width and v = 2 padded_width."""
-    x = _centres(width, padded_width, dtype, device)
-    y = (torch.zeros(height, dtype=dtype, device=device) if padded_height == 1
-         else _centres(height, padded_height, dtype, device))
-    template = torch.stack([x.expand(height, width), y.view(height, 1).expand(height, width)],
-                           dim=1).contiguous()
-    factor = torch.tensor([[width / padded_width ** 2], [0.0]], dtype=dtype, device=device)
-    return template, factor
-
-
 class _ShiftRows(torch.autograd.Function):
     """out[n, c, y, x] = img[n, c, y, x + disp[n, y, x] W], linear along x, zeros outside.
 
@@ -248,22 +232,25 @@ class _ShiftRows(torch.autograd.Function):
         if (padded_height, padded_width) != (height, width):
             source = torch.nn.functional.pad(img, (0, padded_width - width,
                                                    0, padded_height - height))
-        # The grid as two planes per row, (N, H, 2, W): x = centre + scale disp and y = the
-        # row's centre (0 for an input of height 1) + 0 disp, built by one addcmul as
-        # template + (v disp) (scale / v): v = 2 padded_width (a power of two, so the
-        # product is the one rounding of scale disp) makes every disparity that would
-        # overflow grid_sample's un-normalisation overflow here, to +-inf. NaN and +-inf
-        # then become -3 and +-3, over a width outside the image: output 0, gradients 0.
+        # x = centre + scale disp, computed as centre + (v disp) (scale / v) by one addcmul:
+        # v = 2 padded_width is a power of two, so this is the one rounding of scale disp,
+        # and every disparity that would overflow grid_sample's un-normalisation overflows
+        # here, to +-inf. NaN and +-inf then become -3 and +-3, over a width outside the
+        # image: output 0, gradients 0. The grid is contiguous (N, H, W, 2), (x, y)
+        # interleaved (grid_sample's fastest layout), y the row's centre (0 when folded).
         scale = 2.0 * width / padded_width  # d(grid x) / d(disp): exact (a power of two times W)
-        overflow = 2.0 * padded_width
-        template, factor = _grid_template(height, width, 1 if fold else padded_height,
-                                          padded_width, img.dtype, img.device)
-        planes = torch.addcmul(template, disp.unsqueeze(2), factor, value=overflow)
-        planes.nan_to_num_(nan=-_OUTSIDE, posinf=_OUTSIDE, neginf=-_OUTSIDE)
-        grid = planes.permute(0, 1, 3, 2)  # (N, H, W, 2), W contiguous: grid_sample reads planes
-        if fold:
+        centres = _centres(width, padded_width, img.dtype, img.device)
+        x = torch.addcmul(centres, disp, centres.new_tensor(width / padded_width ** 2),
+                          value=2.0 * padded_width)
+        x.nan_to_num_(nan=-_OUTSIDE, posinf=_OUTSIDE, neginf=-_OUTSIDE)
+        if fold:  # an input of height 1: row 0 exactly
+            grid = torch.view_as_real(x.to(torch.complex128 if x.dtype == torch.float64
+                                           else torch.complex64))
             source = source.reshape(count * height, 1, 1, padded_width)
-            grid = grid.reshape(count * height, 1, width, 2)  # a view: (N H, 1, W, 2)
+            grid = grid.view(count * height, 1, width, 2)
+        else:
+            y = _centres(height, padded_height, img.dtype, img.device).view(height, 1)
+            grid = torch.view_as_real(torch.complex(x, y.expand_as(x)))
         ctx.save_for_backward(source, grid)
         ctx.geometry = (count, channels, height, width, padded_height, padded_width, scale)
         return torch.grid_sampler_2d(source, grid, 0, 0, False).view(count, channels, height,
