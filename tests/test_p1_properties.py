@@ -28,7 +28,7 @@ from p1.problems import (
 
 DTYPES = {torch.float64: 1e-10, torch.float32: 2e-5, torch.float16: 4 * 2.0 ** -10,
           torch.bfloat16: 4 * 2.0 ** -7}
-SPECIAL = [float("nan"), float("inf"), -float("inf"), 1e30, -1e30, 3e38, -3e38, 0.0]
+SPECIAL = [float("nan"), float("inf"), -float("inf"), 1e30, -1e30, 3e38, -3e38, 8e37, -3e36, 0.0]
 
 
 def _numpy_reference(img: np.ndarray, disp: np.ndarray) -> np.ndarray:

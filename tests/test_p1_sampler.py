@@ -292,7 +292,8 @@ def test_half_precision_is_correct(dtype):
 def test_non_finite_and_huge_disparities_sample_outside(dtype):
     """NaN, +-inf and huge disparities: output 0, and no NaN into either gradient."""
     big = torch.finfo(dtype).max
-    values = [float("nan"), float("inf"), -float("inf"), big, -big, big / 1e6, 1e9, 0.0]
+    values = [float("nan"), float("inf"), -float("inf"), big, -big, big / 4, -big / 100,
+              big / 1e6, 1e9, 0.0]
     width = len(values)
     img = _random((2, 3, 1, width), seed=30, dtype=dtype).requires_grad_()
     for channels in (1, 3):
