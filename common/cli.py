@@ -90,16 +90,20 @@ def _raise_all(command: str, problems: list) -> None:
 
 def preflight_problems(writes=(), metrics: bool = True) -> list:
     """The user errors that stop a command before it writes: each folder of ``writes`` that
-    cannot be written (tried, see ``check_writable``), and an unreadable metrics.json."""
+    cannot be written (tried, see ``check_writable``; a folder inside one already reported is
+    not tried), and an unreadable metrics.json."""
     from common.errors import UserError
     from common.io import check_writable, load_metrics
 
-    problems = []
+    problems, blocked = [], []
     for folder in dict.fromkeys(writes):
+        if any(Path(folder).is_relative_to(b) for b in blocked):
+            continue  # inside a folder already reported: one fix at a time
         try:
             check_writable(folder)
         except UserError as error:
             problems.append(error)
+            blocked.append(Path(folder))
     if metrics:
         try:
             load_metrics()
