@@ -656,7 +656,8 @@ def plot_learning_curve(ax, history: dict, baseline_mse: float | None = None):
     """Per-epoch train and test MSE (m²) on ``ax`` (log scale); return the lines."""
     epochs = history["epoch"]
     lines = [ax.plot(epochs, history["train_mse"], "o-", ms=3, label="train (mini-batch mean)")[0],
-             ax.plot(epochs, history["test_mse"], "s-", ms=3, label="test (100 images)")[0]]
+             ax.plot(epochs, history["test_mse"], "s-", ms=3,
+                     label=f"test ({history.get('test_in_view', '?')} images, ball in view)")[0]]
     if baseline_mse is not None:
         lines.append(ax.axhline(baseline_mse, color="gray", ls="--",
                                 label=f"classical baseline, test ({baseline_mse:.2g})"))

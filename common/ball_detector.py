@@ -393,7 +393,11 @@ class BallNet(nn.Module):
 
     def keypoints(self, images: torch.Tensor):
         """(u (B,), v (B,)) expected pixel (full resolution), z (B,) m, visibility logit (B,)."""
-        coverage = torch.sigmoid(self.coverage(images) + self.refine(images))[:, 0]
+        # The 1 x 1 convolution as a weighted channel sum: the same numbers, about twice as
+        # fast on the CPU as a one-output-channel convolution (forward and backward).
+        linear = ((images * self.coverage.weight.view(1, -1, 1, 1)).sum(dim=1)
+                  + self.coverage.bias.view(1, 1, 1))
+        coverage = torch.sigmoid(linear + self.refine(images)[:, 0])
         area = coverage.sum(dim=(1, 2)) + 1e-3
         weights = coverage / area[:, None, None]
         # The keypoint weighs only the coverage above a floor: the background's faint
