@@ -403,10 +403,29 @@ def write_detections(model, force: bool = False) -> dict:
     return written
 
 
+def validate_training_inputs(fast: bool = False) -> None:
+    """Check what ``train`` needs before it trains (minutes): the outputs can be written
+    (``UnwritableError``), the Q4A positions files are (N, 3) and finite and every image
+    of Q4A, Q4B and Q4D exists (``MissingInputError`` / ``BadInputError``, naming
+    ``pset4 data``). ``pset4 train`` calls it first."""
+    check_writable(train_outputs(fast))
+    layout = dataset_layout(DATA_DIR)
+    for name in ("train", "test"):
+        paths, positions_path, _ = layout[name]
+        load_array(positions_path, (len(paths), 3), command="pset4 data",
+                   what=f"{name} positions")
+    for name, (paths, _, _) in layout.items():
+        missing = next((p for p in paths if not p.exists()), None)
+        if missing is not None:
+            raise MissingInputError(f"image of the {name} set is missing", path=missing,
+                                    command="pset4 data")
+
+
 def train(force: bool = False, fast: bool = False) -> dict:
     """``pset4 train``: train (or reuse) the detector, estimate R and the gate, write detections.
 
-    Checks first that every output can be written (``UnwritableError``). A checkpoint
+    Checks first that every output can be written and the inputs are there
+    (``validate_training_inputs``). A checkpoint
     trained with the same configuration is reused unless ``force``. Writes
     data/Q4_observation_noise.json (R and the outlier gate from the in-view test
     residuals) and the detections and visibility of Q4B_data and Q4D_data (derived
@@ -415,7 +434,7 @@ def train(force: bool = False, fast: bool = False) -> dict:
     metrics (``detector_metrics``) with ``kept_predictions``, the data sets whose
     predictions file was kept.
     """
-    check_writable(train_outputs(fast))
+    validate_training_inputs(fast)
     path, reused, seconds = fit_or_reuse(fast, force)
     model, info = load_checkpoint(path)
     train_set = BallImageDataset.from_folder("train", data_dir=DATA_DIR)

@@ -278,12 +278,19 @@ def test_one_function_decides_where_each_checkpoint_lives(tmp_path, monkeypatch,
         assert not other.exists()
 
 
+def _scratch_outputs(monkeypatch, folder):
+    monkeypatch.setattr(p4, "DATA_DIR", folder)
+    monkeypatch.setattr(p4, "CHECKPOINT_PATH", folder / "Q4_detector.pt")
+    monkeypatch.setattr(p4, "FAST_CHECKPOINT_PATH", folder / "Q4_detector_fast.pt")
+    monkeypatch.setattr(p4, "NOISE_PATH", folder / "noise.json")
+    monkeypatch.setattr(p4, "PREDICTION_PATHS", {k: folder / f"Q4{k}_predictions.npy"
+                                                 for k in "BD"})
+    monkeypatch.setattr(p4, "VISIBILITY_PATHS", {k: folder / f"Q4{k}_visible.npy" for k in "BD"})
+
+
 def test_train_checks_writability_before_training(tmp_path, monkeypatch):
-    monkeypatch.setattr(p4, "CHECKPOINT_PATH", tmp_path / "Q4_detector.pt")
-    monkeypatch.setattr(p4, "NOISE_PATH", tmp_path / "noise.json")
+    _scratch_outputs(monkeypatch, tmp_path)
     (tmp_path / "Q4B_predictions.npy").mkdir()  # a folder where a file must be written
-    monkeypatch.setattr(p4, "PREDICTION_PATHS", {"B": tmp_path / "Q4B_predictions.npy",
-                                                 "D": tmp_path / "Q4D_predictions.npy"})
     monkeypatch.setattr(p4, "train_and_save", lambda *a, **k: pytest.fail("trained"))
     from common.errors import UnwritableError
 
@@ -298,7 +305,7 @@ def test_train_refuses_a_read_only_data_folder(tmp_path, monkeypatch):
 
     data = tmp_path / "data"
     data.mkdir()
-    monkeypatch.setattr(p4, "CHECKPOINT_PATH", data / "Q4_detector.pt")
+    _scratch_outputs(monkeypatch, data)
     monkeypatch.setattr(p4, "train_and_save", lambda *a, **k: pytest.fail("trained"))
     data.chmod(0o555)
     try:
@@ -430,3 +437,16 @@ def test_occlusion_bound_is_filterpy_fed_exact_positions(monkeypatch):
     assert p4.occlusion_bound(truth, blank) == pytest.approx(expected, rel=1e-9)
     # Occlusions cost accuracy: the bound exceeds the same filter without them.
     assert p4.occlusion_bound(truth, blank) > 2 * p4.occlusion_bound(truth, np.zeros(120, bool))
+
+
+def test_train_checks_its_inputs_before_training(data_root, monkeypatch):
+    from common import ball_render, errors
+
+    monkeypatch.setattr(p4, "train_and_save", lambda *a, **k: pytest.fail("trained"))
+    with pytest.raises(errors.MissingInputError, match="Q4A_positions_train.npy"):
+        p4.train(fast=False)
+    paths, positions, _ = ball_render.dataset_layout(data_root)["train"]
+    positions.parent.mkdir(parents=True)
+    np.save(positions, np.ones((len(paths), 3)))
+    with pytest.raises(errors.MissingInputError, match="img_000_train.png"):
+        p4.train(fast=False)
