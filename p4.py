@@ -770,12 +770,15 @@ def _plot_tracks(fig, run: dict, title: str, rejected: np.ndarray | None = None,
                        edgecolor="tab:red", lw=0.6, label="blank frames' detections")
         if rejected is not None:
             missing = run.get("missing", np.zeros_like(rejected))
-            for mask, colour, what in ((rejected & missing, "tab:purple", "no ball seen"),
-                                       (rejected & ~missing, "tab:red", "over the NIS gate")):
-                r = np.flatnonzero(mask) + 1
-                if len(r):
-                    ax.scatter(det[r, 2], det[r, k], s=18, marker="x", color=colour, lw=0.8,
-                               label=f"rejected: {what} ({len(r)})")
+            # No ball seen: the filter only predicts; mark its estimate on those frames.
+            r = np.flatnonzero(rejected & missing) + 1
+            if len(r):
+                ax.scatter(est[r, 2], est[r, k], s=6, marker="o", color="tab:purple",
+                           zorder=3, label=f"estimate, no ball seen ({len(r)} frames)")
+            r = np.flatnonzero(rejected & ~missing) + 1
+            if len(r):
+                ax.scatter(det[r, 2], det[r, k], s=18, marker="x", color="tab:red", lw=0.8,
+                           label=f"rejected: over the NIS gate ({len(r)})")
         ax.plot(est[:, 2], est[:, k], color="tab:blue", lw=1.0, label="Kalman filter")
         if zoom:
             ax.set_xlim(lo[2], hi[2])
@@ -785,9 +788,9 @@ def _plot_tracks(fig, run: dict, title: str, rejected: np.ndarray | None = None,
                 note = f"{len(far)} detections outside the axes (e.g. z = {det[far[0], 2]:.0f} m)"
                 if rejected is not None:
                     note += f", {int(rejected[far - 1].sum())} of them rejected"
-                ax.text(0.02, 0.02, note, transform=ax.transAxes, fontsize="x-small",
-                        color="tab:red")
-        ax.set_xlabel("z (m, forward)")
+                ax.set_xlabel(f"z (m, forward)\n{note}", fontsize="small")
+        if not ax.get_xlabel():
+            ax.set_xlabel("z (m, forward)")
         ax.set_ylabel(f"{name} (m, {'right' if k == 0 else y_dir})")
         if k == 1 and y_dir == "down":
             ax.invert_yaxis()
