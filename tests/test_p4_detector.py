@@ -125,7 +125,7 @@ def tiny_sets(course_like):
 
 def test_tiny_training_lowers_the_loss_and_round_trips_weights_only(course_like, tmp_path):
     train_set, test_set = tiny_sets(course_like)
-    config = TrainConfig(epochs=6, batch_size=16, seed=1)
+    config = TrainConfig(epochs=3, batch_size=16, seed=1)
     model, history = train_detector(train_set, test_set, config, device="cpu", progress=False)
     torch.manual_seed(config.seed)
     initial = BallNet(config.width, camera=model.camera)
@@ -133,13 +133,13 @@ def test_tiny_training_lowers_the_loss_and_round_trips_weights_only(course_like,
     _, before = evaluate(initial, *train_set.tensors(), in_view=in_view)
     _, after = evaluate(model, *train_set.tensors(), in_view=in_view)
     assert after < 0.8 * before
-    assert len(history["train_mse"]) == len(history["epoch_seconds"]) == 6
+    assert len(history["train_mse"]) == len(history["epoch_seconds"]) == 3
     path = save_checkpoint(tmp_path / "net.pt", model, config, history)
     torch.load(path, weights_only=True)  # only tensors and plain data
     loaded, info = load_checkpoint(path)
     images = test_set.tensors()[0]
     assert np.array_equal(evaluate(loaded, images), evaluate(model, images))
-    assert info["config"]["epochs"] == 6 and info["history"] == history
+    assert info["config"]["epochs"] == 3 and info["history"] == history
     assert info["camera"]["fy"] < 0 and loaded.camera == model.camera
 
 

@@ -40,7 +40,7 @@ def _train(labels, small, y_sign):
     flip = np.array([1.0, y_sign, 1.0])
     train = BallImageDataset(small[:75], labels[:75] * flip)
     test = BallImageDataset(small[75:], labels[75:] * flip)
-    config = TrainConfig(epochs=4, batch_size=16, seed=3)
+    config = TrainConfig(epochs=3, batch_size=16, seed=3)
     model, history = train_detector(train, test, config, device="cpu", progress=False)
     return model, history, test
 
