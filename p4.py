@@ -561,8 +561,10 @@ def measurements_for_filter(detections, visible, remove_outliers: bool) -> np.nd
     return z
 
 
-def track(name: str, remove_outliers: bool) -> dict:
+def track(name: str, remove_outliers: bool, use_visibility: bool = True) -> dict:
     """Filter data set ``name``'s detections from t = 1 on; return arrays for figures/metrics.
+
+    ``use_visibility=False`` ignores the visibility file (the NIS gate alone rejects).
 
     Keys: truth (1000, 3), detections (1000, 3), visible (1000,) or None, means (1000,
     6), covs (1000, 6, 6) (row 0 = mu_0, sigma_0), accepted (999,), nis (999,),
@@ -570,6 +572,7 @@ def track(name: str, remove_outliers: bool) -> dict:
     (``detection_nis``).
     """
     truth, detections, visible = load_trajectory_inputs(name)
+    visible = visible if use_visibility else None
     z = measurements_for_filter(detections, visible, remove_outliers)
     solution = Q4_solution()
     mu_0, sigma_0 = process.INITIAL_MEAN, process.INITIAL_COV
@@ -857,6 +860,12 @@ def make_figures(fast: bool = False) -> dict:
     D_plain = track("D", remove_outliers=False)
     D_gated = track("D", remove_outliers=True)
     metrics = tracking_metrics(B, D_plain, D_gated, blank)
+    if D_gated["visible"] is not None:
+        # The NIS gate alone, as on the course's own predictions (no visibility file).
+        alone = ~track("D", remove_outliers=True, use_visibility=False)["accepted"]
+        hits = int(np.sum(alone & blank[1:]))
+        metrics["D_gate_only_precision"] = hits / max(int(alone.sum()), 1)
+        metrics["D_gate_only_recall"] = hits / max(int(blank[1:].sum()), 1)
     noise = _noise()
     baseline = noise["raw"].get("baseline_test_mse") if noise else None
 
