@@ -631,9 +631,9 @@ def read_checkpoint(path: Path = CHECKPOINT_PATH) -> dict:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as error:
-        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         raise BadInputError(f"refused: not a weights-only checkpoint, it holds other objects "
-                            f"({first[:160]})", path=path, command="pset4 train --force") from None
+                            f"({_unpickling_reason(error)}); nothing in it was run", path=path,
+                            command="pset4 train --force") from None
     except (OSError, RuntimeError, EOFError, ValueError) as error:
         raise BadInputError(f"not a readable checkpoint ({type(error).__name__}: "
                             f"{str(error)[:160]})", path=path,
@@ -644,6 +644,17 @@ def read_checkpoint(path: Path = CHECKPOINT_PATH) -> dict:
                             f"(with the fitted camera), got format {found}", path=path,
                             command="pset4 train --force")
     return payload
+
+
+def _unpickling_reason(error: Exception) -> str:
+    """The line of torch's weights-only refusal that names the object (no ANSI codes)."""
+    import re
+
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(error))
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    named = [line for line in lines if "Unsupported" in line or "GLOBAL" in line]
+    reason = (named or lines or [type(error).__name__])[0]
+    return reason.split(" Please use")[0].rstrip(".")[:160]
 
 
 def load_checkpoint(path: Path = CHECKPOINT_PATH) -> tuple[BallNet, dict]:
