@@ -1350,6 +1350,13 @@ def report(cases, runs, cli) -> str:
                  f"{sum(c.expect == 'value' for c in cases)} valid, "
                  f"{sum(c.expect == 'either' for c in cases)} either)")
     lines.append("  " + ", ".join(f"{k}: {counts.get(k, 0)}" for k in CATEGORIES))
+    for expect, what in (("error", "invalid"), ("value", "valid"), ("either", "either")):
+        group = Counter(c.outcome for c in cases if c.expect == expect)
+        lines.append(f"  {what}: " + ", ".join(f"{k}: {v}" for k, v in group.items()))
+    either = Counter("a clear error" if c.detail.split(":")[0].endswith("Error") else "a result"
+                     for c in cases if c.expect == "either" and c.outcome == GOOD)
+    lines.append("  the 'either' inputs that are good gave " +
+                 ", ".join(f"{k}: {v}" for k, v in either.items()))
     per = {}
     for c in cases:
         per.setdefault(c.function, Counter())[c.outcome] += 1
@@ -1368,6 +1375,10 @@ def report(cases, runs, cli) -> str:
     lines.append("NOT GOOD (inputs):")
     for c in cases:
         if c.outcome != GOOD:
+            lines.append(f"  [{c.outcome}] {c.function}: {c.label} -> {c.detail}")
+    lines.append("EITHER (valid or refused, both good):")
+    for c in cases:
+        if c.expect == "either":
             lines.append(f"  [{c.outcome}] {c.function}: {c.label} -> {c.detail}")
     lines.append("HARD RUNS:")
     for r in runs:
