@@ -101,7 +101,7 @@ STATE_NAMES = ("x", "y", "z", "vx", "vy", "vz")
 
 def data_paths():
     """(state path, measurement path) of problem 2e: (99, 6) and (99, 2) float64, rows t = 1..99."""
-    from common.paths import DATA_DIR
+    from pset4.paths import DATA_DIR
 
     return DATA_DIR / "Q2E_state.npy", DATA_DIR / "Q2E_measurement.npy"
 
@@ -123,7 +123,7 @@ def generate_data(force: bool = False, fast: bool = False) -> None:
     t = 1..99 (t = 0 is the known start). Re-running gives identical bytes; existing files
     are kept unless ``force``.
     """
-    from common.io import keep_existing, save_npy
+    from pset4.io import keep_existing, save_npy
 
     states, observations = course_simulation(Q2_solution, DATA_SEED, 100)
     for path, rows in zip(data_paths(), (states[1:], observations[1:])):
@@ -141,10 +141,10 @@ def load_data(state_path=None, measurement_path=None):
     """The problem-2e data: ``(states (N, 6), measurements (N, 2))`` float64, rows t = 1..N.
 
     Both files are checked (real-valued, finite, the shapes, N >= 1 rows in both):
-    ``common.errors.MissingInputError`` or ``BadInputError`` naming the file and
+    ``pset4.errors.MissingInputError`` or ``BadInputError`` naming the file and
     ``pset4 data`` otherwise.
     """
-    from common.io import load_array
+    from pset4.io import load_array
 
     default_states, default_measurements = data_paths()
     state_path = state_path or default_states
@@ -154,7 +154,7 @@ def load_data(state_path=None, measurement_path=None):
     measurements = load_array(measurement_path, (len(states), 2), command="pset4 data --force",
                               what="Q2E measurement file")
     if len(states) == 0:
-        from common.errors import BadInputError
+        from pset4.errors import BadInputError
 
         raise BadInputError("expected at least one row (t = 1..N), got 0", path=state_path,
                             command="pset4 data --force")
@@ -164,7 +164,7 @@ def load_data(state_path=None, measurement_path=None):
 def validate_inputs(fast: bool = False) -> None:
     """Read and check every input of :func:`make_figures` (the Q2E files); write nothing.
 
-    Raises the ``common.errors.UserError`` subclass that fits (missing or bad file).
+    Raises the ``pset4.errors.UserError`` subclass that fits (missing or bad file).
     """
     load_data()
 
@@ -281,21 +281,22 @@ def make_figures(fast: bool = False) -> dict:
     import matplotlib.pyplot as plt
 
     from common import plotting
+    from pset4.io import save_figure
 
     states, measurements = load_data()  # checked before anything is written
     states_sim, observations_sim = course_simulation(Q2_solution, DATA_SEED, 100)
-    plotting.save_figure(plot_simulation(states_sim, observations_sim), "2c_simulation")
+    save_figure(plot_simulation(states_sim, observations_sim), "2c_simulation")
 
     means, covs, obs_means, obs_covs = Q2_solution().EKF(measurements)
     fig, ax = plt.subplots(figsize=(8, 6))
     plotting.setup_image_axes(ax, "2e: predicted measurements (95 % ellipses) over measurements")
     plot_predicted_measurements(ax, measurements, obs_means, obs_covs)
-    plotting.save_figure(fig, "2e_predicted_measurements")
+    save_figure(fig, "2e_predicted_measurements")
 
     fig = plt.figure(figsize=(8, 7))
     plot_estimated_positions(fig, 111, states, means, covs,
                              "2e: EKF position estimates over the true trajectory (mono)")
-    plotting.save_figure(fig, "2e_estimated_positions")
+    save_figure(fig, "2e_estimated_positions")
 
     times = process.DT * np.arange(1, len(states) + 1)
     stds = np.sqrt(np.diagonal(covs, axis1=-2, axis2=-1))
@@ -303,7 +304,7 @@ def make_figures(fast: bool = False) -> dict:
     plotting.plot_axis_estimates(axes, times, states, means, stds, names=STATE_NAMES,
                                  units=("m",) * 3 + ("m/s",) * 3)
     axes[0].set_title("2e: mono EKF estimate ±2σ against the truth, per state axis")
-    plotting.save_figure(fig, "2e_per_axis")
+    save_figure(fig, "2e_per_axis")
 
     runs = 100 if fast else MONTE_CARLO_RUNS
     mc_states, mc_result = monte_carlo(Q2_solution, runs)
@@ -314,7 +315,7 @@ def make_figures(fast: bool = False) -> dict:
     plotting.plot_consistency(ax_nis, nis, "NIS", times)
     ax_nis.set_xlabel("time (s)")
     fig.suptitle(f"Mono EKF consistency over {runs} Monte Carlo runs")
-    plotting.save_figure(fig, "2_consistency")
+    save_figure(fig, "2_consistency")
 
     return {
         "data_run": per_axis_errors(states, means, covs),
@@ -329,8 +330,8 @@ def main() -> None:
     """``python p2.py``: make the data if missing, then the figures and the numbers of 2f."""
     import json
 
-    from common.io import update_metrics
-    from common.paths import FIGURE_DIR
+    from pset4.io import update_metrics
+    from pset4.paths import FIGURE_DIR
 
     generate_data()
     validate_inputs()
@@ -343,7 +344,7 @@ def main() -> None:
 if __name__ == "__main__":
     import sys
 
-    from common.errors import UserError
+    from pset4.errors import UserError
 
     try:
         main()

@@ -15,7 +15,6 @@ from common import process
 from common.camera import BASELINE, FOCAL, project, project_jacobian
 from common.checks import check_finite_result, check_in_front, check_shape
 from common.kalman import run_filter
-from common.paths import DATA_DIR, FIGURE_DIR
 from p2 import (
     PIXEL_VARIANCE,
     STATE_NAMES,
@@ -148,17 +147,24 @@ def simulate_data_set(seed: int = DATA_SEED) -> tuple[np.ndarray, np.ndarray]:
     return states[1:], measurements[1:]
 
 
-def generate_data(force: bool = False, fast: bool = False, directory=DATA_DIR) -> None:
+def _data_dir(directory=None):
+    """``directory`` as a Path; None: the project's data folder (``pset4.paths.DATA_DIR``)."""
+    from pathlib import Path
+
+    from pset4 import paths
+
+    return Path(paths.DATA_DIR if directory is None else directory)
+
+
+def generate_data(force: bool = False, fast: bool = False, directory=None) -> None:
     """Write ``Q3D_state.npy`` (99, 6) and ``Q3D_measurement.npy`` (99, 3) into ``directory``.
 
     Deterministic (seed ``DATA_SEED``), so a rerun writes identical bytes; existing files
     are kept unless ``force``; the writes are atomic. ``fast`` changes nothing (it is small).
     """
-    from pathlib import Path
+    from pset4.io import keep_existing, save_npy
 
-    from common.io import keep_existing, save_npy
-
-    directory = Path(directory)
+    directory = _data_dir(directory)
     paths = (directory / STATE_FILE, directory / MEASUREMENT_FILE)
     if all(keep_existing(path, force) for path in paths):
         return
@@ -169,27 +175,23 @@ def generate_data(force: bool = False, fast: bool = False, directory=DATA_DIR) -
             print(f"  wrote {path} {array.shape}", flush=True)
 
 
-def missing_inputs(fast: bool = False, directory=DATA_DIR) -> list[str]:
+def missing_inputs(fast: bool = False, directory=None) -> list[str]:
     """(path, command that makes it) of each input of ``make_figures`` that is missing."""
-    from pathlib import Path
-
-    paths = (Path(directory) / STATE_FILE, Path(directory) / MEASUREMENT_FILE)
+    paths = (_data_dir(directory) / STATE_FILE, _data_dir(directory) / MEASUREMENT_FILE)
     return [(path, "pset4 data") for path in paths if not path.exists()]
 
 
-def load_data(directory=DATA_DIR) -> tuple[np.ndarray, np.ndarray]:
+def load_data(directory=None) -> tuple[np.ndarray, np.ndarray]:
     """Read ``(states (N, 6), measurements (N, 3))`` float64 of 3d (the course's N = 99).
 
     Both files are checked (real-valued, finite, the shapes, N >= 1 rows in both):
-    ``common.errors.MissingInputError`` or ``BadInputError`` naming the file and the
+    ``pset4.errors.MissingInputError`` or ``BadInputError`` naming the file and the
     command that remakes it otherwise.
     """
-    from pathlib import Path
+    from pset4.errors import BadInputError
+    from pset4.io import load_array
 
-    from common.errors import BadInputError
-    from common.io import load_array
-
-    paths = (Path(directory) / STATE_FILE, Path(directory) / MEASUREMENT_FILE)
+    paths = (_data_dir(directory) / STATE_FILE, _data_dir(directory) / MEASUREMENT_FILE)
     command = "pset4 data --force"
     states = load_array(paths[0], (None, 6), command=command, what="Q3D state file")
     measurements = load_array(paths[1], (len(states), 3), command=command,
@@ -200,10 +202,10 @@ def load_data(directory=DATA_DIR) -> tuple[np.ndarray, np.ndarray]:
     return states, measurements
 
 
-def validate_inputs(fast: bool = False, directory=DATA_DIR) -> None:
+def validate_inputs(fast: bool = False, directory=None) -> None:
     """Read and check every input of :func:`make_figures` (the Q3D files); write nothing.
 
-    Raises the ``common.errors.UserError`` subclass that fits (missing or bad file).
+    Raises the ``pset4.errors.UserError`` subclass that fits (missing or bad file).
     """
     load_data(directory)
 
@@ -480,13 +482,13 @@ def figure_pf_rmse(times, curves: dict, runs: int, particles: int):
 # --------------------------------------------------------------------------- the stage
 
 
-def make_figures(fast: bool = False, data_dir=DATA_DIR, figure_dir=FIGURE_DIR) -> dict:
+def make_figures(fast: bool = False, data_dir=None, figure_dir=None) -> dict:
     """Draw the figures of problem 3 and return its metrics (stage "p3" of ``pset4 figures``).
 
     The 3d figures use ``data/Q3D_*.npy``; the comparisons use ``MONTE_CARLO_RUNS``
     simulated trajectories (the particle filters the first ``PARTICLE_RUNS`` of them).
     """
-    from common.plotting import save_figure
+    from pset4.io import save_figure
 
     runs = FAST_MONTE_CARLO_RUNS if fast else MONTE_CARLO_RUNS
     pf_runs = FAST_PARTICLE_RUNS if fast else PARTICLE_RUNS
@@ -553,8 +555,8 @@ if __name__ == "__main__":
     import matplotlib
 
     matplotlib.use("Agg")
-    from common.errors import UserError
-    from common.io import update_metrics
+    from pset4.errors import UserError
+    from pset4.io import update_metrics
 
     try:
         generate_data(force=False)

@@ -1,7 +1,7 @@
 """Problem 4: a linear Kalman filter whose measurements come from a learned ball detector.
 
 Positions are in the frame of the course's ball labels (x right, y *up*, z forward,
-metres; see ``common.ball_detector``: the detector fits the label-to-pixel mapping
+metres; see ``ball.detector``: the detector fits the label-to-pixel mapping
 from its training labels, so the sign of y is read from the data). The state
 x = (p, v) follows the problem-2 process model (A, Q of ``common.process``); the
 *measurement* is the detector's estimate of the ball centre, z_t = H x_t + v_t with
@@ -19,7 +19,7 @@ Both are done by the shared loop ``common.kalman.run_filter``. The gate is calib
 by ``pset4 train`` on the detector's errors on the Q4A test images
 (``calibrate_gate``), never on the sequences it is used on.
 
-Stages of ``pset4``: ``generate_data`` renders the images (``common.ball_render``),
+Stages of ``pset4``: ``generate_data`` renders the images (``ball.render``),
 ``train`` trains the detector and writes data/Q4B_predictions.npy and
 data/Q4D_predictions.npy ((1000, 3) float32, the course's format: the detector's
 output on every frame) with data/Q4B_visible.npy and data/Q4D_visible.npy ((1000,)
@@ -29,7 +29,7 @@ the figures; ``validate_inputs`` checks every input of ``make_figures`` first.
 ``--fast`` renders the same data but trains only 2 epochs on 300 images, into its own
 checkpoint data/Q4_detector_fast.pt (``checkpoint_path`` is the one place that says
 where a configuration's checkpoint lives). For a notebook:
-``train_and_save(TrainConfig(...), path=checkpoint_path(fast))`` trains with a
+``train_and_save(config_for(fast), path=checkpoint_path(fast))`` trains with a
 progress bar and returns the per-epoch history; ``show_test_examples()`` draws test
 images with the predictions.
 """
@@ -42,38 +42,16 @@ import time
 import warnings
 from dataclasses import asdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import matplotlib.pyplot as plt
 import numpy as np
 
-from common import ball_render, process
-from common.ball_detector import (
-    CHECKPOINT_FORMAT,
-    VISIBLE_THRESHOLD,
-    BallImageDataset,
-    TrainConfig,
-    blob_measurements,
-    classical_estimate,
-    detect,
-    label_masks,
-    load_checkpoint,
-    normalized_errors,
-    project_labels,
-    read_checkpoint,
-    read_noise_file,
-    residual_covariance,
-    save_checkpoint,
-    save_noise,
-    train_detector,
-)
-from common.ball_render import dataset_layout, generate_datasets, read_png
+from common import process
 from common.checks import check_shape
-from common.device import choose_device
-from common.errors import BadInputError, MissingInputError, UnwritableError
-from common.io import load_array, save_npy
 from common.kalman import gate_threshold, run_filter
-from common.paths import DATA_DIR, FIGURE_DIR
-from common.plotting import new_3d_axes, save_figure, set_equal_3d
+
+if TYPE_CHECKING:
+    from ball.detector import BallImageDataset, TrainConfig
 
 #: The gate: a detection is rejected when its NIS exceeds GATE_MARGIN times the largest
 #: normalised error rᵀ R⁻¹ r of the detector on the Q4A test images whose ball is in view
@@ -88,18 +66,18 @@ GATE_MARGIN = 10.0
 #: Used, with a warning, only when no trained detector has stored its R yet: the
 #: residual variances of the accuracy goal (0.05 m in x, y; 0.10 m in z), m².
 DEFAULT_R = np.diag([0.05**2, 0.05**2, 0.10**2])
-#: Where ``pset4 train`` writes; module names so that tests can point them elsewhere.
-CHECKPOINT_PATH = DATA_DIR / "Q4_detector.pt"
-FAST_CHECKPOINT_PATH = DATA_DIR / "Q4_detector_fast.pt"
-NOISE_PATH = DATA_DIR / "Q4_observation_noise.json"
-#: The detector's (1000, 3) float32 outputs on every frame (CONVENTIONS.md) ...
-PREDICTION_PATHS = {"B": DATA_DIR / "Q4B_predictions.npy", "D": DATA_DIR / "Q4D_predictions.npy"}
-#: ... and beside them its (1000,) float32 probability that a ball is visible (optional).
-VISIBILITY_PATHS = {"B": DATA_DIR / "Q4B_visible.npy", "D": DATA_DIR / "Q4D_visible.npy"}
-#: The small training configuration of ``--fast`` (CI, the notebooks' tests).
-FAST_CONFIG = TrainConfig(epochs=2, train_limit=300)
-#: The full configuration of ``pset4 train``.
-FULL_CONFIG = TrainConfig()
+#: The files ``pset4 train`` writes, in the data folder (``pset4.paths.DATA_DIR``, read
+#: when they are used, so that a test or ``PSET4_ROOT`` can point it elsewhere).
+CHECKPOINT_FILES = {False: "Q4_detector.pt", True: "Q4_detector_fast.pt"}
+NOISE_FILE = "Q4_observation_noise.json"
+#: The trajectories; the detector's (1000, 3) float32 outputs on every frame are
+#: ``Q4{name}_predictions.npy``, its (1000,) float32 probability that a ball is visible
+#: ``Q4{name}_visible.npy`` (optional).
+TRAJECTORIES = ("B", "D")
+#: The training configurations (``TrainConfig`` fields) of ``--fast`` (CI, the notebooks'
+#: tests) and of the full ``pset4 train``.
+FAST_TRAINING = {"epochs": 2, "train_limit": 300}
+FULL_TRAINING: dict = {}
 #: Frames in each trajectory (row 0 is t = 0).
 TRAJECTORY_FRAMES = 1000
 
@@ -112,17 +90,51 @@ def checkpoint_path(fast: bool = False) -> Path:
     configuration's file, so a fast run never writes over the full detector and a
     full run never trains into (or twice beside) the fast one.
     """
-    return FAST_CHECKPOINT_PATH if fast else CHECKPOINT_PATH
+    return data_dir() / CHECKPOINT_FILES[bool(fast)]
+
+
+def data_dir() -> Path:
+    """The data folder, ``pset4.paths.DATA_DIR`` (read at each call)."""
+    from pset4 import paths
+
+    return Path(paths.DATA_DIR)
+
+
+def noise_path() -> Path:
+    """Where ``pset4 train`` stores R and the gate (``ball.noise.save_noise``)."""
+    return data_dir() / NOISE_FILE
+
+
+def prediction_path(name: str) -> Path:
+    """The detector's (1000, 3) float32 positions of trajectory ``name`` ("B" or "D")."""
+    return data_dir() / f"Q4{name}_predictions.npy"
+
+
+def visibility_path(name: str) -> Path:
+    """The detector's (1000,) float32 probability that a ball is visible, of ``name``."""
+    return data_dir() / f"Q4{name}_visible.npy"
 
 
 def config_for(fast: bool = False) -> TrainConfig:
     """The training configuration of ``--fast`` or of the full run."""
-    return FAST_CONFIG if fast else FULL_CONFIG
+    from ball.detector import TrainConfig
+
+    return TrainConfig(**(FAST_TRAINING if fast else FULL_TRAINING))
 
 
 def _noise() -> dict | None:
-    """The checked noise file (parsed once per file version), or None."""
-    return read_noise_file(NOISE_PATH)
+    """The checked noise file (parsed once per file version), or None.
+
+    None too where the tooling is absent: the autograder's archive holds the problems
+    and ``common/`` only, no ``ball/``, ``pset4/`` or data folder.
+    """
+    try:
+        from ball.noise import read_noise_file
+    except ModuleNotFoundError as error:
+        if error.name not in ("ball", "pset4"):
+            raise
+        return None
+    return read_noise_file(noise_path())
 
 
 def observation_noise_from_detector() -> np.ndarray:
@@ -130,7 +142,7 @@ def observation_noise_from_detector() -> np.ndarray:
     noise = _noise()
     if noise is None:
         diagonal = ", ".join(f"{v:.4g}" for v in np.diag(DEFAULT_R))
-        warnings.warn(f"{NOISE_PATH} not found (run `pset4 train`); using the default R = "
+        warnings.warn(f"{NOISE_FILE} not found (run `pset4 train`); using the default R = "
                       f"diag({diagonal}) m²", stacklevel=2)
         return DEFAULT_R.copy()
     return noise["R"]
@@ -142,6 +154,8 @@ def calibrate_gate(predictions, truth, R) -> dict:
     Returns ``{"nis": threshold, "max_normalized_error": ..., "images": N, "margin":
     GATE_MARGIN, "chi2_floor": ..., "gaussian_largest": ...}`` (see ``GATE_MARGIN``).
     """
+    from ball.noise import normalized_errors
+
     largest = float(normalized_errors(predictions, truth, R).max())
     floor = gate_threshold(3, GATE_PROBABILITY)
     return {"nis": max(floor, GATE_MARGIN * largest), "max_normalized_error": largest,
@@ -155,7 +169,7 @@ def gate_from_detector() -> float:
     noise = _noise()
     if noise is None or noise["gate"] is None:
         floor = gate_threshold(3, GATE_PROBABILITY)
-        warnings.warn(f"no calibrated gate in {NOISE_PATH} (run `pset4 train`); using "
+        warnings.warn(f"no calibrated gate in {NOISE_FILE} (run `pset4 train`); using "
                       f"chi2.ppf({GATE_PROBABILITY}, 3) = {floor:.1f}", stacklevel=2)
         return floor
     return noise["gate"]
@@ -230,8 +244,10 @@ def generate_data(force: bool = False, fast: bool = False) -> None:
     ``fast`` renders the same files: the layout of CONVENTIONS.md is fixed and the
     data are byte-identical either way, so a later full run never sees a smaller set.
     """
+    from ball.render import generate_datasets
+
     del fast
-    generate_datasets(force=force, data_dir=DATA_DIR)
+    generate_datasets(force=force, data_dir=data_dir())
 
 
 # ----------------------------------------------------------------------------- stage: train
@@ -239,13 +255,15 @@ def generate_data(force: bool = False, fast: bool = False) -> None:
 
 def train_outputs(fast: bool = False) -> list[Path]:
     """Every file ``train`` writes: the checkpoint, the noise file, detections, visibility."""
-    return [checkpoint_path(fast), NOISE_PATH, *PREDICTION_PATHS.values(),
-            *VISIBILITY_PATHS.values()]
+    return [checkpoint_path(fast), noise_path(), *map(prediction_path, TRAJECTORIES),
+            *map(visibility_path, TRAJECTORIES)]
 
 
 def check_writable(paths) -> None:
     """Raise ``UnwritableError`` unless a file can be created beside each of ``paths``
     (and none of them is a folder); creates missing parent folders."""
+    from pset4.errors import UnwritableError
+
     for path in paths:
         path = Path(path)
         try:
@@ -263,6 +281,9 @@ def check_writable(paths) -> None:
 
 def _checkpoint_matches(path: Path, config: TrainConfig) -> bool:
     """Whether ``path`` holds a current-format checkpoint trained with ``config``."""
+    from ball.detector import CHECKPOINT_FORMAT, read_checkpoint
+    from pset4.errors import BadInputError
+
     if not Path(path).exists():
         return False
     try:
@@ -275,15 +296,18 @@ def _checkpoint_matches(path: Path, config: TrainConfig) -> bool:
 def train_and_save(config: TrainConfig, progress: bool = True, path=None) -> dict:
     """Train the detector with ``config`` on Q4A_data and save the checkpoint at ``path``.
 
-    ``path`` defaults to ``checkpoint_path(config == FAST_CONFIG)``. Returns the
+    ``path`` defaults to ``checkpoint_path(config == config_for(True))``. Returns the
     history (per-epoch ``train_mse``, ``test_mse`` in m², ``seconds``,
     ``epoch_seconds``) with ``device`` and ``load_average`` (1 min, at the end) added.
     For the notebook: shows a tqdm bar.
     """
-    path = checkpoint_path(config == FAST_CONFIG) if path is None else Path(path)
+    from ball.detector import BallImageDataset, save_checkpoint, train_detector
+    from pset4.device import choose_device
+
+    path = checkpoint_path(config == config_for(True)) if path is None else Path(path)
     check_writable([path])
-    train_set = BallImageDataset.from_folder("train", data_dir=DATA_DIR, progress=progress)
-    test_set = BallImageDataset.from_folder("test", data_dir=DATA_DIR, progress=progress)
+    train_set = BallImageDataset.from_folder("train", data_dir=data_dir(), progress=progress)
+    test_set = BallImageDataset.from_folder("test", data_dir=data_dir(), progress=progress)
     device = choose_device()
     print(f"  training the ball detector on {device} ({config.epochs} epochs, "
           f"{config.train_limit or len(train_set)} images)", flush=True)
@@ -310,6 +334,8 @@ def fit_or_reuse(fast: bool = False, force: bool = False) -> tuple[Path, bool, f
 
 def _pixel_rmse(camera: dict, predictions, truth) -> np.ndarray:
     """RMS (u, v) pixel error (2,) of predicted positions (N, 3) m, missed ones (NaN) left out."""
+    from ball.detector import project_labels
+
     errors = project_labels(camera, predictions)[0] - project_labels(camera, truth)[0]
     return np.sqrt(np.nanmean(errors**2, axis=0))
 
@@ -320,6 +346,15 @@ def detector_metrics(model, test_set: BallImageDataset, train_set: BallImageData
     The test MSE is over the test images whose ball is wholly in view (``label_masks``);
     ``test_excluded`` counts the others and ``test_mse_all`` includes them.
     """
+    from ball.detector import (
+        VISIBLE_THRESHOLD,
+        blob_measurements,
+        classical_estimate,
+        detect,
+        label_masks,
+    )
+    from ball.noise import residual_covariance
+
     camera = model.camera
     truth = test_set.positions.numpy().astype(float)
     in_view, visible = label_masks(test_set.images, truth, camera)
@@ -369,7 +404,7 @@ def foreign_predictions(name: str) -> bool:
     is someone else's (e.g. the course's own predictions dropped into data/). A noise
     file of an older version (no record) counts as ours.
     """
-    path = PREDICTION_PATHS[name]
+    path = prediction_path(name)
     if not path.exists():
         return False
     noise = _noise()
@@ -386,20 +421,24 @@ def write_detections(model, force: bool = False) -> dict:
     and no visibility is written beside it (the filter then gates alone), unless
     ``force``. Returns {name: sha256} of the predictions files written.
     """
+    from ball.detector import BallImageDataset, detect
+    from pset4.io import save_npy
+
     written = {}
-    for name, prediction_path in PREDICTION_PATHS.items():
+    for name in TRAJECTORIES:
+        predictions = prediction_path(name)
         if not force and foreign_predictions(name):
-            print(f"  kept {prediction_path}: pset4 train did not write it (the course's own "
+            print(f"  kept {predictions}: pset4 train did not write it (the course's own "
                   "detections?); the filter gates them without visibility (pass --force to "
                   "replace it)", flush=True)
-            VISIBILITY_PATHS[name].unlink(missing_ok=True)  # ours, of other detections
+            visibility_path(name).unlink(missing_ok=True)  # ours, of other detections
             continue
-        images = BallImageDataset.from_folder(name, data_dir=DATA_DIR).images
+        images = BallImageDataset.from_folder(name, data_dir=data_dir()).images
         positions, visible = detect(model, images)
-        save_npy(prediction_path, positions.astype(np.float32), force=True)
-        save_npy(VISIBILITY_PATHS[name], visible.astype(np.float32), force=True)
-        written[name] = _sha256(prediction_path)
-        print(f"  wrote {prediction_path} and {VISIBILITY_PATHS[name].name}", flush=True)
+        save_npy(predictions, positions.astype(np.float32), force=True)
+        save_npy(visibility_path(name), visible.astype(np.float32), force=True)
+        written[name] = _sha256(predictions)
+        print(f"  wrote {predictions} and {visibility_path(name).name}", flush=True)
     return written
 
 
@@ -408,8 +447,12 @@ def validate_training_inputs(fast: bool = False) -> None:
     (``UnwritableError``), the Q4A positions files are (N, 3) and finite and every image
     of Q4A, Q4B and Q4D exists (``MissingInputError`` / ``BadInputError``, naming
     ``pset4 data``). ``pset4 train`` calls it first."""
+    from ball.render import dataset_layout
+    from pset4.errors import MissingInputError
+    from pset4.io import load_array
+
     check_writable(train_outputs(fast))
-    layout = dataset_layout(DATA_DIR)
+    layout = dataset_layout(data_dir())
     for name in ("train", "test"):
         paths, positions_path, _ = layout[name]
         load_array(positions_path, (len(paths), 3), command="pset4 data",
@@ -434,14 +477,17 @@ def train(force: bool = False, fast: bool = False) -> dict:
     metrics (``detector_metrics``) with ``kept_predictions``, the data sets whose
     predictions file was kept.
     """
+    from ball.detector import BallImageDataset, load_checkpoint
+    from ball.noise import save_noise
+
     validate_training_inputs(fast)
     path, reused, seconds = fit_or_reuse(fast, force)
     model, info = load_checkpoint(path)
-    train_set = BallImageDataset.from_folder("train", data_dir=DATA_DIR)
-    test_set = BallImageDataset.from_folder("test", data_dir=DATA_DIR)
+    train_set = BallImageDataset.from_folder("train", data_dir=data_dir())
+    test_set = BallImageDataset.from_folder("test", data_dir=data_dir())
     metrics = detector_metrics(model, test_set, train_set)
     written = write_detections(model, force)
-    save_noise(metrics.pop("R"), NOISE_PATH, model=path.name, gate=metrics["gate_calibration"],
+    save_noise(metrics.pop("R"), noise_path(), model=path.name, gate=metrics["gate_calibration"],
                note="diagonal mean squared residual of the detector on the test images whose "
                     f"ball is wholly in view ({metrics['test_images'] - metrics['test_excluded']}"
                     f" of {metrics['test_images']})",
@@ -460,7 +506,7 @@ def train(force: bool = False, fast: bool = False) -> dict:
         "train_step_seconds": seconds,
         "training_device": history.get("device", "?"),
         "reused_checkpoint": reused,
-        "kept_predictions": sorted(set(PREDICTION_PATHS) - set(written)),
+        "kept_predictions": sorted(set(TRAJECTORIES) - set(written)),
         "fast": fast,
     }
 
@@ -469,7 +515,9 @@ def train(force: bool = False, fast: bool = False) -> dict:
 
 
 def _images_of(name: str) -> list[Path]:
-    return dataset_layout(DATA_DIR)[name][0]
+    from ball.render import dataset_layout
+
+    return dataset_layout(data_dir())[name][0]
 
 
 def missing_inputs(fast: bool = False) -> list[tuple[Path, str]]:
@@ -477,13 +525,15 @@ def missing_inputs(fast: bool = False) -> list[tuple[Path, str]]:
 
     The visibility files are optional (the course's own predictions come without one).
     """
+    from ball.render import dataset_layout
+
     train_command = f"pset4 train{' --fast' if fast else ''}"
-    layout = dataset_layout(DATA_DIR)
+    layout = dataset_layout(data_dir())
     needed = [(layout[name][1], "pset4 data") for name in ("test", "B", "D")]
     needed += [(next((p for p in layout[name][0] if not p.exists()), layout[name][0][0]),
                 "pset4 data") for name in ("test", "D")]
-    needed += [(checkpoint_path(fast), train_command), (NOISE_PATH, train_command)]
-    needed += [(path, train_command) for path in PREDICTION_PATHS.values()]
+    needed += [(checkpoint_path(fast), train_command), (noise_path(), train_command)]
+    needed += [(prediction_path(name), train_command) for name in TRAJECTORIES]
     return [(path, command) for path, command in needed if not path.exists()]
 
 
@@ -493,19 +543,23 @@ def load_trajectory_inputs(name: str):
     Row 0 is t = 0. Every file is checked (shape, dtype, finiteness; visibility in
     [0, 1]); the visibility file is optional.
     """
-    positions_path = dataset_layout(DATA_DIR)[name][1]
+    from ball.render import dataset_layout
+    from pset4.errors import BadInputError
+    from pset4.io import load_array
+
+    positions_path = dataset_layout(data_dir())[name][1]
     truth = load_array(positions_path, (TRAJECTORY_FRAMES, 3), command="pset4 data",
                        what="ground-truth positions")
-    detections = load_array(PREDICTION_PATHS[name], (TRAJECTORY_FRAMES, 3),
+    detections = load_array(prediction_path(name), (TRAJECTORY_FRAMES, 3),
                             command="pset4 train", allow_nan_rows=True, what="detections")
     visible = None
-    if VISIBILITY_PATHS[name].exists():
-        visible = load_array(VISIBILITY_PATHS[name], (TRAJECTORY_FRAMES,),
+    if visibility_path(name).exists():
+        visible = load_array(visibility_path(name), (TRAJECTORY_FRAMES,),
                              command="pset4 train", what="visibility")
         if visible.min() < 0 or visible.max() > 1:
             raise BadInputError(f"expected probabilities in [0, 1], got values in "
                                 f"[{visible.min():.3g}, {visible.max():.3g}]",
-                                path=VISIBILITY_PATHS[name], command="pset4 train")
+                                path=visibility_path(name), command="pset4 train")
     return truth, detections, visible
 
 
@@ -516,11 +570,16 @@ def validate_inputs(fast: bool = False) -> None:
     corrupt, of another shape, dtype or range, or that belongs to another detector; the
     CLI calls it before anything is written.
     """
+    from ball.detector import read_checkpoint
+    from ball.render import dataset_layout
+    from pset4.errors import BadInputError, MissingInputError
+    from pset4.io import load_array
+
     for path, command in missing_inputs(fast):
         raise MissingInputError("is missing", path=path, command=command)
     for name in ("B", "D"):
         load_trajectory_inputs(name)
-    layout = dataset_layout(DATA_DIR)
+    layout = dataset_layout(data_dir())
     load_array(layout["test"][1], (len(layout["test"][0]), 3), command="pset4 data",
                what="test positions")
     noise = _noise()
@@ -528,10 +587,10 @@ def validate_inputs(fast: bool = False) -> None:
     train_command = f"pset4 train{' --fast' if fast else ''}"
     if noise["model"] != expected:
         raise BadInputError(f"the detections in data/ are those of {noise['model'] or 'another'}"
-                            f" detector, not of {expected}", path=NOISE_PATH,
+                            f" detector, not of {expected}", path=noise_path(),
                             command=train_command)
     if noise["gate"] is None:
-        raise BadInputError("no calibrated outlier gate", path=NOISE_PATH, command=train_command)
+        raise BadInputError("no calibrated outlier gate", path=noise_path(), command=train_command)
     read_checkpoint(checkpoint_path(fast))
 
 
@@ -555,6 +614,8 @@ def measurements_for_filter(detections, visible, remove_outliers: bool) -> np.nd
     becomes a row of NaN (missing: predict only); otherwise (part c), or without a
     visibility file, the raw detections.
     """
+    from ball.detector import VISIBLE_THRESHOLD
+
     z = np.array(detections, dtype=float)
     if remove_outliers and visible is not None:
         z[np.asarray(visible) <= VISIBLE_THRESHOLD] = np.nan
@@ -676,6 +737,8 @@ def tracking_metrics(B: dict, D_plain: dict, D_gated: dict, blank: np.ndarray) -
 
 def plot_learning_curve(ax, history: dict, baseline_mse: float | None = None):
     """Per-epoch train and test MSE (m²) on ``ax`` (log scale); return the lines."""
+    import matplotlib.pyplot as plt
+
     epochs = history["epoch"]
     lines = [ax.plot(epochs, history["train_mse"], "o-", ms=3, label="train (mini-batch mean)")[0],
              ax.plot(epochs, history["test_mse"], "s-", ms=3,
@@ -696,6 +759,8 @@ def plot_test_examples(axes, images, truth, predictions, camera: dict, half: int
     """Crops of test images (N, 480, 640, 3) around the ball with the true (N, 3) and
     predicted (N, 3) centres projected through the fitted ``camera``; one ax per image;
     return the axes."""
+    from ball.detector import project_labels
+
     for ax, image, p_true, p_pred in zip(axes, images, truth, predictions):
         u, v = project_labels(camera, p_true)[0]
         u0 = int(np.clip(u - half, 0, image.shape[1] - 2 * half))
@@ -717,8 +782,13 @@ def plot_test_examples(axes, images, truth, predictions, camera: dict, half: int
 def show_test_examples(count: int = 6, start: int = 0, fast: bool = False):
     """A figure of ``count`` test images (those whose ball is wholly in view, from the
     ``start``-th) with the detector's predictions (for the notebook)."""
+    import matplotlib.pyplot as plt
+
+    from ball.detector import BallImageDataset, detect, label_masks, load_checkpoint
+    from ball.render import read_png
+
     model, _ = load_checkpoint(checkpoint_path(fast))
-    test_set = BallImageDataset.from_folder("test", data_dir=DATA_DIR, progress=False)
+    test_set = BallImageDataset.from_folder("test", data_dir=data_dir(), progress=False)
     in_view, _ = label_masks(test_set.images, test_set.positions.numpy(), model.camera)
     index = np.flatnonzero(in_view)[start:start + count]
     predictions, _ = detect(model, test_set.images[index])
@@ -749,6 +819,8 @@ def _plot_tracks(fig, run: dict, title: str, rejected: np.ndarray | None = None,
     ``zoom``: limit the views to the true trajectory and the estimate (with equal metres
     in 3D) and say how many detections lie outside; otherwise the axes span everything.
     """
+    from common.plotting import new_3d_axes, set_equal_3d
+
     truth, det, est = run["truth"], run["detections"], run["means"][:, :3]
     lo = np.minimum(truth.min(axis=0), est.min(axis=0)) - 0.3
     hi = np.maximum(truth.max(axis=0), est.max(axis=0)) + 0.3
@@ -807,6 +879,10 @@ def plot_trajectory_b(run: dict, metrics: dict, y_dir: str = "up"):
     """Figure 4b: 3D trajectory and per-axis time series of truth, detections, estimate.
 
     ``y_dir``: which way the labels' y points in the image (``y_direction``)."""
+    import matplotlib.pyplot as plt
+
+    from common.plotting import new_3d_axes, set_equal_3d
+
     fig = plt.figure(figsize=(15, 5.5))
     ax3 = new_3d_axes(fig, 121)
     ax3.set_ylabel(f"y (m, {y_dir})")
@@ -837,10 +913,12 @@ def plot_trajectory_b(run: dict, metrics: dict, y_dir: str = "up"):
 
 
 def render_comparison_figure():
-    """Figure "4_render_vs_course": ``common.ball_stats`` measurements of the Q4A test images."""
-    from common import ball_stats
+    """Figure "4_render_vs_course": ``ball.stats`` measurements of the Q4A test images."""
+    from ball import stats as ball_stats
+    from ball.render import dataset_layout
+    from pset4.io import load_array
 
-    paths, positions_path, _ = dataset_layout(DATA_DIR)["test"]
+    paths, positions_path, _ = dataset_layout(data_dir())["test"]
     positions = load_array(positions_path, (len(paths), 3), command="pset4 data",
                            what="test positions")
     return ball_stats.comparison_figure(ball_stats.measure_images(paths, positions))
@@ -852,10 +930,16 @@ def make_figures(fast: bool = False) -> dict:
     Every input is checked first (``validate_inputs``); nothing in data/ is written.
     The blank frames of Q4D are read from its images (``ball_render.blank_frames``).
     """
+    import matplotlib.pyplot as plt
+
+    from ball import render as ball_render
+    from ball.detector import load_checkpoint
+    from pset4.io import save_figure
+
     validate_inputs(fast)
     _, info = load_checkpoint(checkpoint_path(fast))
     y_dir = y_direction(info["camera"])
-    blank = np.asarray(ball_render.blank_frames(DATA_DIR), dtype=bool)
+    blank = np.asarray(ball_render.blank_frames(data_dir()), dtype=bool)
     B = track("B", remove_outliers=False)
     D_plain = track("D", remove_outliers=False)
     D_gated = track("D", remove_outliers=True)
@@ -872,25 +956,25 @@ def make_figures(fast: bool = False) -> dict:
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     plot_learning_curve(ax, info["history"], baseline)
     ax.set_title("Q4A: ball detector learning curve (test: balls wholly in view)")
-    save_figure(fig, "4a_learning_curve", FIGURE_DIR)
-    save_figure(show_test_examples(6, fast=fast), "4a_test_examples", FIGURE_DIR)
-    save_figure(plot_trajectory_b(B, metrics, y_dir), "4b_trajectory", FIGURE_DIR)
+    save_figure(fig, "4a_learning_curve")
+    save_figure(show_test_examples(6, fast=fast), "4a_test_examples")
+    save_figure(plot_trajectory_b(B, metrics, y_dir), "4b_trajectory")
 
     fig = plt.figure(figsize=(16, 5))
     _plot_tracks(fig, D_plain, "Q4D without outlier rejection: RMSE "
                  f"{metrics['D_no_rejection_filtered_rmse']:.2f} m", blank=blank, y_dir=y_dir)
     fig.tight_layout()
-    save_figure(fig, "4c_no_rejection", FIGURE_DIR)
+    save_figure(fig, "4c_no_rejection")
     fig = plt.figure(figsize=(16, 5))
     how = "visibility + NIS gate" if metrics["D_visibility_used"] else "NIS gate"
     _plot_tracks(fig, D_gated, f"Q4D with rejection ({how} {metrics['gate_threshold_nis']:.0f}):"
                  f" RMSE {metrics['D_with_rejection_filtered_rmse']:.3f} m",
                  rejected=~D_gated["accepted"], zoom=True, y_dir=y_dir)
     fig.tight_layout()
-    save_figure(fig, "4d_with_rejection", FIGURE_DIR)
+    save_figure(fig, "4d_with_rejection")
     try:
-        save_figure(render_comparison_figure(), "4_render_vs_course", FIGURE_DIR)
-    except ImportError as error:  # common.ball_stats is the renderer's; say so, keep going
+        save_figure(render_comparison_figure(), "4_render_vs_course")
+    except ImportError as error:  # ball.stats is the renderer's; say so, keep going
         warnings.warn(f"figure 4_render_vs_course not drawn: {error}", stacklevel=2)
     metrics["label_y_direction"] = y_dir
     metrics["camera_fit"] = dict(info["camera"])
@@ -901,8 +985,8 @@ if __name__ == "__main__":
     import matplotlib
 
     matplotlib.use("Agg")
-    from common.io import update_metrics
-    from common.notebook import print_metrics
+    from pset4.io import update_metrics
+    from pset4.notebook import print_metrics
 
     generate_data()
     update_metrics("p4", train())

@@ -1,4 +1,5 @@
-"""Shared helpers of PSET 4: camera, process model, the filter loop, plotting, safe I/O."""
+"""The shared mathematics of PSET 4: camera, process model, Kalman and particle filters,
+consistency, checks, plotting. Nothing here imports the tooling, ball/ or a problem."""
 
 __all__ = ["draw_2d", "draw_3d"]
 

@@ -2,15 +2,11 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
-import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Ellipse
 from scipy.stats import chi2
 
 from common.camera import HEIGHT, WIDTH
-from common.paths import FIGURE_DIR
 
 #: Probability mass inside the drawn error ellipses and ellipsoids.
 CONFIDENCE = 0.95
@@ -156,23 +152,3 @@ def plot_consistency(ax, summary: dict, name: str, times=None):
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize="small")
     return line, band
-
-
-def save_figure(fig, name: str, directory: Path = FIGURE_DIR, dpi: int = 150) -> Path:
-    """Save ``fig`` as ``directory/name.png`` (150 dpi) atomically, close it, return the path.
-
-    The PNG is written to a temporary beside it and renamed when complete
-    (:func:`common.io.atomic_path`): an exception or a kill during ``savefig`` leaves the
-    previous figure or none, never a truncated one under the final name. The figure is
-    closed either way. Wide figures of photographs can take a lower ``dpi``: at 150 they
-    are megabytes.
-    """
-    from common.io import atomic_path
-
-    path = Path(directory) / f"{name}.png"
-    try:
-        with atomic_path(path, force=True) as tmp:
-            fig.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight")
-    finally:
-        plt.close(fig)
-    return path

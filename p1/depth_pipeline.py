@@ -16,14 +16,14 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from common.device import free_cpu_threads
-from common.errors import BadInputError, MissingInputError, UserError
-from common.plotting import save_figure
 from p1.depth_eval import EDGE_FRACTION, INTERIOR, evaluate
 from p1.depth_seed_study import load_study
 from p1.problems import generate_image_left
 from p1.synthetic import TEST_SEED, make_dataset
 from p1.train_depth import ABLATION_CHECKPOINT, SHIPPED_CHECKPOINT, load_checkpoint
+from pset4.device import free_cpu_threads
+from pset4.errors import BadInputError, MissingInputError, UserError
+from pset4.io import save_figure
 
 #: Held-out pairs evaluated at figure time (the same 64 as at the end of training).
 HELD_OUT_PAIRS = 64
@@ -199,7 +199,7 @@ def missing_inputs(fast: bool = False) -> list[tuple]:
 
 
 def read_checkpoint(path: Path):
-    """``load_checkpoint(path)`` on the CPU, with a ``common.errors`` kind naming the file
+    """``load_checkpoint(path)`` on the CPU, with a ``pset4.errors`` kind naming the file
     and the command that remakes it when it is missing, corrupt or of another format."""
     import pickle
 
@@ -220,7 +220,7 @@ def read_checkpoint(path: Path):
 
 def _shown(path: Path) -> str:
     """``path`` relative to the repository when inside it (as git wants it)."""
-    from common.paths import CODE_ROOT
+    from pset4.paths import CODE_ROOT
 
     try:
         return str(Path(path).resolve().relative_to(CODE_ROOT))
@@ -249,8 +249,8 @@ def validate_inputs(fast: bool = False) -> None:
     (if present, and trained on the same rig) and the seed study JSON (if present)."""
     import json
 
-    from common.errors import UserErrors
     from p1.depth_seed_study import STUDY_PATH
+    from pset4.errors import UserErrors
 
     problems = []
     rigs = {}

@@ -15,10 +15,10 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from common.io import atomic_path
 from p1.synthetic import StereoRig
 from p1.train_depth import ABLATION_CHECKPOINT, DEFAULT, SHIPPED_CHECKPOINT, evaluation_summary
 from p1.train_depth import train as train_network
+from pset4.io import atomic_path
 
 STUDY_PATH = Path(__file__).with_name("depth_seed_study.json")
 

@@ -24,8 +24,6 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from common.errors import BadInputError, MissingInputError
-from common.plotting import save_figure
 from p1.problems import (
     StereoRandomFlip,
     bilinear_sampler,
@@ -33,6 +31,8 @@ from p1.problems import (
     generate_image_right,
 )
 from p1.stereo_pair import DATA_PATH, load_pair, write_data
+from pset4.errors import BadInputError, MissingInputError
+from pset4.io import save_figure
 
 #: Colour map of disparities and of error maps.
 DISPARITY_CMAP = "magma"
@@ -296,7 +296,7 @@ def read_pair(path: Path = DATA_PATH) -> dict[str, np.ndarray]:
 
 def validate_inputs(fast: bool = False) -> None:
     """Read and check every input of ``make_figures`` (``p1/data.npz``); raise the
-    ``common.errors`` kind that fits, naming the file and the command that fixes it."""
+    ``pset4.errors`` kind that fits, naming the file and the command that fixes it."""
     read_pair(DATA_PATH)
 
 
@@ -324,8 +324,8 @@ def main() -> None:
     the same code path as ``pset4 data --only p1`` and ``pset4 figures --only p1`` (every
     input checked first, a user error printed as one line and exit status 2); prints the
     numbers."""
-    from common.cli import main as pset4
-    from common.io import load_metrics
+    from pset4.cli import main as pset4
+    from pset4.io import load_metrics
 
     status = pset4(["data", "--only", "p1"]) or pset4(["figures", "--only", "p1"])
     if status == 0:

@@ -31,14 +31,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.device import choose_device, free_cpu_threads
-from common.io import atomic_path, keep_existing
-from common.paths import OUTPUT_DIR
 from p1.depth_eval import evaluate
 from p1.depth_net import DEFAULT_CHANNELS, DepthNet, count_parameters, upsample
 from p1.losses import monodepth_loss
 from p1.problems import StereoRandomFlip
 from p1.synthetic import TEST_SEED, TRAIN_SEED, StereoRig, make_dataset
+from pset4.device import choose_device, free_cpu_threads
+from pset4.io import atomic_path, keep_existing
+from pset4.paths import OUTPUT_DIR
 
 #: The shipped checkpoints (committed) and their evaluation summaries.
 SHIPPED_CHECKPOINT = Path(__file__).with_name("depth_checkpoint.pt")

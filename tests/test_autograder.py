@@ -1,44 +1,71 @@
-"""The autograder zip holds exactly the code, and its modules import from an empty folder."""
+"""The autograder zip holds what the problems import and none of the tooling, and works alone.
+
+The archive: p1/problems.py, p2.py, p3.py, p4.py, plot_helper.py and common/*.py (the
+shared mathematics); no pset4/ (the tooling), no ball/ (problem 4's renderer and
+detector), nothing else of p1/. Unpacked into an empty folder and run with only that
+folder on the path (``python -I``), every module imports and the starter's calls run.
+"""
 
 import subprocess
 import sys
 import zipfile
+from pathlib import Path
 
-from common.autograder import build_zip
+from pset4.autograder import build_zip
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_zip_content_is_exactly_the_code(tmp_path):
+def test_zip_content_is_exactly_the_code_the_problems_import(tmp_path):
     names = zipfile.ZipFile(build_zip(tmp_path / "a.zip")).namelist()
-    top_level = {"p2.py", "p3.py", "p4.py", "plot_helper.py"}
-    assert top_level | {"p1/problems.py", "common/__init__.py"} <= set(names)
-    for name in names:
-        top = name.split("/")[0]
-        assert name.endswith(".py"), name
-        assert top in {"p1", "common"} or name in top_level, name
-        assert "__pycache__" not in name
+    common = {f"common/{p.name}" for p in (ROOT / "common").glob("*.py")}
+    expected = {"p1/problems.py", "p2.py", "p3.py", "p4.py", "plot_helper.py"} | common
+    assert sorted(names) == sorted(expected)
+    assert "common/kalman.py" in names and "common/camera.py" in names
     assert len(names) == len(set(names))
 
 
-def test_zip_modules_import_in_isolation(tmp_path):
-    zipfile.ZipFile(build_zip(tmp_path / "a.zip")).extractall(tmp_path / "unzipped")
-    modules = ["p1.problems", "p2", "p3", "p4", "common", "plot_helper"]
-    script = (
-        "import importlib, sys, pathlib\n"
-        f"root = pathlib.Path({str(tmp_path / 'unzipped')!r}).resolve()\n"
-        "sys.path.insert(0, str(root))\n"
-        f"for name in {modules!r}:\n"
-        "    module = importlib.import_module(name)\n"
-        "    assert root in pathlib.Path(module.__file__).resolve().parents, module.__file__\n"
-        "from p2 import Q2_solution\n"
-        "from p3 import Q3_solution\n"
-        "from p4 import Q4_solution\n"
-        "from p1.problems import StereoRandomFlip, bilinear_sampler\n"
-        "from common import draw_2d, draw_3d\n"
-        "import plot_helper\n"
-        "assert plot_helper.draw_2d is draw_2d and plot_helper.draw_3d is draw_3d\n"
-        "print('ok')\n"
-    )
-    result = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True,
-                            text=True, env={"PATH": "", "MPLBACKEND": "Agg"})
+STARTER_CALLS = """
+import importlib, pathlib, sys, warnings
+import numpy as np
+root = pathlib.Path(sys.argv[1]).resolve()
+sys.path.insert(0, str(root))
+for name in ["p1.problems", "p2", "p3", "p4", "common"]:
+    module = importlib.import_module(name)
+    assert root in pathlib.Path(module.__file__).resolve().parents, module.__file__
+heavy = [m for m in ("matplotlib", "ball", "pset4") if m in sys.modules]
+assert not heavy, heavy
+from p2 import Q2_solution
+from p3 import Q3_solution
+from p4 import Q4_solution
+from p1.problems import StereoRandomFlip, bilinear_sampler
+from common import draw_2d, draw_3d
+import plot_helper
+assert root in pathlib.Path(plot_helper.__file__).resolve().parents
+assert plot_helper.draw_2d is draw_2d and plot_helper.draw_3d is draw_3d
+rng = np.random.default_rng(0)
+for solution in (Q2_solution(), Q3_solution()):
+    states, observations = solution.simulation(T=20)
+    means, covs, obs_means, obs_covs = solution.EKF(observations[1:])
+    assert means.shape[-1] == 6 and np.all(np.isfinite(means))
+with warnings.catch_warnings(record=True):  # no detector trained here: the default R
+    warnings.simplefilter("always")
+    kf = Q4_solution().KF(rng.normal(size=(30, 3)) + [0, 0, 5], np.r_[0, 0, 5, 0, 0, 0],
+                          np.eye(6), True)
+assert kf[0].shape == (31, 6) and np.all(np.isfinite(kf[0]))
+import torch
+disparity = torch.zeros(1, 1, 4, 5)
+image = torch.rand(1, 3, 4, 5)
+assert torch.allclose(bilinear_sampler(image, disparity), image)
+print("ok")
+"""
+
+
+def test_zip_modules_import_and_run_in_isolation(tmp_path):
+    unzipped = tmp_path / "unzipped"
+    zipfile.ZipFile(build_zip(tmp_path / "a.zip")).extractall(unzipped)
+    result = subprocess.run([sys.executable, "-I", "-c", STARTER_CALLS, str(unzipped)],
+                            cwd=tmp_path, capture_output=True, text=True,
+                            env={"PATH": "", "MPLBACKEND": "Agg"})
     assert result.returncode == 0, result.stderr
-    assert result.stdout.strip() == "ok"
+    assert result.stdout.strip().splitlines()[-1] == "ok"

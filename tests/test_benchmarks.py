@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from common.cli import BENCHMARKS
+from pset4.cli import BENCHMARKS
 
 
 @pytest.mark.parametrize("module_name", BENCHMARKS)

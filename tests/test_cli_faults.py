@@ -26,7 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 RUNNER = """
 import json, sys
-import common.cli as cli
+import pset4.cli as cli
 cli.STAGES = json.loads(sys.argv[1])
 sys.exit(cli.main(sys.argv[2:]))
 """
@@ -36,8 +36,8 @@ FAKE_STAGE = '''
 import os
 import time
 
-from common import paths
-from common.io import atomic_path, keep_existing
+from pset4 import paths
+from pset4.io import atomic_path, keep_existing
 
 
 def _log(what):
@@ -72,7 +72,7 @@ def train(force, fast):
 def make_figures(fast):
     import matplotlib.pyplot as plt
 
-    from common.plotting import save_figure
+    from pset4.io import save_figure
 
     _log("figures")
     fig, ax = plt.subplots(figsize=(2, 2))
@@ -174,7 +174,7 @@ def p4_inputs(root: Path, noise: str | None) -> None:
     positions and detections of the right shapes, a checkpoint placeholder, ``noise``."""
     from PIL import Image
 
-    from common.ball_render import dataset_layout
+    from ball.render import dataset_layout
 
     data = root / "data"
     data.mkdir(parents=True)
@@ -392,7 +392,7 @@ def test_concurrent_real_data_runs_in_one_root_are_identical(world):
 
 BARS = """
 import sys, time
-import common.cli as cli
+import pset4.cli as cli
 if sys.argv[1] == "quiet":
     cli.quiet_progress_bars()  # stderr is a pipe here, as in `pset4 all > log 2>&1`
 from tqdm import tqdm
@@ -404,7 +404,7 @@ for _ in tqdm(range(300)):
 def test_progress_bars_off_a_terminal_redraw_rarely(world):
     import io
 
-    from common.cli import quiet_progress_bars
+    from pset4.cli import quiet_progress_bars
 
     class Terminal(io.StringIO):
         def isatty(self):
@@ -436,9 +436,9 @@ def small_pair(rng, batch=1, height=4, width=6) -> dict:
 
 
 def test_p1_pair_is_read_and_checked(tmp_path):
-    from common.errors import BadInputError, MissingInputError
     from p1.pipeline import read_pair
     from p1.stereo_pair import save_npz
+    from pset4.errors import BadInputError, MissingInputError
 
     rng = np.random.default_rng(1)
     path = save_npz(tmp_path / "data.npz", small_pair(rng))
@@ -471,9 +471,9 @@ def test_p1_pair_is_read_and_checked(tmp_path):
 
 
 def test_depth_checkpoint_is_checked_without_unsafe_advice(tmp_path):
-    from common.errors import BadInputError
     from p1 import depth_pipeline
     from p1.train_depth import SHIPPED_CHECKPOINT
+    from pset4.errors import BadInputError
 
     depth_pipeline.validate_inputs()  # the shipped checkpoints and seed study are readable
     for content in (SHIPPED_CHECKPOINT.read_bytes()[:4000], b"not a checkpoint"):
@@ -492,12 +492,12 @@ def test_report_refuses_a_truncated_figure(tmp_path, monkeypatch):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    import common.paths
-    from common import report
-    from common.errors import BadInputError
+    import pset4.paths
+    from pset4 import report
+    from pset4.errors import BadInputError
 
-    monkeypatch.setattr(common.paths, "FIGURE_DIR", tmp_path / "figures")
-    monkeypatch.setattr(common.paths, "METRICS_PATH", tmp_path / "metrics.json")
+    monkeypatch.setattr(pset4.paths, "FIGURE_DIR", tmp_path / "figures")
+    monkeypatch.setattr(pset4.paths, "METRICS_PATH", tmp_path / "metrics.json")
     (tmp_path / "metrics.json").write_text(json.dumps({s: {} for s in report.SECTIONS}))
     (tmp_path / "figures").mkdir()
     fig, _ = plt.subplots(figsize=(1, 1))
@@ -516,9 +516,9 @@ def test_report_refuses_a_truncated_figure(tmp_path, monkeypatch):
 def test_missing_inputs_are_named_per_folder_and_command(tmp_path, monkeypatch):
     import types
 
-    import common.paths
-    from common import cli
-    from common.errors import MissingInputError
+    import pset4.paths
+    from pset4 import cli
+    from pset4.errors import MissingInputError
 
     data, code = tmp_path / "root" / "data", tmp_path / "code" / "p1"
     stage = types.ModuleType("missing_stage")
@@ -528,7 +528,7 @@ def test_missing_inputs_are_named_per_folder_and_command(tmp_path, monkeypatch):
                                          (data / "Q4_detector.pt", "pset4 train")]
     monkeypatch.setitem(sys.modules, "missing_stage", stage)
     monkeypatch.setattr(cli, "STAGES", {"m": "missing_stage"})
-    monkeypatch.setattr(common.paths, "DATA_DIR", data)
+    monkeypatch.setattr(pset4.paths, "DATA_DIR", data)
     error = cli.missing_problem("pset4 figures", fast=False)
     assert isinstance(error, MissingInputError)
     assert str(error) == (
@@ -541,7 +541,7 @@ def test_missing_inputs_are_named_per_folder_and_command(tmp_path, monkeypatch):
 
 def test_train_checks_training_inputs_of_every_stage_first(world):
     stage = world["tmp"] / "stages" / "picky_stage.py"
-    stage.write_text("from common.errors import BadInputError\n"
+    stage.write_text("from pset4.errors import BadInputError\n"
                      "def validate_training_inputs(fast):\n"
                      "    raise BadInputError('unreadable', path='/x/Q4A_positions_train.npy',"
                      " command='pset4 data --force')\n")
@@ -567,9 +567,9 @@ def test_ctrl_c_during_a_write_leaves_nothing(world):
 def test_user_errors_and_bugs_are_told_apart():
     import errno
 
-    from common.cli import user_error_text
-    from common.errors import BadInputError
-    from common.io import ExistsError
+    from pset4.cli import user_error_text
+    from pset4.errors import BadInputError
+    from pset4.io import ExistsError
 
     assert user_error_text(BadInputError("bad", path="/d/a.npy", command="pset4 data")) == \
         "/d/a.npy: bad (run `pset4 data`)"

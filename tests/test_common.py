@@ -9,11 +9,12 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-import common.paths  # noqa: E402
 import p2  # noqa: E402
-from common import draw_2d, draw_3d, io  # noqa: E402
+import pset4.paths  # noqa: E402
+from common import draw_2d, draw_3d  # noqa: E402
 from common.checks import check_shape  # noqa: E402
 from common.plotting import new_3d_axes  # noqa: E402
+from pset4 import io  # noqa: E402
 
 
 def covariance(rng, dim):
@@ -87,7 +88,7 @@ def digest(paths):
 
 
 def test_p2_data_is_byte_identical_and_kept(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(common.paths, "DATA_DIR", tmp_path)
+    monkeypatch.setattr(pset4.paths, "DATA_DIR", tmp_path)
     p2.generate_data()
     paths = p2.data_paths()
     first = digest(paths)
@@ -105,7 +106,7 @@ def test_p2_data_is_byte_identical_and_kept(tmp_path, monkeypatch, capsys):
 
 
 def test_missing_data_names_the_command(tmp_path, monkeypatch):
-    monkeypatch.setattr(common.paths, "DATA_DIR", tmp_path)
+    monkeypatch.setattr(pset4.paths, "DATA_DIR", tmp_path)
     with pytest.raises(FileNotFoundError, match="pset4 data"):
         p2.load_data()
 
@@ -134,7 +135,7 @@ def test_free_cpu_threads_leaves_the_cores_other_work_uses(monkeypatch):
     import os
     import time
 
-    from common import device
+    from pset4 import device
 
     monkeypatch.delenv("PSET4_THREADS", raising=False)
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
@@ -155,7 +156,7 @@ def test_free_cpu_threads_leaves_the_cores_other_work_uses(monkeypatch):
 def test_free_cpu_threads_on_this_machine():
     import os
 
-    from common.device import free_cpu_threads
+    from pset4.device import free_cpu_threads
 
     assert 1 <= free_cpu_threads(0.05) <= os.cpu_count()
 

@@ -18,8 +18,8 @@ from hypothesis.extra.numpy import arrays
 import p2
 import p3
 from common import process
-from common.errors import BadInputError
 from common.kalman import FilterDivergenceError, gate_threshold, run_filter
+from pset4.errors import BadInputError
 
 Q2, Q3 = p2.Q2_solution, p3.Q3_solution
 K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])

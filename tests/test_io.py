@@ -17,17 +17,17 @@ import pytest  # noqa: E402
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from common import io  # noqa: E402
-from common.device import threads_value  # noqa: E402
-from common.errors import (  # noqa: E402
+from pset4 import io  # noqa: E402
+from pset4.device import threads_value  # noqa: E402
+from pset4.errors import (  # noqa: E402
     BadEnvironmentError,
     BadInputError,
     MissingInputError,
     UnwritableError,
     UserError,
 )
-from common.paths import check_environment, fast_value, work_root  # noqa: E402
-from common.plotting import save_figure  # noqa: E402
+from pset4.io import save_figure  # noqa: E402
+from pset4.paths import check_environment, fast_value, work_root  # noqa: E402
 
 SMALL = settings(max_examples=40, deadline=None)
 
@@ -221,9 +221,9 @@ def test_corrupt_metrics_are_refused_and_kept(tmp_path, text):
 
 
 def test_metrics_default_path_is_read_at_call_time(tmp_path, monkeypatch):
-    import common.paths
+    import pset4.paths
 
-    monkeypatch.setattr(common.paths, "METRICS_PATH", tmp_path / "m.json")
+    monkeypatch.setattr(pset4.paths, "METRICS_PATH", tmp_path / "m.json")
     io.update_metrics("p2", {"a": np.float64(2.0)})
     assert json.loads((tmp_path / "m.json").read_text()) == {"p2": {"a": 2.0}}
 

@@ -49,7 +49,7 @@ def test_notebook_runs(fast_root, name):
 
 
 def pset4(*args):
-    return subprocess.run([sys.executable, "-m", "common.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "pset4.cli", *args], capture_output=True,
                           text=True, env=os.environ.copy())
 
 

@@ -250,11 +250,11 @@ def test_predict_flips_back_the_prediction_of_the_mirrored_image():
 
 @pytest.mark.skipif(not SHIPPED_CHECKPOINT.exists(), reason="no shipped checkpoint")
 def test_stage_evaluates_the_shipped_checkpoint(tmp_path, monkeypatch):
-    from common import plotting
     from p1 import depth_pipeline
+    from pset4 import io
 
     monkeypatch.setattr(depth_pipeline, "save_figure",
-                        lambda fig, name: plotting.save_figure(fig, name, directory=tmp_path))
+                        lambda fig, name: io.save_figure(fig, name, directory=tmp_path))
     metrics = depth_pipeline.make_figures(fast=True)
     assert {p.name for p in tmp_path.iterdir()} >= {"1e_figure3.png", "1e_edge_error.png"}
     assert metrics["held_out_pairs"] == depth_pipeline.FAST_HELD_OUT_PAIRS

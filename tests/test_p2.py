@@ -6,8 +6,8 @@ import torch
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
-import common.paths
 import p2
+import pset4.paths
 from common import process
 from common.kalman import run_filter
 
@@ -295,9 +295,9 @@ def test_prior_comparison_reports_both_priors_against_filterpy():
 
 
 def test_validate_inputs_checks_the_files_and_writes_nothing(tmp_path, monkeypatch):
-    from common.errors import BadInputError, MissingInputError
+    from pset4.errors import BadInputError, MissingInputError
 
-    monkeypatch.setattr(common.paths, "DATA_DIR", tmp_path)
+    monkeypatch.setattr(pset4.paths, "DATA_DIR", tmp_path)
     with pytest.raises(MissingInputError, match=r"Q2E_state.npy: Q2E state file is missing "
                                                 r"\(run `pset4 data"):
         p2.validate_inputs()

@@ -136,7 +136,7 @@ def test_stereo_ekf_is_consistent_over_monte_carlo_runs(tmp_path):
     assert nees["fraction_in_band"] >= 0.8, nees["fraction_in_band"]
     assert nis["fraction_in_band"] >= 0.8, nis["fraction_in_band"]
     times = process.DT * np.arange(1, states.shape[1] + 1)
-    from common.plotting import save_figure
+    from pset4.io import save_figure
 
     path = save_figure(p3.figure_consistency(nees, nis, times), "consistency", tmp_path)
     assert path.stat().st_size > 10_000
@@ -260,7 +260,7 @@ def test_make_figures_fast(tmp_path):
 
 
 def test_validate_inputs_checks_the_files_and_writes_nothing(tmp_path):
-    from common.errors import BadInputError, MissingInputError
+    from pset4.errors import BadInputError, MissingInputError
 
     with pytest.raises(MissingInputError, match=r"Q3D_state.npy: Q3D state file is missing"):
         p3.validate_inputs(directory=tmp_path)

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from PIL import Image
 from skimage.measure import label, regionprops
 
-from common.ball_detector import (
+from ball.detector import (
     BallImageDataset,
     BallNet,
     TrainConfig,
@@ -25,16 +25,14 @@ from common.ball_detector import (
     load_checkpoint,
     load_small_images,
     random_flips,
-    read_noise_file,
-    residual_covariance,
     save_checkpoint,
-    save_noise,
     train_detector,
     view_status,
 )
-from common.ball_render import downsample, render_ball, write_png
+from ball.noise import read_noise_file, residual_covariance, save_noise
+from ball.render import downsample, render_ball, write_png
 from common.camera import CX, CY, FOCAL
-from common.errors import BadInputError, MissingInputError
+from pset4.errors import BadInputError, MissingInputError
 
 #: The course's label convention: u = 320 + 500 x / z, v = 240 - 500 y / z (y up).
 Y_UP = np.array([1.0, -1.0, 1.0])
@@ -273,7 +271,7 @@ def test_bad_noise_files_are_refused(tmp_path, diagonal, gate, match):
 
 
 def test_noise_file_is_parsed_once_per_version(tmp_path, monkeypatch):
-    import common.ball_detector as detector
+    import ball.noise as detector
 
     path = tmp_path / "noise.json"
     save_noise(np.diag([1.0, 2.0, 3.0]), path, model="a.pt", gate={"nis": 50.0})

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from common.ball_detector import (
+from ball.detector import (
     BallImageDataset,
     TrainConfig,
     detect,
     label_masks,
     train_detector,
 )
-from common.ball_render import downsample, render_ball
+from ball.render import downsample, render_ball
 
 #: Tolerance of "the same error": relative difference of the two test MSEs. Both runs
 #: see identical images and targets up to the sign of y, so they differ only by
@@ -126,7 +126,7 @@ def test_train_and_figures_run_on_course_files_and_never_write_over_them(tmp_pat
     import hashlib
 
     import p4
-    from common import ball_render
+    from ball import render as ball_render
 
     sizes = {"train": 50, "test": 15, "trajectory": 36}
     monkeypatch.setattr(ball_render, "TRAIN_SIZE", sizes["train"])
@@ -135,14 +135,9 @@ def test_train_and_figures_run_on_course_files_and_never_write_over_them(tmp_pat
     monkeypatch.setattr(p4, "TRAJECTORY_FRAMES", sizes["trajectory"])
     data = tmp_path / "data"
     blank = _write_course_data(data, np.random.default_rng(5), sizes)
-    monkeypatch.setattr(p4, "DATA_DIR", data)
-    monkeypatch.setattr(p4, "FIGURE_DIR", tmp_path / "figures")
-    monkeypatch.setattr(p4, "CHECKPOINT_PATH", data / "Q4_detector.pt")
-    monkeypatch.setattr(p4, "FAST_CHECKPOINT_PATH", data / "Q4_detector_fast.pt")
-    monkeypatch.setattr(p4, "NOISE_PATH", data / "Q4_observation_noise.json")
-    monkeypatch.setattr(p4, "PREDICTION_PATHS", {k: data / f"Q4{k}_predictions.npy" for k in "BD"})
-    monkeypatch.setattr(p4, "VISIBILITY_PATHS", {k: data / f"Q4{k}_visible.npy" for k in "BD"})
-    monkeypatch.setattr(p4, "FAST_CONFIG", TrainConfig(epochs=2, batch_size=16))
+    monkeypatch.setattr("pset4.paths.DATA_DIR", data)
+    monkeypatch.setattr("pset4.paths.FIGURE_DIR", tmp_path / "figures")
+    monkeypatch.setattr(p4, "FAST_TRAINING", {"epochs": 2, "batch_size": 16})
 
     def digest(path):
         return hashlib.sha256(path.read_bytes()).hexdigest()
@@ -177,4 +172,4 @@ def test_train_and_figures_run_on_course_files_and_never_write_over_them(tmp_pat
 def _no_ball_stats() -> bool:
     import importlib.util
 
-    return importlib.util.find_spec("common.ball_stats") is None
+    return importlib.util.find_spec("ball.stats") is None

@@ -111,7 +111,7 @@ def test_gate_rejects_injected_outliers():
 
 
 def test_default_r_with_a_warning_when_no_detector(monkeypatch, tmp_path):
-    monkeypatch.setattr(p4, "NOISE_PATH", tmp_path / "missing.json")
+    monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
     with pytest.warns(UserWarning, match="pset4 train"):
         R = p4.Q4_solution.observation_noise_covariance()
     assert np.array_equal(R, p4.DEFAULT_R)
@@ -165,10 +165,10 @@ def test_gate_is_calibrated_on_the_detectors_largest_error():
 
 
 def test_stored_gate_is_used_and_its_absence_warned(monkeypatch, tmp_path):
-    from common.ball_detector import save_noise
+    from ball.noise import save_noise
 
-    path = tmp_path / "noise.json"
-    monkeypatch.setattr(p4, "NOISE_PATH", path)
+    monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
+    path = tmp_path / p4.NOISE_FILE
     with pytest.warns(UserWarning, match="pset4 train"):
         assert p4.Q4_solution.outlier_gate() == pytest.approx(GATE_TEST)
     save_noise(R_TEST, path, model="x.pt", gate={"nis": 123.0})
@@ -237,7 +237,7 @@ def test_visibility_and_gate_together_find_the_blank_frames(monkeypatch):
 
 
 def _fake_checkpoint(path, config):
-    from common.ball_detector import BallNet, save_checkpoint
+    from ball.detector import BallNet, save_checkpoint
 
     camera = {"fx": 500.0, "cx": 320.0, "fy": -500.0, "cy": 240.0, "k": 100.0}
     save_checkpoint(path, BallNet(config.width, camera=camera), config, {"epoch": []})
@@ -246,13 +246,12 @@ def _fake_checkpoint(path, config):
 @pytest.mark.parametrize("present", ["none", "fast", "full", "both"])
 @pytest.mark.parametrize("fast", [True, False])
 def test_one_function_decides_where_each_checkpoint_lives(tmp_path, monkeypatch, present, fast):
+    monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
     full_path, fast_path = tmp_path / "Q4_detector.pt", tmp_path / "Q4_detector_fast.pt"
-    monkeypatch.setattr(p4, "CHECKPOINT_PATH", full_path)
-    monkeypatch.setattr(p4, "FAST_CHECKPOINT_PATH", fast_path)
     if present in ("fast", "both"):
-        _fake_checkpoint(fast_path, p4.FAST_CONFIG)
+        _fake_checkpoint(fast_path, p4.config_for(True))
     if present in ("full", "both"):
-        _fake_checkpoint(full_path, p4.FULL_CONFIG)
+        _fake_checkpoint(full_path, p4.config_for(False))
     before = {p: p.read_bytes() for p in (full_path, fast_path) if p.exists()}
     trained = []
 
@@ -279,20 +278,14 @@ def test_one_function_decides_where_each_checkpoint_lives(tmp_path, monkeypatch,
 
 
 def _scratch_outputs(monkeypatch, folder):
-    monkeypatch.setattr(p4, "DATA_DIR", folder)
-    monkeypatch.setattr(p4, "CHECKPOINT_PATH", folder / "Q4_detector.pt")
-    monkeypatch.setattr(p4, "FAST_CHECKPOINT_PATH", folder / "Q4_detector_fast.pt")
-    monkeypatch.setattr(p4, "NOISE_PATH", folder / "noise.json")
-    monkeypatch.setattr(p4, "PREDICTION_PATHS", {k: folder / f"Q4{k}_predictions.npy"
-                                                 for k in "BD"})
-    monkeypatch.setattr(p4, "VISIBILITY_PATHS", {k: folder / f"Q4{k}_visible.npy" for k in "BD"})
+    monkeypatch.setattr("pset4.paths.DATA_DIR", folder)
 
 
 def test_train_checks_writability_before_training(tmp_path, monkeypatch):
     _scratch_outputs(monkeypatch, tmp_path)
     (tmp_path / "Q4B_predictions.npy").mkdir()  # a folder where a file must be written
     monkeypatch.setattr(p4, "train_and_save", lambda *a, **k: pytest.fail("trained"))
-    from common.errors import UnwritableError
+    from pset4.errors import UnwritableError
 
     with pytest.raises(UnwritableError, match="Q4B_predictions.npy"):
         p4.train(fast=False)
@@ -301,7 +294,7 @@ def test_train_checks_writability_before_training(tmp_path, monkeypatch):
 @pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0,
                     reason="root may write into a read-only folder")
 def test_train_refuses_a_read_only_data_folder(tmp_path, monkeypatch):
-    from common.errors import UnwritableError
+    from pset4.errors import UnwritableError
 
     data = tmp_path / "data"
     data.mkdir()
@@ -321,8 +314,8 @@ def test_train_refuses_a_read_only_data_folder(tmp_path, monkeypatch):
 @pytest.fixture
 def data_root(tmp_path, monkeypatch):
     """A complete, valid set of make_figures' inputs in tmp_path (empty PNG files)."""
-    from common import ball_render
-    from common.ball_detector import save_noise
+    from ball import render as ball_render
+    from ball.noise import save_noise
 
     layout = ball_render.dataset_layout(tmp_path)
     for name in ("test", "B", "D"):
@@ -331,25 +324,18 @@ def data_root(tmp_path, monkeypatch):
         for path in paths:
             path.touch()
         np.save(positions_path, np.ones((len(paths), 3)))
-    monkeypatch.setattr(p4, "DATA_DIR", tmp_path)
-    monkeypatch.setattr(p4, "CHECKPOINT_PATH", tmp_path / "Q4_detector.pt")
-    monkeypatch.setattr(p4, "FAST_CHECKPOINT_PATH", tmp_path / "Q4_detector_fast.pt")
-    monkeypatch.setattr(p4, "NOISE_PATH", tmp_path / "Q4_observation_noise.json")
-    monkeypatch.setattr(p4, "PREDICTION_PATHS", {k: tmp_path / f"Q4{k}_predictions.npy"
-                                                 for k in "BD"})
-    monkeypatch.setattr(p4, "VISIBILITY_PATHS", {k: tmp_path / f"Q4{k}_visible.npy"
-                                                 for k in "BD"})
-    _fake_checkpoint(p4.CHECKPOINT_PATH, p4.FULL_CONFIG)
-    save_noise(R_TEST, p4.NOISE_PATH, model="Q4_detector.pt", gate={"nis": 40.0})
+    monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
+    _fake_checkpoint(p4.checkpoint_path(False), p4.config_for(False))
+    save_noise(R_TEST, p4.noise_path(), model="Q4_detector.pt", gate={"nis": 40.0})
     for k in "BD":
-        np.save(p4.PREDICTION_PATHS[k], np.ones((1000, 3), np.float32))
-        np.save(p4.VISIBILITY_PATHS[k], np.ones(1000, np.float32))
+        np.save(p4.prediction_path(k), np.ones((1000, 3), np.float32))
+        np.save(p4.visibility_path(k), np.ones(1000, np.float32))
     p4.validate_inputs(False)  # the fixture itself is valid
     return tmp_path
 
 
 def test_validate_inputs_accepts_the_course_files_without_visibility(data_root):
-    for path in p4.VISIBILITY_PATHS.values():
+    for path in map(p4.visibility_path, p4.TRAJECTORIES):
         path.unlink()
     p4.validate_inputs(False)
 
@@ -374,10 +360,11 @@ def test_validate_inputs_accepts_the_course_files_without_visibility(data_root):
 def test_validate_inputs_refuses_each_bad_input(data_root, case, error, match):
     import json
 
-    from common import ball_render, errors
+    from ball import render as ball_render
+    from pset4 import errors
 
-    noise = json.loads(p4.NOISE_PATH.read_text())
-    D = p4.PREDICTION_PATHS["D"]
+    noise = json.loads(p4.noise_path().read_text())
+    D = p4.prediction_path("D")
     if case == "ten_rows":
         np.save(D, np.ones((10, 3), np.float32))
     elif case == "strings":
@@ -387,22 +374,22 @@ def test_validate_inputs_refuses_each_bad_input(data_root, case, error, match):
         bad[5, 1] = np.inf
         np.save(D, bad)
     elif case == "visibility_range":
-        np.save(p4.VISIBILITY_PATHS["B"], np.full(1000, 1.5, np.float32))
+        np.save(p4.visibility_path("B"), np.full(1000, 1.5, np.float32))
     elif case.startswith("R_") or case.startswith("gate_") or case == "other_model":
         value = {"R_two": ("R_diagonal_m2", [0.1, 0.1]), "R_nan": ("R_diagonal_m2", [0.1, None, 1]),
                  "R_negative": ("R_diagonal_m2", [0.1, -0.1, 0.1]),
                  "gate_low": ("gate", {"nis": 0.5}), "gate_nan": ("gate", {"nis": float("nan")}),
                  "other_model": ("model", "Q4_detector_fast.pt")}[case]
         noise[value[0]] = value[1]
-        p4.NOISE_PATH.write_text(json.dumps(noise))
+        p4.noise_path().write_text(json.dumps(noise))
     elif case == "no_noise":
-        p4.NOISE_PATH.unlink()
+        p4.noise_path().unlink()
     elif case == "no_checkpoint":
-        p4.CHECKPOINT_PATH.unlink()
+        p4.checkpoint_path(False).unlink()
     elif case == "planted_checkpoint":
         import torch
 
-        torch.save({"format": 2, "x": _Hook()}, p4.CHECKPOINT_PATH)
+        torch.save({"format": 2, "x": _Hook()}, p4.checkpoint_path(False))
     elif case == "positions":
         np.save(ball_render.dataset_layout(data_root)["B"][1], np.ones((999, 3)))
     elif case == "image":
@@ -440,7 +427,8 @@ def test_occlusion_bound_is_filterpy_fed_exact_positions(monkeypatch):
 
 
 def test_train_checks_its_inputs_before_training(data_root, monkeypatch):
-    from common import ball_render, errors
+    from ball import render as ball_render
+    from pset4 import errors
 
     monkeypatch.setattr(p4, "train_and_save", lambda *a, **k: pytest.fail("trained"))
     with pytest.raises(errors.MissingInputError, match="Q4A_positions_train.npy"):

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-import common.ball_render as br
-from common.errors import BadInputError, MissingInputError
+import ball.render as br
+from pset4.errors import BadInputError, MissingInputError
 
 SIZES = {"TRAIN_SIZE": 4, "TEST_SIZE": 2, "TRAJECTORY_LENGTH": 12, "BLANK_FRAME_COUNT": 4,
          "BLANK_RUN_COUNT": 2, "BLANK_RUN_LENGTHS": (1, 3)}
@@ -295,7 +295,7 @@ KILL_SCRIPT = textwrap.dedent("""
     import sys
     from pathlib import Path
     import numpy as np
-    import common.ball_render as br
+    import ball.render as br
     out, mode = Path(sys.argv[1]), sys.argv[2]
     if mode == "fallback":  # as where prctl does not exist: the getppid watcher alone
         import types

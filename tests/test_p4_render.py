@@ -16,8 +16,7 @@ from scipy import stats
 from skimage.draw import disk
 from skimage.measure import label, regionprops
 
-from common import process
-from common.ball_render import (
+from ball.render import (
     BALL_RADIUS,
     apparent_radius,
     blank_image,
@@ -40,6 +39,7 @@ from common.ball_render import (
     simulate_trajectory,
     trajectory_rng,
 )
+from common import process
 from common.camera import FOCAL, project
 
 
@@ -310,7 +310,7 @@ def test_noise_and_stripes_are_options_that_still_work():
 
 def write_set(folder, positions, **options):
     """PNGs of label-frame positions (N, 3) in ``folder``; their paths."""
-    from common.ball_render import write_png
+    from ball.render import write_png
 
     folder.mkdir(exist_ok=True)
     paths = []
@@ -321,8 +321,8 @@ def write_set(folder, positions, **options):
 
 
 def test_measure_images_finds_the_courses_statistics_in_our_renders(tmp_path):
-    from common.ball_render import POSITION_RANGE, SEED, SET_TRAIN
-    from common.ball_stats import measure_images
+    from ball.render import POSITION_RANGE, SEED, SET_TRAIN
+    from ball.stats import measure_images
 
     positions = sample_positions(np.random.default_rng([SEED, SET_TRAIN]), 40)
     stats_ = measure_images(write_set(tmp_path, positions), positions)
@@ -337,7 +337,7 @@ def test_measure_images_finds_the_courses_statistics_in_our_renders(tmp_path):
 
 
 def test_measure_images_sees_noise_and_another_label_convention(tmp_path):
-    from common.ball_stats import measure_images
+    from ball.stats import measure_images
 
     positions = label_to_camera(in_view_positions(np.random.default_rng(8), 3))
     noisy = measure_images(write_set(tmp_path / "noisy", positions, noise=0.05), positions)
@@ -348,7 +348,7 @@ def test_measure_images_sees_noise_and_another_label_convention(tmp_path):
 
 
 def test_the_fits_recover_known_constants():
-    from common.ball_stats import fit_inverse_depth, fit_label_convention
+    from ball.stats import fit_inverse_depth, fit_label_convention
 
     z = np.linspace(4, 9, 20)
     k, rms = fit_inverse_depth(77.0 / z, z)
@@ -364,7 +364,7 @@ def test_the_fits_recover_known_constants():
 def test_comparison_figure_draws_crops_radius_and_colours(tmp_path):
     import matplotlib.pyplot as plt
 
-    from common.ball_stats import comparison_figure, measure_images
+    from ball.stats import comparison_figure, measure_images
 
     positions = label_to_camera(in_view_positions(np.random.default_rng(10), 8))
     fig = comparison_figure(measure_images(write_set(tmp_path, positions), positions))

@@ -18,9 +18,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-import common.paths  # noqa: E402
 import p2  # noqa: E402
 import p3  # noqa: E402
+import pset4.paths  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
@@ -262,7 +262,7 @@ def test_bilinear_sampler_takes_one_disparity_per_channel():
 
 
 def test_pset4_data_writes_the_courses_q2e_and_q3d(tmp_path, monkeypatch, global_rng):
-    monkeypatch.setattr(common.paths, "DATA_DIR", tmp_path)
+    monkeypatch.setattr(pset4.paths, "DATA_DIR", tmp_path)
     p2.generate_data()
     p3.generate_data(directory=tmp_path)
     for name, seed, h, R in (("Q2E", 402, mono_h, R_MONO), ("Q3D", 315, stereo_h, R_STEREO)):
@@ -277,7 +277,7 @@ def test_pset4_data_writes_the_courses_q2e_and_q3d(tmp_path, monkeypatch, global
 
 
 def test_writing_the_data_leaves_the_global_generator_alone(tmp_path, monkeypatch, global_rng):
-    monkeypatch.setattr(common.paths, "DATA_DIR", tmp_path)
+    monkeypatch.setattr(pset4.paths, "DATA_DIR", tmp_path)
     np.random.seed(9)  # noqa: NPY002
     expected = np.random.rand()  # noqa: NPY002
     np.random.seed(9)  # noqa: NPY002

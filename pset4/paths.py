@@ -1,10 +1,10 @@
 """Where the project reads and writes: data under ``data/``, results under ``outputs/``.
 
 Three environment variables configure a run, and each is checked here (a bad value is a
-:class:`~common.errors.BadEnvironmentError`, which the ``pset4`` command prints as one
+:class:`~pset4.errors.BadEnvironmentError`, which the ``pset4`` command prints as one
 line): ``PSET4_ROOT`` (the folder holding data/ and outputs/; ``~`` and ``$VARS`` are
 expanded), ``PSET4_FAST`` (the small configuration) and ``PSET4_THREADS`` (torch's CPU
-threads, read by :func:`common.device.free_cpu_threads`).
+threads, read by :func:`pset4.device.free_cpu_threads`).
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from common.errors import BadEnvironmentError
+from pset4.errors import BadEnvironmentError
 
-#: The repository: the folder holding p2.py, p1/, common/ and report/.
+#: The repository: the folder holding p2.py, p1/, common/, ball/, pset4/ and report/.
 CODE_ROOT = Path(__file__).resolve().parents[1]
 
 #: Values of ``PSET4_FAST`` (lower case, stripped) that mean on and off; unset is off.
@@ -73,8 +73,8 @@ def fast_mode() -> bool:
 def check_environment(environ=None) -> None:
     """Check ``PSET4_ROOT``, ``PSET4_FAST`` and ``PSET4_THREADS`` of ``environ`` (default
     ``os.environ``) together; raise one ``UserErrors`` listing every bad value."""
-    from common.device import threads_value
-    from common.errors import UserError, UserErrors
+    from pset4.device import threads_value
+    from pset4.errors import UserError, UserErrors
 
     environ = os.environ if environ is None else environ
     problems = []

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import json
 
-from common.errors import MissingInputError
-from common.io import check_png, jsonable, update_metrics
-from common.paths import FIGURE_DIR
+from pset4.errors import MissingInputError
+from pset4.io import check_png, jsonable, update_metrics
+from pset4.paths import FIGURE_DIR
 
 
 def show(*names: str) -> None:

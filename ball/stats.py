@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.ball_render import BALL_RADIUS, CLEARLY_RED_EXCESS, read_png
+from ball.render import BALL_RADIUS, CLEARLY_RED_EXCESS, read_png
 from common.camera import HEIGHT, WIDTH
 from common.checks import check_shape
 

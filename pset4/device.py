@@ -23,7 +23,7 @@ def threads_value(value: str | None) -> int | None:
     Raises ``BadEnvironmentError`` for anything else (``abc``, ``0``, ``-1``, ``1.5``):
     silently running with another count than the one asked for would hide the mistake.
     """
-    from common.errors import BadEnvironmentError
+    from pset4.errors import BadEnvironmentError
 
     if value is None or not value.strip():
         return None

@@ -6,7 +6,7 @@ Each problem is a *stage* module that may define any of
 ``make_figures(fast: bool) -> dict`` (``pset4 figures``; returns metrics).
 A stage may also define ``missing_inputs(fast) -> [(path, command)]`` and
 ``validate_inputs(fast: bool = False) -> None``, which reads and checks every input of its
-``make_figures`` and raises a :class:`common.errors.UserError` kind: ``pset4 figures`` runs
+``make_figures`` and raises a :class:`pset4.errors.UserError` kind: ``pset4 figures`` runs
 every stage's checks, and reports every problem together, before it writes anything
 (``validate_training_inputs(fast)``, the same for ``train``, runs before ``pset4 train``).
 Metrics go to ``outputs/metrics.json`` under the stage's name. Benchmarks are
@@ -57,8 +57,8 @@ def _say(message: str) -> None:
 
 
 def _paths():
-    """:mod:`common.paths`, read at call time (tests point its folders elsewhere)."""
-    from common import paths
+    """:mod:`pset4.paths`, read at call time (tests point its folders elsewhere)."""
+    from pset4 import paths
 
     return paths
 
@@ -79,7 +79,7 @@ def _p1_writes(args) -> list:
 
 def _raise_all(command: str, problems: list) -> None:
     """Raise the one problem, or a ``UserErrors`` of all of them; nothing if none."""
-    from common.errors import UserErrors
+    from pset4.errors import UserErrors
 
     unique = list({str(p): p for p in problems}.values())
     if len(unique) == 1:
@@ -92,8 +92,8 @@ def preflight_problems(writes=(), metrics: bool = True) -> list:
     """The user errors that stop a command before it writes: each folder of ``writes`` that
     cannot be written (tried, see ``check_writable``; a folder inside one already reported is
     not tried), and an unreadable metrics.json."""
-    from common.errors import UserError
-    from common.io import check_writable, load_metrics
+    from pset4.errors import UserError
+    from pset4.io import check_writable, load_metrics
 
     problems, blocked = [], []
     for folder in dict.fromkeys(writes):
@@ -115,7 +115,7 @@ def preflight_problems(writes=(), metrics: bool = True) -> list:
 def missing_problem(command: str, fast: bool, only=None):
     """One ``MissingInputError`` naming every missing input by the command that makes it
     (from each stage's ``missing_inputs``), or None when nothing is missing."""
-    from common.errors import MissingInputError
+    from pset4.errors import MissingInputError
 
     missing: dict[str, list] = {}
     for _, check in _stage_functions("missing_inputs", only):
@@ -143,7 +143,7 @@ def validation_problems(fast: bool, only=None, function: str = "validate_inputs"
     ``function`` names another check of the same form: ``pset4 train`` runs each stage's
     ``validate_training_inputs(fast)``, where a stage defines one.
     """
-    from common.errors import UserError, UserErrors
+    from pset4.errors import UserError, UserErrors
 
     problems = []
     for _, validate in _stage_functions(function, only):
@@ -171,7 +171,7 @@ def _selected(stage: str, args) -> bool:
 
 
 def cmd_train(args) -> None:
-    from common.io import update_metrics
+    from pset4.io import update_metrics
 
     paths = _paths()
     # Check before training (minutes) that its checkpoints, predictions and metrics can be
@@ -185,7 +185,7 @@ def cmd_train(args) -> None:
 
 
 def cmd_figures(args) -> None:
-    from common.io import update_metrics
+    from pset4.io import update_metrics
 
     paths = _paths()
     # Read and check every stage's inputs first: a problem stops before anything is written.
@@ -203,7 +203,7 @@ def cmd_figures(args) -> None:
 
 
 def cmd_bench(args) -> None:
-    from common.io import update_metrics
+    from pset4.io import update_metrics
 
     _raise_all("pset4 bench", preflight_problems([_paths().OUTPUT_DIR]))
     for module_name in BENCHMARKS:
@@ -214,14 +214,14 @@ def cmd_bench(args) -> None:
 
 
 def cmd_zip(args) -> None:
-    from common.autograder import build_zip
+    from pset4.autograder import build_zip
 
     _raise_all("pset4 zip", preflight_problems([_paths().OUTPUT_DIR], metrics=False))
     _say(f"autograder archive: {build_zip()}")
 
 
 def cmd_report(args) -> None:
-    from common.report import build_report
+    from pset4.report import build_report
 
     _raise_all("pset4 report", preflight_problems([_paths().OUTPUT_DIR]))
     _say(f"report: {build_report()}")
@@ -322,8 +322,8 @@ HEADLINES = {
 
 def summary() -> str:
     """Where everything is, and the headline numbers of this run's metrics."""
-    from common.io import load_metrics
-    from common.paths import DATA_DIR, FIGURE_DIR, METRICS_PATH, OUTPUT_DIR
+    from pset4.io import load_metrics
+    from pset4.paths import DATA_DIR, FIGURE_DIR, METRICS_PATH, OUTPUT_DIR
 
     lines = [f"  report      {OUTPUT_DIR / 'pset4_report.pdf'}",
              f"  autograder  {OUTPUT_DIR / 'autograder.zip'}",
@@ -346,14 +346,14 @@ USER_ERRNOS = {"EACCES", "EPERM", "EROFS", "ENOSPC", "EDQUOT", "ENOTDIR", "EISDI
 def user_error_text(error: BaseException) -> str | None:
     """The one line to print when ``error`` is a user's mistake, or None when it is a bug.
 
-    User errors: every :class:`~common.errors.UserError`; a ``FileNotFoundError`` or
+    User errors: every :class:`~pset4.errors.UserError`; a ``FileNotFoundError`` or
     ``FileExistsError`` raised with only a message (the stages' own "run `...`" errors);
     an ``OSError`` about a file of the user that cannot be written (permissions, read-only
     or full file system, a file in the way of a folder). Anything else keeps its traceback.
     """
     import errno
 
-    from common.errors import UserError
+    from pset4.errors import UserError
 
     if isinstance(error, UserError):
         return str(error)
@@ -388,7 +388,7 @@ def quiet_progress_bars(stream=None, interval_s: float = 60.0, environ=None) -> 
 
 def sweep(folders=None) -> list:
     """Remove the stale temporaries of killed runs under data/, outputs/ and p1/; say so."""
-    from common.io import sweep_stale_temporaries
+    from pset4.io import sweep_stale_temporaries
 
     paths = _paths()
     folders = folders or (paths.DATA_DIR, paths.OUTPUT_DIR, _p1_folder())
@@ -406,7 +406,7 @@ def main(argv=None) -> int:
         import matplotlib
 
         matplotlib.use("Agg")
-        from common.paths import check_environment, fast_mode  # a bad PSET4_ROOT stops here
+        from pset4.paths import check_environment, fast_mode  # a bad PSET4_ROOT stops here
 
         check_environment()
         args.fast = args.fast or fast_mode()

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.errors import BadInputError, MissingInputError, UnwritableError, UserError
+from pset4.errors import BadInputError, MissingInputError, UnwritableError, UserError
 
 
 class ExistsError(UserError, FileExistsError):
@@ -242,7 +242,7 @@ def _metrics_fix(path: Path) -> str:
 def load_metrics(path: Path | None = None) -> dict:
     """The metrics written so far: {section: {name: value}} (an empty dict when there are none).
 
-    ``path`` defaults to ``outputs/metrics.json`` (``common.paths.METRICS_PATH``). A file
+    ``path`` defaults to ``outputs/metrics.json`` (``pset4.paths.METRICS_PATH``). A file
     that is not a JSON object of objects raises ``BadInputError`` saying how to fix it:
     the user's metrics are never silently dropped.
     """
@@ -268,8 +268,8 @@ def load_metrics(path: Path | None = None) -> dict:
 
 
 def _metrics_path() -> Path:
-    """``common.paths.METRICS_PATH`` read now (tests and notebooks may point it elsewhere)."""
-    from common import paths
+    """``pset4.paths.METRICS_PATH`` read now (tests and notebooks may point it elsewhere)."""
+    from pset4 import paths
 
     return paths.METRICS_PATH
 
@@ -392,4 +392,29 @@ def check_png(path: Path, *, command: str) -> Path:
     if head != PNG_SIGNATURE or tail != PNG_END:
         raise BadInputError("not a complete PNG file (truncated or corrupt)", path=path,
                             command=command)
+    return path
+
+
+def save_figure(fig, name: str, directory: Path | None = None, dpi: int = 150) -> Path:
+    """Save ``fig`` as ``directory/name.png`` (150 dpi) atomically, close it, return the path.
+
+    ``directory`` defaults to the figures folder (:data:`pset4.paths.FIGURE_DIR`, read at
+    call time). The PNG is written to a temporary beside it and renamed when complete
+    (:func:`atomic_path`): an exception or a kill during ``savefig`` leaves the previous
+    figure or none, never a truncated one under the final name. The figure is closed
+    either way. Wide figures of photographs can take a lower ``dpi``: at 150 they are
+    megabytes.
+    """
+    import matplotlib.pyplot as plt
+
+    if directory is None:
+        from pset4 import paths
+
+        directory = paths.FIGURE_DIR
+    path = Path(directory) / f"{name}.png"
+    try:
+        with atomic_path(path, force=True) as tmp:
+            fig.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight")
+    finally:
+        plt.close(fig)
     return path

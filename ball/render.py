@@ -19,7 +19,7 @@ label coordinates and are converted just before rendering.
 Shading (limb darkening, no light direction): a hit point whose normal makes the angle
 acos(mu) with the ray back to the camera gets colour ``BALL_COLOUR`` * mu **
 ``LIMB_EXPONENT``, bright in the middle and black at the limb. A pixel is *clearly red*
-(``common.ball_stats.clearly_red``) when its red excess R - max(G, B) is at least
+(``ball.stats.clearly_red``) when its red excess R - max(G, B) is at least
 ``CLEARLY_RED_EXCESS`` = 128 of 255; the excess is linear in the mix with the white
 background, so anti-aliased edge pixels and the dark limb both fall below it.
 ``LIMB_EXPONENT`` = 0.75 is tuned so that the clearly red area pi r² gives r = 90 / z px:
@@ -73,9 +73,9 @@ from tqdm.auto import tqdm
 from common import process
 from common.camera import CX, CY, FOCAL, HEIGHT, WIDTH
 from common.checks import check_shape
-from common.errors import BadInputError, MissingInputError
-from common.io import atomic_path, load_array, save_npy
-from common.paths import DATA_DIR
+from pset4.errors import BadInputError, MissingInputError
+from pset4.io import atomic_path, load_array, save_npy
+from pset4.paths import DATA_DIR
 
 #: Radius of the ball (m).
 BALL_RADIUS = 0.2
@@ -803,7 +803,7 @@ def generate_datasets(force: bool = False, data_dir: Path = DATA_DIR,
     for line in migrate_old_layout(data_dir):
         print(f"  {line}", flush=True)
     if workers is None:
-        from common.device import free_cpu_threads
+        from pset4.device import free_cpu_threads
 
         workers = free_cpu_threads()
     layout = dataset_layout(data_dir)

@@ -10,8 +10,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from common.io import atomic_path, check_png, load_metrics, scratch_path
-from common.paths import CODE_ROOT, OUTPUT_DIR
+from pset4.io import atomic_path, check_png, load_metrics, scratch_path
+from pset4.paths import CODE_ROOT, OUTPUT_DIR
 
 TEMPLATE = CODE_ROOT / "report" / "pset4_report.typ"
 REPORT_PATH = OUTPUT_DIR / "pset4_report.pdf"
@@ -44,11 +44,11 @@ def check_inputs(template: Path = TEMPLATE) -> None:
 
     Raises ``MissingInputError`` (a ``FileNotFoundError``) naming the command that makes
     whatever is missing, ``BadInputError`` for a corrupt metrics.json (see
-    :func:`common.io.load_metrics`) or a figure that is not a complete PNG (a killed writer
+    :func:`pset4.io.load_metrics`) or a figure that is not a complete PNG (a killed writer
     of an earlier version), and ``MissingInputError`` for a template that is gone.
     """
-    from common import paths
-    from common.errors import MissingInputError
+    from pset4 import paths
+    from pset4.errors import MissingInputError
 
     if not Path(template).exists():
         raise MissingInputError("report template is missing (restore it from the repository)",

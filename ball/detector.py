@@ -15,7 +15,7 @@ robust least-squares fit). The course's files give fx = 500, fy = -500; problems
 used for back-projection, for the flips of the augmentation and for the plots.
 
 **Network.** ``BallNet`` reads an image downsampled to ``DETECTOR_SIZE`` = 160 x 120
-(box average of 4 x 4 pixels, ``common.ball_render.downsample``). It is a
+(box average of 4 x 4 pixels, ``ball.render.downsample``). It is a
 *spatial-softmax keypoint* network:
 
 * a per-pixel coverage map whose weights give the expected pixel (u, v) of the ball
@@ -31,7 +31,7 @@ ball is wholly in view plus a small weight times the binary cross-entropy of
 visibility over all images, including the training set's out-of-view balls and
 synthetic white frames (``TrainConfig.blank_fraction``): positions of balls not wholly
 in view are *not* regressed (their image does not show the centre). AdamW, a
-one-cycle learning rate, a fixed seed, on ``common.device.choose_device``.
+one-cycle learning rate, a fixed seed, on ``pset4.device.choose_device``.
 
 The classical baseline ``classical_estimate`` back-projects the blob measurements
 through the same fitted mapping.
@@ -39,8 +39,6 @@ through the same fitted mapping.
 
 from __future__ import annotations
 
-import json
-import os
 import pickle
 import time
 from dataclasses import asdict, dataclass
@@ -52,17 +50,14 @@ from scipy import ndimage
 from torch import nn
 from tqdm.auto import tqdm
 
-from common.ball_render import DETECTOR_SIZE, dataset_layout, downsample, read_png
+from ball.render import DETECTOR_SIZE, dataset_layout, downsample, read_png
 from common.camera import HEIGHT, WIDTH
 from common.checks import check_shape
-from common.device import choose_device, free_cpu_threads
-from common.errors import BadInputError, MissingInputError
-from common.io import atomic_path, load_array, load_json
-from common.paths import DATA_DIR
+from pset4.device import choose_device, free_cpu_threads
+from pset4.errors import BadInputError, MissingInputError
+from pset4.io import atomic_path, load_array
+from pset4.paths import DATA_DIR
 
-#: Where ``pset4 train`` keeps the detector and the noise covariance estimated from it.
-CHECKPOINT_PATH = DATA_DIR / "Q4_detector.pt"
-NOISE_PATH = DATA_DIR / "Q4_observation_noise.json"
 #: Printed when data is missing.
 MAKE_DATA = "run `pset4 data` to render it"
 #: Version of the checkpoint's contents; older checkpoints (no fitted camera) are refused.
@@ -140,7 +135,7 @@ class BallImageDataset(torch.utils.data.Dataset):
                     progress: bool = True) -> BallImageDataset:
         """The data set ``name`` ("train", "test", "B", "D") of ``data_dir`` (first ``limit``).
 
-        The positions file is checked (shape (N, 3), finite: ``common.io.load_array``).
+        The positions file is checked (shape (N, 3), finite: ``pset4.io.load_array``).
         Raises ``MissingInputError`` naming ``pset4 data`` when its files are missing.
         """
         layout = dataset_layout(data_dir)
@@ -617,7 +612,7 @@ def save_checkpoint(path: Path, model: BallNet, config: TrainConfig, history: di
     return Path(path)
 
 
-def read_checkpoint(path: Path = CHECKPOINT_PATH) -> dict:
+def read_checkpoint(path: Path) -> dict:
     """The checkpoint's contents, loaded with ``weights_only=True`` (nothing in it runs).
 
     Raises ``MissingInputError`` when absent and ``BadInputError`` when it is corrupt,
@@ -657,7 +652,7 @@ def _unpickling_reason(error: Exception) -> str:
     return reason.split(" Please use")[0].rstrip(".")[:160]
 
 
-def load_checkpoint(path: Path = CHECKPOINT_PATH) -> tuple[BallNet, dict]:
+def load_checkpoint(path: Path) -> tuple[BallNet, dict]:
     """``(model on the CPU in eval mode, the checkpoint's other entries)`` from ``path``
     (``read_checkpoint``: weights only)."""
     payload = read_checkpoint(path)
@@ -673,115 +668,3 @@ def load_checkpoint(path: Path = CHECKPOINT_PATH) -> tuple[BallNet, dict]:
 
 
 # ----------------------------------------------------------------------------- noise model
-
-
-def residual_covariance(predictions, truth) -> np.ndarray:
-    """Diagonal observation-noise covariance R (3, 3) in m² from detector residuals.
-
-    ``predictions`` and ``truth`` (N, 3) in metres. R_kk = mean over the N samples
-    of (prediction - truth)_k²: the per-axis mean squared residual, i.e. the
-    variance about zero, so that a systematic bias of the detector counts as noise
-    rather than making the filter over-confident. Rows with NaN are ignored.
-    """
-    p = check_shape("predictions", predictions, (None, 3))
-    t = check_shape("truth", truth, (p.shape[0], 3))
-    residual = p - t
-    residual = residual[np.isfinite(residual).all(axis=1)]
-    if len(residual) < 2:
-        raise ValueError(f"predictions: expected at least 2 finite rows, got {len(residual)}")
-    return np.diag(np.mean(residual**2, axis=0))
-
-
-def normalized_errors(predictions, truth, R) -> np.ndarray:
-    """rᵀ R⁻¹ r (N,) of the residuals r = predictions - truth (N, 3) m; R (3, 3) m²."""
-    r = np.asarray(predictions, dtype=float) - np.asarray(truth, dtype=float)
-    return np.einsum("ni,in->n", r, np.linalg.solve(R, r.T))
-
-
-def save_noise(R: np.ndarray, path: Path = NOISE_PATH, note: str = "", model: str = "",
-               gate: dict | None = None, extra: dict | None = None) -> Path:
-    """Store the diagonal of R (3, 3) m², and the NIS gate, as JSON at ``path`` atomically.
-
-    ``model`` names the checkpoint whose residuals (and predictions) these are; ``gate``
-    (``{"nis": threshold, ...}``) is the outlier gate calibrated on the same detector;
-    ``extra`` (plain numbers and strings) is stored beside them (e.g. the baseline's MSE).
-    """
-    R = check_shape("R", R, (3, 3))
-    payload = {**(extra or {}), "R_diagonal_m2": np.diag(R).tolist(), "note": note,
-               "model": model}
-    if gate is not None:
-        payload["gate"] = gate
-    with atomic_path(path, force=True) as tmp:
-        tmp.write_text(json.dumps(payload, indent=2) + "\n")
-    return Path(path)
-
-
-_NOISE_CACHE: dict = {}
-
-
-def read_noise_file(path: Path = NOISE_PATH) -> dict | None:
-    """The checked contents of ``save_noise``'s file, parsed once per file version.
-
-    Returns None when there is no file, else ``{"R": (3, 3) m² (a copy), "gate": NIS
-    threshold or None, "gate_info": the stored dict or None, "model": checkpoint name,
-    "raw": the whole parsed object}``.
-    R's diagonal must be 3 finite positive numbers and the gate finite and >= 1, else
-    ``BadInputError`` naming ``pset4 train``. The parse is cached on (path, size,
-    modification time), so a rewritten file is read again.
-    """
-    path = Path(path)
-    try:
-        stat = os.stat(path)
-    except FileNotFoundError:
-        return None
-    key = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
-    if key not in _NOISE_CACHE:
-        _NOISE_CACHE.clear()
-        _NOISE_CACHE[key] = _parse_noise(path)
-    cached = _NOISE_CACHE[key]
-    return {**cached, "R": cached["R"].copy()}
-
-
-def _parse_noise(path: Path) -> dict:
-    value = load_json(path, command="pset4 train", what="observation noise file")
-    diagonal = value.get("R_diagonal_m2")
-    try:
-        diagonal = np.asarray(diagonal, dtype=float)
-    except (TypeError, ValueError):
-        diagonal = np.array([np.nan])
-    if diagonal.shape != (3,) or not np.all(np.isfinite(diagonal)) or not np.all(diagonal > 0):
-        raise BadInputError(f"R_diagonal_m2: expected 3 finite positive variances (m²), got "
-                            f"{value.get('R_diagonal_m2')!r}", path=path, command="pset4 train")
-    gate_info = value.get("gate")
-    gate = None
-    if gate_info is not None:
-        nis = gate_info.get("nis") if isinstance(gate_info, dict) else None
-        if (isinstance(nis, bool) or not isinstance(nis, (int, float))
-                or not np.isfinite(nis) or nis < 1):
-            raise BadInputError(f"gate.nis: expected a finite NIS threshold >= 1, got {nis!r}",
-                                path=path, command="pset4 train")
-        gate = float(nis)
-    model = value.get("model", "")
-    if not isinstance(model, str):
-        raise BadInputError(f"model: expected a checkpoint name, got {model!r}", path=path,
-                            command="pset4 train")
-    return {"R": np.diag(diagonal), "gate": gate, "gate_info": gate_info, "model": model,
-            "raw": value}
-
-
-def noise_model(path: Path = NOISE_PATH) -> str | None:
-    """The checkpoint name recorded by ``save_noise`` (None when there is no file)."""
-    noise = read_noise_file(path)
-    return None if noise is None else noise["model"]
-
-
-def load_noise(path: Path = NOISE_PATH) -> np.ndarray | None:
-    """R (3, 3) from ``save_noise``'s file (checked), or None when there is none."""
-    noise = read_noise_file(path)
-    return None if noise is None else noise["R"]
-
-
-def load_gate(path: Path = NOISE_PATH) -> dict | None:
-    """The gate stored by ``save_noise`` (``{"nis": ..., ...}``, checked), or None."""
-    noise = read_noise_file(path)
-    return None if noise is None or noise["gate"] is None else dict(noise["gate_info"])

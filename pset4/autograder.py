@@ -5,13 +5,17 @@ from __future__ import annotations
 import zipfile
 from pathlib import Path
 
-from common.io import atomic_path
-from common.paths import CODE_ROOT, OUTPUT_DIR
+from pset4.io import atomic_path
+from pset4.paths import CODE_ROOT, OUTPUT_DIR
 
-#: Top-level modules and the packages whose Python files go in the archive
-#: (``plot_helper`` is what the starter's scripts import the plot helpers from).
-MODULES = ("p2.py", "p3.py", "p4.py", "plot_helper.py")
-PACKAGES = ("p1", "common")
+#: The modules the problems are graded through and the packages whose Python files go in
+#: the archive: what the problems import (``common/``, the shared mathematics), none of
+#: the tooling (``pset4/``) or of problem 4's renderer and detector (``ball/``), which the
+#: problems import only inside their stage functions. ``plot_helper`` is what the
+#: starter's scripts import the plot helpers from; of ``p1/`` the course grades
+#: ``problems.py`` alone.
+MODULES = ("p1/problems.py", "p2.py", "p3.py", "p4.py", "plot_helper.py")
+PACKAGES = ("common",)
 
 
 def autograder_files(root: Path = CODE_ROOT) -> list[str]:
