@@ -28,8 +28,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from common.device import choose_device
 from p1.problems import bilinear_sampler
+from pset4.device import choose_device
 
 
 def _sync(device: torch.device) -> None:
