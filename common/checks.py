@@ -10,6 +10,26 @@ SYMMETRY_TOL = 1e-9
 PSD_TOL = 1e-9
 
 
+def as_real_array(name: str, array) -> np.ndarray:
+    """``array`` as a float ndarray; ``ValueError`` naming ``name`` unless it holds real numbers.
+
+    Integers and floats of any width are real numbers; booleans, complex numbers (numpy
+    would drop their imaginary part with a mere warning), strings and other objects are not.
+    """
+    if type(array) is np.ndarray and array.dtype == np.float64:
+        return array  # the common case, checked cheaply
+    try:
+        arr = np.asarray(array)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{name}: expected an array of real numbers, got "
+                         f"{type(array).__name__} ({error})") from None
+    if arr.dtype.kind in "fiu":
+        return arr.astype(np.float64, copy=False)
+    kind = {"b": "booleans", "c": "complex numbers"}.get(arr.dtype.kind, f"dtype {arr.dtype}")
+    raise ValueError(f"{name}: expected an array of real numbers, got "
+                     f"{type(array).__name__} of {kind}")
+
+
 def check_shape(name: str, array, expected: tuple, *, allow_batch: bool = False) -> np.ndarray:
     """Return ``array`` as a float ndarray after checking its trailing shape.
 
@@ -17,13 +37,9 @@ def check_shape(name: str, array, expected: tuple, *, allow_batch: bool = False)
     name such as ``"H"`` matches any size (the name is shown in the message). With
     ``allow_batch`` any number of leading (batch) dimensions may precede them.
     Raises ``ValueError`` naming the expected and the actual shape (and for values that
-    are not numbers, the type).
+    are not real numbers, their kind: see :func:`as_real_array`).
     """
-    try:
-        arr = np.asarray(array, dtype=float)
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"{name}: expected an array of real numbers, got "
-                         f"{type(array).__name__} ({error})") from None
+    arr = as_real_array(name, array)
     n = len(expected)
     if arr.shape[arr.ndim - n:] == expected and (allow_batch or arr.ndim == n):
         return arr  # the common case, checked cheaply

@@ -22,7 +22,7 @@ import numpy as np
 from scipy.linalg import lapack
 from scipy.stats import chi2
 
-from common.checks import check_covariance, check_finite, check_shape
+from common.checks import as_real_array, check_covariance, check_finite, check_shape
 
 
 class FilterDivergenceError(np.linalg.LinAlgError):
@@ -70,11 +70,7 @@ def check_observations(observations, dim: int) -> tuple[np.ndarray, np.ndarray]:
     A row that is entirely NaN is missing. Any other non-finite value (inf, a
     partly-NaN row) raises ``ValueError``.
     """
-    try:
-        z = np.asarray(observations, dtype=float)
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"observations: expected an array of real numbers, got "
-                         f"{type(observations).__name__} ({error})") from None
+    z = as_real_array("observations", observations)
     if z.ndim not in (2, 3) or z.shape[-1] != dim:
         raise ValueError(f"observations: expected shape (N, {dim}) or (B, N, {dim}), got {z.shape}")
     if z.ndim == 3 and z.shape[0] == 0:
@@ -291,12 +287,12 @@ def check_model(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
     Raises ``ValueError`` naming the matrix, the expected and the actual value.
     """
-    A = check_finite("system_matrix()", np.asarray(model.system_matrix(), dtype=float))
+    A = check_finite("system_matrix()", as_real_array("system_matrix()", model.system_matrix()))
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
         raise ValueError(f"system_matrix(): expected a square matrix (n, n), got shape {A.shape}")
     n = A.shape[0]
     Q = check_covariance("process_noise_covariance()", model.process_noise_covariance(), n)
-    R = np.asarray(model.observation_noise_covariance(), dtype=float)
+    R = as_real_array("observation_noise_covariance()", model.observation_noise_covariance())
     if R.ndim != 2 or R.shape[0] != R.shape[1] or R.shape[0] == 0:
         raise ValueError(f"observation_noise_covariance(): expected a square matrix (m, m), "
                          f"got shape {R.shape}")
@@ -326,6 +322,10 @@ def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = Non
     n, m = A.shape[0], R.shape[0]
     z, missing = check_observations(observations, m)
     batch, steps = z.shape[:-2], z.shape[-2]
+    if (not isinstance(prior_names, tuple) or len(prior_names) != 2
+            or not all(isinstance(name, str) for name in prior_names)):
+        raise ValueError(f"prior_names: expected two names (mean, covariance) such as "
+                         f"('mean0', 'cov0'), got {prior_names!r}")
     mean_name, cov_name = prior_names
     mean0 = check_finite(mean_name, check_shape(mean_name, mean0, (n,), allow_batch=True))
     cov0 = check_covariance(cov_name, cov0, n, allow_batch=True)
@@ -336,6 +336,11 @@ def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = Non
         raise ValueError(f"{mean_name}, {cov_name}: expected shapes ({n},) and ({n}, {n}), "
                          f"or a batch {batch} like the observations, got {mean0.shape} and "
                          f"{cov0.shape}") from None
+    if nis_gate is not None and (isinstance(nis_gate, (bool, np.bool_))
+                                 or not isinstance(nis_gate, (int, float, np.integer,
+                                                              np.floating))):
+        raise ValueError(f"nis_gate: expected a number (an NIS threshold >= 1) or None, got "
+                         f"{type(nis_gate).__name__} {nis_gate!r}")
     threshold = np.inf if nis_gate is None else float(nis_gate)
     if not threshold >= 1:  # also catches NaN
         raise ValueError(f"nis_gate: expected an NIS threshold >= 1 such as "

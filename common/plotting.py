@@ -7,6 +7,7 @@ from matplotlib.patches import Ellipse
 from scipy.stats import chi2
 
 from common.camera import HEIGHT, WIDTH
+from common.checks import as_real_array, check_covariance, check_finite
 
 #: Probability mass inside the drawn error ellipses and ellipsoids.
 CONFIDENCE = 0.95
@@ -23,25 +24,23 @@ def ellipse_axes(covariance, dim: int) -> tuple[np.ndarray, np.ndarray]:
 
     Uses the leading ``dim`` x ``dim`` block of a square ``covariance`` (so a full state
     covariance draws its position part); raises ``ValueError`` if it is smaller, not
-    square, or not positive semi-definite.
+    square, not finite, not symmetric or not positive semi-definite (``check_covariance``).
     """
-    cov = np.asarray(covariance, dtype=float)
+    cov = as_real_array("covariance", covariance)
     if cov.ndim != 2 or cov.shape[0] != cov.shape[1] or cov.shape[0] < dim:
         raise ValueError(f"covariance: expected a square matrix of size {dim} or more, "
                          f"got shape {cov.shape}")
-    cov = cov[:dim, :dim]
-    values, vectors = np.linalg.eigh(0.5 * (cov + cov.T))
-    if values.min() < -1e-9 * max(values.max(), 1e-300):
-        raise ValueError(f"covariance: expected positive semi-definite, got eigenvalues {values}")
+    cov = check_covariance("covariance", cov[:dim, :dim], dim)
+    values, vectors = np.linalg.eigh(cov)
     return confidence_scale(dim) * np.sqrt(np.clip(values, 0.0, None)), vectors
 
 
 def _centre(mean, dim: int) -> np.ndarray:
-    mean = np.asarray(mean, dtype=float)
+    mean = as_real_array("mean", mean)
     if mean.ndim != 1 or mean.shape[0] < dim:
         raise ValueError(f"mean: expected a vector of {dim} or more entries, got shape "
                          f"{mean.shape}")
-    return mean[:dim]
+    return check_finite("mean", mean[:dim])
 
 
 def draw_2d(ax, covariance, mean, **style):

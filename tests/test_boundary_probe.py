@@ -27,36 +27,8 @@ _spec.loader.exec_module(probe)
 #: Silent acceptances the probe found and the lead is fixing: (function, input).
 #: Each must still be a silent acceptance (a fixed one must be removed from here).
 OPEN_FINDINGS = {
-    ("Q2_solution.observation", "complex state"),
-    ("Q2_solution.observation", "bool state"),
-    ("Q2_solution.observation_state_jacobian", "complex state"),
-    ("Q2_solution.observation_state_jacobian", "bool state"),
-    ("Q2_solution.EKF", "observations complex"),
-    ("Q2_solution.EKF", "observations bool"),
-    ("Q2_solution.EKF", "sigma_0 complex"),
-    ("Q3_solution.observation", "complex state"),
-    ("Q3_solution.observation", "bool state"),
-    ("Q3_solution.observation_state_jacobian", "complex state"),
-    ("Q3_solution.observation_state_jacobian", "bool state"),
-    ("Q3_solution.EKF", "observations complex"),
-    ("Q3_solution.EKF", "observations bool"),
-    ("Q3_solution.EKF", "sigma_0 complex"),
     ("Q4_solution.KF", "observations complex"),
     ("Q4_solution.KF", "remove_outliers 'no' (a string)"),
-    ("Q4_solution.observation", "complex"),
-    ("Q4_solution.observation_state_jacobian", "complex"),
-    ("run_filter", "R complex"),
-    ("run_filter", "nis_gate '9'"),
-    ("draw_2d", "covariance NaN"),
-    ("draw_2d", "covariance inf"),
-    ("draw_2d", "covariance asymmetric"),
-    ("draw_2d", "covariance complex"),
-    ("draw_2d", "mean NaN"),
-    ("draw_2d", "mean inf"),
-    ("draw_3d", "covariance asymmetric"),
-    ("draw_3d", "covariance complex"),
-    ("draw_3d", "mean NaN"),
-    ("draw_3d", "mean inf"),
 }
 
 #: The CLI scenarios run here: one of each kind of fault (the probe runs all of them).
