@@ -47,7 +47,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from common import process
-from common.checks import check_shape
+from common.checks import as_real_array, check_shape
 from common.kalman import gate_threshold, run_filter
 
 if TYPE_CHECKING:
@@ -206,8 +206,12 @@ class Q4_solution:
 
     def filter(self, observations, mu_0, sigma_0, remove_outliers: bool):
         """The ``common.kalman.FilterResult`` of observations (N, 3) of t = 1..N (see ``KF``)."""
+        if not isinstance(remove_outliers, (bool, np.bool_)):
+            raise ValueError(f"remove_outliers: expected True or False, got "
+                             f"{type(remove_outliers).__name__} {remove_outliers!r}")
         gate = self.outlier_gate() if remove_outliers else None
-        return run_filter(self, observations, mu_0, sigma_0, nis_gate=gate)
+        return run_filter(self, observations, mu_0, sigma_0, nis_gate=gate,
+                          prior_names=("mu_0", "sigma_0"))
 
     def KF(self, observations, mu_0, sigma_0, remove_outliers):
         """Kalman filter over detections (N, 3) m of t = 1..N from x_0 ~ N(mu_0 (6,), sigma_0).
@@ -218,7 +222,7 @@ class Q4_solution:
         3))``, the state arrays starting with mu_0 / sigma_0 (t = 0). One trajectory
         only: a batch (B, N, 3) is refused with a ``ValueError`` before filtering.
         """
-        observations = np.asarray(observations, dtype=float)
+        observations = as_real_array("observations", observations)
         if observations.ndim != 2 or observations.shape[1] != 3:
             raise ValueError(f"observations: expected shape (N, 3) (one trajectory), got "
                              f"{observations.shape}")

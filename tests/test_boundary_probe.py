@@ -26,10 +26,7 @@ _spec.loader.exec_module(probe)
 
 #: Silent acceptances the probe found and the lead is fixing: (function, input).
 #: Each must still be a silent acceptance (a fixed one must be removed from here).
-OPEN_FINDINGS = {
-    ("Q4_solution.KF", "observations complex"),
-    ("Q4_solution.KF", "remove_outliers 'no' (a string)"),
-}
+OPEN_FINDINGS: set = set()
 
 #: The CLI scenarios run here: one of each kind of fault (the probe runs all of them).
 QUICK_CLI = ("Q2E_state.npy missing", "figures: Q2E_state.npy truncated", "random bytes",
