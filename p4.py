@@ -206,7 +206,8 @@ class Q4_solution:
 
     def filter(self, observations, mu_0, sigma_0, remove_outliers: bool):
         """The ``common.kalman.FilterResult`` of observations (N, 3) of t = 1..N (see ``KF``)."""
-        if not isinstance(remove_outliers, (bool, np.bool_)):
+        if not (isinstance(remove_outliers, (bool, np.bool_)) or (
+                isinstance(remove_outliers, (int, np.integer)) and remove_outliers in (0, 1))):
             raise ValueError(f"remove_outliers: expected True or False, got "
                              f"{type(remove_outliers).__name__} {remove_outliers!r}")
         gate = self.outlier_gate() if remove_outliers else None
