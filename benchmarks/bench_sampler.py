@@ -13,10 +13,15 @@ each repeat gives one ratio sampler / grid_sample of two neighbouring calls, so 
 change of this shared machine hits both; the table gives the median ms of each and the
 median ratio with its spread (10th to 90th percentile of the per-repeat ratios).
 
-The sampler is grid_sample itself plus a few small passes (the grid from the disparity),
-so on a CPU shared with other jobs (load above the core count) each extra multi-threaded
-pass can wait for a descheduled thread: its ratio grows with the load at two threads. The
-table prints the torch thread count and the load.
+The sampler is grid_sample itself (the same forward and backward kernels, on a grid of
+the same size) plus four small passes over the (B, H, W) field: the grid from the
+disparity (addcmul, nan_to_num, complex) and the disparity gradient from the grid's (one
+multiply by 2 W / P). Those passes are its whole excess over grid_sample, so its ratio
+stays above 1.0 (about 1.1 - 1.2 on an idle 2-core machine); ``profile`` (or
+``python -m benchmarks.bench_sampler --profile``) gives the per-op times of both side by
+side. On a CPU shared with other jobs (load above the core count) each extra
+multi-threaded pass can wait for a descheduled thread: the ratio grows with the load at
+two threads. The table prints the torch thread count and the load.
 """
 
 from __future__ import annotations
@@ -49,9 +54,10 @@ def _equivalent_grid(disp: torch.Tensor) -> torch.Tensor:
     return torch.stack([x, y], dim=-1)
 
 
-def _timings(shape, repeats: int, device: torch.device) -> dict:
-    """Seconds per call of {("sampler" | "grid_sample", backward 0 | 1): [repeats]},
-    interleaved call by call, the order alternating between repeats."""
+def _passes(shape, device: torch.device):
+    """``(img, disp, grid, sampler, baseline)``: the inputs (seeded; disparities up to 10 %
+    of W; img, disp and grid require grad) and the two timed functions ``f(backward)``, one
+    pass each (forward, then backward of a fixed random upstream gradient if ``backward``)."""
     generator = torch.Generator().manual_seed(0)
     batch, _, height, width = shape
     img = torch.rand(shape, generator=generator).to(device).requires_grad_()
@@ -70,6 +76,13 @@ def _timings(shape, repeats: int, device: torch.device) -> dict:
         if backward:
             out.backward(upstream)
 
+    return img, disp, grid, sampler, baseline
+
+
+def _timings(shape, repeats: int, device: torch.device) -> dict:
+    """Seconds per call of {("sampler" | "grid_sample", backward 0 | 1): [repeats]},
+    interleaved call by call, the order alternating between repeats."""
+    img, disp, grid, sampler, baseline = _passes(shape, device)
     functions = [(sampler, "sampler"), (baseline, "grid_sample")]
     times = {(name, backward): [] for name in ("sampler", "grid_sample") for backward in (0, 1)}
     for function, _ in functions:
@@ -129,5 +142,54 @@ def run(fast: bool = False, device: torch.device | None = None):
     return "\n".join(lines), numbers
 
 
+def profile(fast: bool = False, threads: int = 1, repeats: int = 5):
+    """Where the time goes: torch's CPU profiler over ``repeats`` forward + backward passes
+    of each, at ``threads`` torch threads, on the CPU. Returns ``(table, numbers)``:
+    ``numbers[name][op]`` = (self ms per pass, calls per pass) for ``name`` in
+    ``("sampler", "grid_sample")``; the table lists every op above 1 % of either total.
+
+    Self times are wall time inside each op (the profiler's own overhead included, a few
+    us per op), so they add up to the pass's time; compare the two columns side by side,
+    not with :func:`run`'s medians.
+    """
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
+
+    shape = (2, 3, 128, 256) if fast else (8, 3, 256, 512)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        img, disp, grid, sampler, baseline = _passes(shape, torch.device("cpu"))
+        numbers = {}
+        for name, function in (("sampler", sampler), ("grid_sample", baseline)):
+            function(True)  # warm-up
+            with torch_profile(activities=[ProfilerActivity.CPU]) as recorded:
+                for _ in range(repeats):
+                    img.grad = disp.grad = grid.grad = None
+                    function(True)
+            numbers[name] = {event.key: (event.self_cpu_time_total / 1e3 / repeats,
+                                         event.count / repeats)
+                             for event in recorded.key_averages()}
+    finally:
+        torch.set_num_threads(previous)
+    totals = {name: sum(ms for ms, _ in ops.values()) for name, ops in numbers.items()}
+    shown = sorted({op for name, ops in numbers.items() for op, (ms, _) in ops.items()
+                    if ms >= 0.01 * totals[name]},
+                   key=lambda op: -max(numbers[name].get(op, (0, 0))[0] for name in numbers))
+    lines = [f"self CPU ms per forward + backward pass at {shape}, {threads} thread(s), "
+             f"{repeats} passes each (ops above 1 % of either total)",
+             f"{'op':44s} {'sampler ms (calls)':>20s} {'grid_sample ms (calls)':>24s}"]
+    for op in shown:
+        cells = []
+        for name, width in (("sampler", 20), ("grid_sample", 24)):
+            ms, calls = numbers[name].get(op, (0.0, 0.0))
+            cells.append(f"{ms:.2f} ({calls:g})".rjust(width))
+        lines.append(f"{op[:44]:44s} {cells[0]} {cells[1]}")
+    lines.append(f"{'total':44s} {totals['sampler']:20.2f} {totals['grid_sample']:24.2f}")
+    return "\n".join(lines), numbers
+
+
 if __name__ == "__main__":
-    print(run()[0])
+    import sys
+
+    print(profile()[0] if "--profile" in sys.argv[1:] else run()[0])

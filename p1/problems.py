@@ -208,8 +208,13 @@ def _centres(count: int, padded: int, dtype: torch.dtype, device: torch.device) 
 class _ShiftRows(torch.autograd.Function):
     """out[n, c, y, x] = img[n, c, y, x + disp[n, y, x] W], linear along x, zeros outside.
 
-    One ``grid_sample`` call forward and one ``grid_sampler_2d_backward`` call backward, so
-    it costs about as much as a bare ``grid_sample`` (``benchmarks/bench_sampler.py``).
+    One ``grid_sample`` call forward and one ``grid_sampler_2d_backward`` call backward: the
+    same two kernels as a bare ``grid_sample``, plus four small passes over the (N, H, W)
+    field (the grid: addcmul, nan_to_num, complex; the disparity gradient: one multiply), so
+    it costs a bare ``grid_sample`` plus those passes (``benchmarks/bench_sampler.py``, and
+    its ``profile`` for the per-op times). The CPU kernel always computes the grid gradient
+    (``output_mask`` only skips the image gradient), and its image gradient, a scatter of 4
+    taps per channel, is most of its time: no torch op scatters 2 taps for less.
     Exactness: the input is seen through a power-of-two geometry (padded with zero columns
     and rows when needed) and ``align_corners=False``, where the normalised coordinate of
     pixel centre i is (2 i + 1) / P - 1 with P a power of two. Every step of grid_sample's

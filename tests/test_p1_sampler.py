@@ -377,3 +377,26 @@ def test_problems_imports_alone_inside_p1_without_common(tmp_path):
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-2000:]
     assert result.stdout.split("\n")[:2] == ["calls ok", "blocked: problems.py imported common"]
+
+
+def test_the_sampler_runs_each_grid_sample_kernel_once_per_pass():
+    """The profile behind the benchmark's floor: the sampler's forward + backward calls
+    grid_sample's two kernels once each, as a bare grid_sample does, and its extra ops are
+    the small passes the benchmark names (a second kernel call would double the cost)."""
+    from benchmarks.bench_sampler import profile
+
+    table, numbers = profile(fast=True, repeats=2)
+    for name in ("sampler", "grid_sample"):
+        for kernel in ("aten::grid_sampler_2d", "aten::grid_sampler_2d_backward"):
+            assert numbers[name][kernel][1] == 1, (name, kernel, numbers[name].get(kernel))
+    assert "aten::grid_sampler_2d_backward" in table and "total" in table
+    # ops grid_sample does not run: the grid (addcmul, nan_to_num, complex), the disparity
+    # gradient's multiply, views, and the scalar factor's tensor; no pad, copy of an image,
+    # gather or scatter (this size needs no padding)
+    extra = {op for op in numbers["sampler"] if op.startswith("aten::")}
+    extra -= set(numbers["grid_sample"])
+    assert extra <= {"aten::addcmul", "aten::nan_to_num", "aten::nan_to_num_", "aten::complex",
+                     "aten::mul", "aten::view_as_real", "aten::reshape", "aten::expand",
+                     "aten::expand_as", "aten::view", "aten::select", "aten::as_strided",
+                     "aten::to", "aten::_to_copy", "aten::copy_", "aten::empty_strided",
+                     "aten::lift_fresh", "aten::detach_"}, extra
