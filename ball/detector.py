@@ -51,7 +51,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from ball.render import DETECTOR_SIZE, dataset_layout, downsample, read_png
-from common.camera import HEIGHT, WIDTH
+from common.camera import HEIGHT, WIDTH, PinholeCamera, fit_pinhole, robust_line
 from common.checks import check_shape
 from pset4.device import choose_device, free_cpu_threads
 from pset4.errors import BadInputError, MissingInputError
@@ -216,30 +216,13 @@ def blob_measurements(images, factor: float = WIDTH / DETECTOR_SIZE[0]) -> dict:
     return {"uv": uv, "rho": rho, "found": found, "complete": complete}
 
 
-def _robust_line(x: np.ndarray, y: np.ndarray, intercept: bool = True,
-                 rounds: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares y = a x (+ b) refitted without the points beyond 4 robust sigmas.
-
-    Returns (coefficients (2,) = (a, b) (b = 0 without ``intercept``), inlier mask).
-    The robust sigma is 1.4826 times the median absolute residual.
-    """
-    keep = np.ones(len(x), dtype=bool)
-    for _ in range(rounds):
-        design = np.stack([x, np.ones_like(x)] if intercept else [x], axis=1)
-        coef = np.linalg.lstsq(design[keep], y[keep], rcond=None)[0]
-        residual = y - design @ coef
-        sigma = 1.4826 * np.median(np.abs(residual[keep])) + 1e-9
-        keep = np.abs(residual) <= 4.0 * sigma
-    coef = np.append(coef, 0.0) if not intercept else coef
-    return coef, keep
-
-
 def fit_label_camera(measurements: dict, positions) -> dict:
     """Fit u = fx x/z + cx, v = fy y/z + cy, rho = k / z from blob measurements and labels.
 
     ``measurements`` from ``blob_measurements`` of N images and their label positions
     (N, 3) m; only images whose blob is ``complete`` (the ball wholly in view) count,
-    and points beyond 4 robust sigmas of each fit are left out (``_robust_line``).
+    and points beyond 4 robust sigmas of each fit are left out (``common.camera.fit_pinhole``,
+    ``robust_line``).
     Returns plain floats (stored in checkpoints): ``{"fx", "cx", "fy", "cy" (px), "k"
     (px m), "images": used, "rms_u", "rms_v", "rms_rho" (px, of the inliers)}``.
     Raises ``ValueError`` with fewer than ``MIN_FIT_IMAGES`` usable images.
@@ -250,17 +233,17 @@ def fit_label_camera(measurements: dict, positions) -> dict:
         raise ValueError(f"positions: expected at least {MIN_FIT_IMAGES} training images "
                          f"with the ball wholly in view to fit the camera, got {int(use.sum())}")
     p, uv, rho = p[use], measurements["uv"][use], measurements["rho"][use]
-    (fx, cx), in_u = _robust_line(p[:, 0] / p[:, 2], uv[:, 0])
-    (fy, cy), in_v = _robust_line(p[:, 1] / p[:, 2], uv[:, 1])
-    (k, _), in_r = _robust_line(1.0 / p[:, 2], rho, intercept=False)
+    camera, inliers = fit_pinhole(uv, p, rounds=4)
+    (k, _), in_r = robust_line(1.0 / p[:, 2], rho, intercept=False)
 
     def rms(residual, keep):
         return float(np.sqrt(np.mean(residual[keep] ** 2)))
 
-    return {"fx": float(fx), "cx": float(cx), "fy": float(fy), "cy": float(cy), "k": float(k),
+    residual = uv - camera.project(p)
+    return {"fx": camera.fx, "cx": camera.cx, "fy": camera.fy, "cy": camera.cy, "k": float(k),
             "images": int(use.sum()),
-            "rms_u": rms(uv[:, 0] - fx * p[:, 0] / p[:, 2] - cx, in_u),
-            "rms_v": rms(uv[:, 1] - fy * p[:, 1] / p[:, 2] - cy, in_v),
+            "rms_u": rms(residual[:, 0], inliers[:, 0]),
+            "rms_v": rms(residual[:, 1], inliers[:, 1]),
             "rms_rho": rms(rho - k / p[:, 2], in_r)}
 
 
@@ -268,18 +251,7 @@ def project_labels(camera: dict, positions):
     """Pixels (u, v) (..., 2) and radius rho (...) px of label positions (..., 3) m (numpy)."""
     p = np.asarray(positions, dtype=float)
     with np.errstate(divide="ignore", invalid="ignore"):
-        inverse = 1.0 / p[..., 2]
-        uv = np.stack([camera["fx"] * p[..., 0] * inverse + camera["cx"],
-                       camera["fy"] * p[..., 1] * inverse + camera["cy"]], axis=-1)
-        return uv, camera["k"] * inverse
-
-
-def unproject_labels(camera: dict, u, v, z):
-    """Label position (x, y) of pixel (u, v) at depth z (m): x = (u - cx) z / fx, etc.
-
-    Arrays or tensors of one shape; returns ``(x, y)`` of that shape and type.
-    """
-    return (u - camera["cx"]) * z / camera["fx"], (v - camera["cy"]) * z / camera["fy"]
+        return PinholeCamera.from_mapping(camera).project(p), camera["k"] / p[..., 2]
 
 
 def view_status(camera: dict, positions, margin: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -304,12 +276,12 @@ def view_status(camera: dict, positions, margin: float = 1.0) -> tuple[np.ndarra
 def classical_estimate(measurements: dict, camera: dict) -> np.ndarray:
     """Classical detector: positions (N, 3) m from blob measurements, NaN where no blob.
 
-    z = k / rho, then (x, y) by ``unproject_labels`` of the blob's centroid.
+    z = k / rho, then the back-projection of the blob's centroid through the fitted
+    ``PinholeCamera``.
     """
     z = np.where(measurements["found"], camera["k"] / np.maximum(measurements["rho"], 1e-9),
                  np.nan)
-    x, y = unproject_labels(camera, measurements["uv"][:, 0], measurements["uv"][:, 1], z)
-    return np.stack([x, y, z], axis=1)
+    return PinholeCamera.from_mapping(camera).unproject(measurements["uv"], z)
 
 
 # ----------------------------------------------------------------------------- network
@@ -339,7 +311,8 @@ class BallNet(nn.Module):
       point and area_5 = pi (k / 5)² the fitted area at 5 m; the MLP reads the ray
       direction, the coverage's area and second moments, pooled CNN features and the
       features at the keypoint.
-    * The position is the back-projection ``unproject_labels(camera, u, v, z)``.
+    * The position is the back-projection ``pinhole.back_project(u, v, z)`` through the
+      fitted ``PinholeCamera``.
     * Visibility: a linear head on the same pooled features, initialised to a rule on
       the log area (a white frame's coverage is ~1e-4 of a ball's).
     """
@@ -351,6 +324,8 @@ class BallNet(nn.Module):
             raise ValueError(f"camera: expected a fitted mapping with keys {CAMERA_KEYS} "
                              f"(fit_label_camera), got {camera}")
         self.camera = {key: float(camera[key]) for key in CAMERA_KEYS}
+        #: The fitted label-to-pixel mapping (``camera`` without k).
+        self.pinhole = PinholeCamera.from_mapping(self.camera)
         self.input_size = tuple(input_size)
         self.coverage_floor = coverage_floor
         self.factor = WIDTH / input_size[0]
@@ -431,7 +406,7 @@ class BallNet(nn.Module):
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(positions (B, 3) m in the label frame, visibility logits (B,))."""
         u, v, z, visible = self.keypoints(images)
-        x, y = unproject_labels(self.camera, u, v, z)
+        x, y = self.pinhole.back_project(u, v, z)
         return torch.stack([x, y, z], dim=1), visible
 
 

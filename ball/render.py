@@ -71,7 +71,8 @@ from PIL import Image
 from tqdm.auto import tqdm
 
 from common import process
-from common.camera import CX, CY, FOCAL, HEIGHT, WIDTH
+from common.camera import CAMERA, HEIGHT, WIDTH, project, sphere_extent
+from common.camera import silhouette_ellipse as sphere_ellipse
 from common.checks import check_shape
 from pset4.errors import BadInputError, MissingInputError
 from pset4.io import atomic_path, load_array, save_npy
@@ -140,27 +141,10 @@ camera_to_label = label_to_camera
 
 
 def silhouette_ellipse(position) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The ball's image, an ellipse: (centre (..., 2) px, semi-major (...), semi-minor (...)).
-
-    Camera-frame centre c (..., 3) m. At angle theta from the optical axis, subtending the
-    half-angle alpha (sin alpha = r / |c|), the extreme rays of the radial plane meet
-    the image at radial distances f tan(theta ∓ alpha) from the principal point, so
-    the centre lies at f (tan(theta + alpha) + tan(theta - alpha)) / 2 along the radial
-    direction (slightly outside project(c)), the semi-major axis is
-    f (tan(theta + alpha) - tan(theta - alpha)) / 2 and the semi-minor axis
-    f sin(alpha) / sqrt(cos² theta - sin² alpha).
-    """
-    c = check_shape("position", position, (3,), allow_batch=True)
-    distance = np.linalg.norm(c, axis=-1)
-    lateral = np.hypot(c[..., 0], c[..., 1])
-    theta, alpha = np.arctan2(lateral, c[..., 2]), np.arcsin(BALL_RADIUS / distance)
-    radial = 0.5 * FOCAL * (np.tan(theta + alpha) + np.tan(theta - alpha))
-    direction = np.where(lateral[..., None] > 0, c[..., :2] / np.maximum(lateral, 1e-12)[..., None],
-                         0.0)
-    centre = np.array([CX, CY]) + radial[..., None] * direction
-    major = 0.5 * FOCAL * (np.tan(theta + alpha) - np.tan(theta - alpha))
-    minor = FOCAL * np.sin(alpha) / np.sqrt(np.cos(theta) ** 2 - np.sin(alpha) ** 2)
-    return centre, major, minor
+    """The ball's image through K, an ellipse: (centre (..., 2) px, semi-major (...),
+    semi-minor (...)) of camera-frame centres (..., 3) m (``common.camera.silhouette_ellipse``
+    with the radius ``BALL_RADIUS``)."""
+    return sphere_ellipse(check_shape("position", position, (3,), allow_batch=True), BALL_RADIUS)
 
 
 def apparent_radius(position) -> np.ndarray:
@@ -174,19 +158,9 @@ def apparent_radius(position) -> np.ndarray:
 
 
 def image_extent(position) -> np.ndarray:
-    """Exact pixel extent (..., 4) = (u_min, u_max, v_min, v_max) of the sphere's image.
-
-    Camera-frame centres (..., 3) m, z > r. The extreme rays in the x–z (y–z) plane are
-    the tangents from the camera centre to the circle of radius r around (x, z)
-    ((y, z)): angles atan2(x, z) ± asin(r / |(x, z)|). Not clipped to the image.
-    """
-    c = check_shape("position", position, (3,), allow_batch=True)
-    out = []
-    for lateral, principal in ((c[..., 0], CX), (c[..., 1], CY)):
-        mid = np.arctan2(lateral, c[..., 2])
-        spread = np.arcsin(np.minimum(BALL_RADIUS / np.hypot(lateral, c[..., 2]), 1.0))
-        out += [FOCAL * np.tan(mid - spread) + principal, FOCAL * np.tan(mid + spread) + principal]
-    return np.stack(out, axis=-1)
+    """Exact pixel extent (..., 4) = (u_min, u_max, v_min, v_max) of the ball's image
+    through K, camera-frame centres (..., 3) m, z > r (``common.camera.sphere_extent``)."""
+    return sphere_extent(check_shape("position", position, (3,), allow_batch=True), BALL_RADIUS)
 
 
 def projected_box(centre) -> tuple[float, float, float, float]:
@@ -367,8 +341,9 @@ def _sphere_patch(centre: np.ndarray, u0: int, v0: int, width: int, height: int)
     """
     s = SUPERSAMPLING
     offsets = (np.arange(s) + 0.5) / s - 0.5
-    dx = ((u0 + np.arange(width)[:, None] + offsets[None, :]).ravel() - CX) / FOCAL
-    dy = ((v0 + np.arange(height)[:, None] + offsets[None, :]).ravel() - CY) / FOCAL
+    dx, dy = CAMERA.back_project((u0 + np.arange(width)[:, None] + offsets[None, :]).ravel(),
+                                 (v0 + np.arange(height)[:, None] + offsets[None, :]).ravel(),
+                                 1.0)  # the rays (dx, dy, 1) through the sub-pixels
     k = centre @ centre - BALL_RADIUS**2
     a = dy[:, None] ** 2 + (dx[None, :] ** 2 + 1.0)  # (h s, w s) = |d|²
     b = (centre[1] * dy)[:, None] + (centre[0] * dx + centre[2])[None, :]  # d · c
@@ -408,7 +383,7 @@ def render_ball(position, rng: np.random.Generator | None = None, *, noise: floa
     if u1 >= u0 and v1 >= v0:
         colour, coverage = _sphere_patch(c, u0, v0, u1 - u0 + 1, v1 - v0 + 1)
         if draw_stripe:
-            u_c, v_c = FOCAL * c[0] / c[2] + CX, FOCAL * c[1] / c[2] + CY
+            u_c, v_c = project(c)
             radius_px = apparent_radius(c)
             angle = rng.uniform(0.0, np.pi)
             offset = rng.uniform(-radius_px, radius_px)

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from ball.render import BALL_RADIUS, CLEARLY_RED_EXCESS, read_png
-from common.camera import HEIGHT, WIDTH
+from common.camera import HEIGHT, WIDTH, fit_pinhole
 from common.checks import check_shape
 
 #: The course's measured facts (CONVENTIONS.md).
@@ -112,7 +112,7 @@ def fit_inverse_depth(radius, depth) -> tuple[float, float]:
 
 
 def fit_label_convention(pixels, positions) -> dict:
-    """Fit u = cx + fx x / z and v = cy + fy y / z by least squares.
+    """Fit u = cx + fx x / z and v = cy + fy y / z by least squares (``fit_pinhole``).
 
     ``pixels`` (N, 2) (u, v) px, ``positions`` (N, 3) labels (m), N >= 2. Returns
     {"fx", "cx", "fy", "cy", "rms_px"}; the course's labels give fx = +500, fy = -500.
@@ -121,14 +121,8 @@ def fit_label_convention(pixels, positions) -> dict:
     p = check_shape("positions", positions, (len(uv), 3))
     if len(uv) < 2:
         raise ValueError(f"pixels: expected at least 2 rows, got {len(uv)}")
-    out, residuals = {}, []
-    for axis, (f, c) in enumerate((("fx", "cx"), ("fy", "cy"))):
-        design = np.stack([p[:, axis] / p[:, 2], np.ones(len(p))], axis=-1)
-        (slope, offset), *_ = np.linalg.lstsq(design, uv[:, axis], rcond=None)
-        out[f], out[c] = float(slope), float(offset)
-        residuals.append(uv[:, axis] - design @ [slope, offset])
-    out["rms_px"] = float(np.sqrt(np.mean(np.square(residuals))))
-    return out
+    camera, _ = fit_pinhole(uv, p)
+    return {**camera.as_dict(), "rms_px": float(np.sqrt(np.mean((uv - camera.project(p)) ** 2)))}
 
 
 def _crop(image: np.ndarray, u: float, v: float, side: int = CROP) -> np.ndarray:
