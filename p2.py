@@ -13,6 +13,7 @@ from common import process
 from common.camera import project, project_jacobian
 from common.checks import check_finite_result, check_in_front, check_shape
 from common.kalman import run_filter
+from common.metrics import STATE_NAMES, by_axis, posterior_std, rmse
 
 #: Mono pixel noise: R = diag(5, 5) px².
 PIXEL_VARIANCE = 5.0
@@ -96,7 +97,6 @@ DATA_SEED = 402
 #: Seed and size of the Monte Carlo consistency study.
 MONTE_CARLO_SEED = 20
 MONTE_CARLO_RUNS = 200
-STATE_NAMES = ("x", "y", "z", "vx", "vy", "vz")
 
 
 def data_paths():
@@ -171,11 +171,8 @@ def validate_inputs(fast: bool = False) -> None:
 
 def per_axis_errors(states, means, covs) -> dict:
     """Position/velocity RMSE and mean posterior std per state axis over all leading dims."""
-    errors = means - states
-    rmse = np.sqrt(np.mean(errors**2, axis=tuple(range(errors.ndim - 1))))
-    stds = np.sqrt(np.diagonal(covs, axis1=-2, axis2=-1))
-    mean_std = stds.reshape(-1, stds.shape[-1]).mean(axis=0)
-    return {"rmse": dict(zip(STATE_NAMES, rmse)), "mean_std": dict(zip(STATE_NAMES, mean_std))}
+    mean_std = posterior_std(covs).reshape(-1, len(STATE_NAMES)).mean(axis=0)
+    return {"rmse": by_axis(rmse(means - states)), "mean_std": by_axis(mean_std)}
 
 
 def monte_carlo(model, runs: int, steps: int = 100, seed: int = MONTE_CARLO_SEED,
@@ -206,7 +203,7 @@ def prior_comparison(model, states, measurements) -> dict:
     gap = np.linalg.norm(starter.means[:, :3] - handout.means[:, :3], axis=-1)
 
     def position_rmse(means):
-        return float(np.sqrt(np.mean((means[:, :3] - states[:, :3]) ** 2)))
+        return float(np.sqrt(np.mean(rmse(means[:, :3] - states[:, :3]) ** 2)))
 
     return {"max_position_difference_m": float(gap.max()),
             "rms_position_difference_m": float(np.sqrt(np.mean(gap**2))),
@@ -269,7 +266,7 @@ def plot_estimated_positions(fig, position, states, means, covs, title, every: i
     for t in shown:
         plotting.draw_3d(ax, covs[t, :3, :3], means[t, :3])
     ax.plot([], [], color="tab:red", lw=0.6, label=f"95 % ellipsoid (every {every} steps)")
-    reach = plotting.confidence_scale(3) * np.sqrt(np.diagonal(covs[shown, :3, :3], 0, -2, -1))
+    reach = plotting.confidence_scale(3) * posterior_std(covs[shown, :3, :3])
     plotting.set_equal_3d(ax, states[:, :3], means[shown, :3] + reach, means[shown, :3] - reach)
     ax.set_title(title)
     ax.legend(loc="upper left", fontsize="small")
@@ -299,7 +296,7 @@ def make_figures(fast: bool = False) -> dict:
     save_figure(fig, "2e_estimated_positions")
 
     times = process.DT * np.arange(1, len(states) + 1)
-    stds = np.sqrt(np.diagonal(covs, axis1=-2, axis2=-1))
+    stds = posterior_std(covs)
     fig, axes = plt.subplots(6, 1, figsize=(8, 11), sharex=True)
     plotting.plot_axis_estimates(axes, times, states, means, stds, names=STATE_NAMES,
                                  units=("m",) * 3 + ("m/s",) * 3)

@@ -15,9 +15,9 @@ from common import process
 from common.camera import BASELINE, FOCAL, project, project_jacobian
 from common.checks import check_finite_result, check_in_front, check_shape
 from common.kalman import run_filter
+from common.metrics import STATE_NAMES, by_axis, posterior_std, rmse
 from p2 import (
     PIXEL_VARIANCE,
-    STATE_NAMES,
     Q2_solution,
     consistency,
     course_simulation,
@@ -268,24 +268,6 @@ def particle_filter_variance(first, second) -> np.ndarray:
     return np.mean((first - second) ** 2, axis=(0, 1)) / 2.0
 
 
-def rmse(states: np.ndarray, means: np.ndarray, axis=(0, 1)) -> np.ndarray:
-    """Root-mean-square error of ``means`` against ``states`` (runs, N, 6), per state axis.
-
-    ``axis=(0, 1)`` averages over runs and steps -> (6,); ``axis=0`` over runs -> (N, 6).
-    """
-    return np.sqrt(np.mean((means - states) ** 2, axis=axis))
-
-
-def posterior_std(covs: np.ndarray) -> np.ndarray:
-    """Standard deviations sqrt(diag P) (..., 6) of covariances (..., 6, 6)."""
-    return np.sqrt(np.diagonal(covs, axis1=-2, axis2=-1))
-
-
-def per_axis(values) -> dict:
-    """{"x": .., "y": .., "z": .., "vx": .., "vy": .., "vz": ..} of a (6,) array."""
-    return {name: float(v) for name, v in zip(STATE_NAMES, values)}
-
-
 def _summary_metrics(summary: dict) -> dict:
     return {key: summary[key] for key in ("mean", "fraction_in_band", "band", "dim", "runs")}
 
@@ -312,13 +294,14 @@ def particle_filter_study(states, measurements, ekf_means: dict, particles: int,
     truth = states[:check_runs]
     for name in ("mono", "stereo"):
         pf, ekf = first[name].means, ekf_means[name]
-        curves[f"{name} EKF"], curves[f"{name} PF"] = rmse(states, ekf, 0), rmse(states, pf, 0)
-        metrics[f"pf_rmse_{name}"] = per_axis(rmse(states, pf))
-        metrics[f"ekf_over_pf_rmse_{name}"] = per_axis(rmse(states, ekf) / rmse(states, pf))
+        curves[f"{name} EKF"] = rmse(ekf - states, axis=0)
+        curves[f"{name} PF"] = rmse(pf - states, axis=0)
+        metrics[f"pf_rmse_{name}"] = by_axis(rmse(pf - states))
+        metrics[f"ekf_over_pf_rmse_{name}"] = by_axis(rmse(ekf - states) / rmse(pf - states))
         metrics[f"pf_min_effective_size_{name}"] = float(first[name].effective_sizes.min())
         a, b = pf[:check_runs], second[name].means
         variance = particle_filter_variance(a, b)
-        metrics[f"pf_relative_mc_variance_{name}"] = per_axis(variance / rmse(truth, a) ** 2)
+        metrics[f"pf_relative_mc_variance_{name}"] = by_axis(variance / rmse(a - truth) ** 2)
     return curves, metrics
 
 
@@ -464,7 +447,7 @@ def figure_pf_rmse(times, curves: dict, runs: int, particles: int):
             color, ls = styles[label]
             ax.semilogy(times, curve[:, k], color=color, ls=ls, lw=1.3, label=label)
         if all(label in curves for label in styles):
-            total = {label: np.sqrt(np.mean(curve[:, k] ** 2)) for label, curve in curves.items()}
+            total = {label: rmse(curve)[k] for label, curve in curves.items()}
             ax.set_title(f"RMSE of {STATE_NAMES[k]}; EKF/PF: mono "
                          f"{total['mono EKF'] / total['mono PF']:.2f}, stereo "
                          f"{total['stereo EKF'] / total['stereo PF']:.2f}", fontsize="medium")
@@ -516,7 +499,7 @@ def make_figures(fast: bool = False, data_dir=None, figure_dir=None) -> dict:
     nees, nis = consistency(mc_states, mc_stereo)
     save_figure(figure_consistency(nees, nis, times), "3_consistency", figure_dir)
 
-    stereo_rmse, mono_rmse = rmse(mc_states, mc_stereo.means), rmse(mc_states, mc_mono.means)
+    stereo_rmse, mono_rmse = rmse(mc_stereo.means - mc_states), rmse(mc_mono.means - mc_states)
     stereo_std = posterior_std(mc_stereo.covs).mean(axis=(0, 1))
     mono_std = posterior_std(mc_mono.covs).mean(axis=(0, 1))
     stereo_var = np.diagonal(mc_stereo.covs, axis1=-2, axis2=-1)
@@ -533,14 +516,14 @@ def make_figures(fast: bool = False, data_dir=None, figure_dir=None) -> dict:
     return {
         "monte_carlo_runs": runs,
         "steps": int(mc_states.shape[1]),
-        "stereo_rmse": per_axis(stereo_rmse),
-        "stereo_mean_std": per_axis(stereo_std),
-        "mono_rmse": per_axis(mono_rmse),
-        "mono_mean_std": per_axis(mono_std),
-        "mono_over_stereo_rmse": per_axis(mono_rmse / stereo_rmse),
-        "mono_over_stereo_mean_std": per_axis(mono_std / stereo_std),
-        "stereo_rms_std": per_axis(np.sqrt(np.mean(stereo_var, axis=(0, 1)))),
-        "mono_rms_std": per_axis(np.sqrt(np.mean(mono_var, axis=(0, 1)))),
+        "stereo_rmse": by_axis(stereo_rmse),
+        "stereo_mean_std": by_axis(stereo_std),
+        "mono_rmse": by_axis(mono_rmse),
+        "mono_mean_std": by_axis(mono_std),
+        "mono_over_stereo_rmse": by_axis(mono_rmse / stereo_rmse),
+        "mono_over_stereo_mean_std": by_axis(mono_std / stereo_std),
+        "stereo_rms_std": by_axis(np.sqrt(np.mean(stereo_var, axis=(0, 1)))),
+        "mono_rms_std": by_axis(np.sqrt(np.mean(mono_var, axis=(0, 1)))),
         "stereo_nees": _summary_metrics(nees),
         "stereo_nis": _summary_metrics(nis),
         "prior_comparison": priors,

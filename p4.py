@@ -49,6 +49,7 @@ import numpy as np
 from common import process
 from common.checks import as_real_array, check_shape
 from common.kalman import gate_threshold, run_filter
+from common.metrics import posterior_std, rms_norm, rmse
 
 if TYPE_CHECKING:
     from ball.detector import BallImageDataset, TrainConfig
@@ -342,7 +343,7 @@ def _pixel_rmse(camera: dict, predictions, truth) -> np.ndarray:
     from ball.detector import project_labels
 
     errors = project_labels(camera, predictions)[0] - project_labels(camera, truth)[0]
-    return np.sqrt(np.nanmean(errors**2, axis=0))
+    return rmse(errors)
 
 
 def detector_metrics(model, test_set: BallImageDataset, train_set: BallImageDataset) -> dict:
@@ -379,14 +380,14 @@ def detector_metrics(model, test_set: BallImageDataset, train_set: BallImageData
         "test_images": len(truth),
         "test_excluded": int((~in_view).sum()),
         "train_excluded": int((~train_in_view).sum()),
-        "detector_test_rmse_xyz": np.sqrt(np.mean(error[in_view] ** 2, axis=0)),
+        "detector_test_rmse_xyz": rmse(error[in_view]),
         "detector_test_bias_xyz": np.mean(error[in_view], axis=0),
         "detector_test_pixel_rmse_uv": _pixel_rmse(camera, test_pred[in_view], truth[in_view]),
         "test_visibility_accuracy": float(np.mean((test_vis > VISIBLE_THRESHOLD) == visible)),
         "train_visibility_accuracy": float(np.mean((train_vis > VISIBLE_THRESHOLD)
                                                    == train_visible)),
         "baseline_test_mse": float(np.nanmean(baseline_error**2)),
-        "baseline_test_rmse_xyz": np.sqrt(np.nanmean(baseline_error**2, axis=0)),
+        "baseline_test_rmse_xyz": rmse(baseline_error),  # missed rows left out
         "baseline_test_missed": int(np.isnan(baseline[in_view]).any(axis=1).sum()),
         "baseline_test_pixel_rmse_uv": _pixel_rmse(camera, baseline[in_view], truth[in_view]),
         "camera_fit": dict(camera),
@@ -599,12 +600,6 @@ def validate_inputs(fast: bool = False) -> None:
     read_checkpoint(checkpoint_path(fast))
 
 
-def rmse(errors: np.ndarray) -> tuple[np.ndarray, float]:
-    """Per-axis RMSE (3,) and 3D RMSE sqrt(mean |e|²) of errors (N, 3) (NaN rows skipped)."""
-    e = errors[np.isfinite(errors).all(axis=1)]
-    return np.sqrt(np.mean(e**2, axis=0)), float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
-
-
 def autocorrelation(errors: np.ndarray, lags=(1, 2, 5, 10)) -> dict:
     """Per-axis sample autocorrelation {lag: (3,)} of errors (N, 3) of a time series."""
     e = errors - errors.mean(axis=0)
@@ -669,7 +664,7 @@ def occlusion_bound(truth: np.ndarray, blank: np.ndarray) -> float:
     z = np.array(truth[1:], dtype=float)
     z[np.asarray(blank)[1:]] = np.nan
     result = Q4_solution().filter(z, process.INITIAL_MEAN, process.INITIAL_COV, False)
-    return rmse(result.means[:, :3] - truth[1:])[1]
+    return rms_norm(result.means[:, :3] - truth[1:])
 
 
 def tracking_metrics(B: dict, D_plain: dict, D_gated: dict, blank: np.ndarray) -> dict:
@@ -680,23 +675,24 @@ def tracking_metrics(B: dict, D_plain: dict, D_gated: dict, blank: np.ndarray) -
     """
     out = {}
     for key, run in (("B", B), ("D_no_rejection", D_plain), ("D_with_rejection", D_gated)):
-        axes, total = rmse(run["means"][1:, :3] - run["truth"][1:])
-        out[f"{key}_filtered_rmse_xyz"], out[f"{key}_filtered_rmse"] = axes, total
-    axes, total = rmse(B["detections"][1:] - B["truth"][1:])
-    out["B_detection_rmse_xyz"], out["B_detection_rmse"] = axes, total
+        error = run["means"][1:, :3] - run["truth"][1:]
+        out[f"{key}_filtered_rmse_xyz"], out[f"{key}_filtered_rmse"] = rmse(error), rms_norm(error)
+    error = B["detections"][1:] - B["truth"][1:]
+    out["B_detection_rmse_xyz"], out["B_detection_rmse"] = rmse(error), rms_norm(error)
     visible = ~blank[1:]
-    axes, total = rmse(D_plain["detections"][1:][visible] - D_plain["truth"][1:][visible])
-    out["D_detection_rmse_visible_xyz"], out["D_detection_rmse_visible"] = axes, total
-    axes, total = rmse(D_plain["detections"][1:] - D_plain["truth"][1:])
-    out["D_detection_rmse_all_xyz"], out["D_detection_rmse_all"] = axes, total
+    error = D_plain["detections"][1:][visible] - D_plain["truth"][1:][visible]
+    out["D_detection_rmse_visible_xyz"] = rmse(error)
+    out["D_detection_rmse_visible"] = rms_norm(error)
+    error = D_plain["detections"][1:] - D_plain["truth"][1:]
+    out["D_detection_rmse_all_xyz"], out["D_detection_rmse_all"] = rmse(error), rms_norm(error)
     out["B_filtered_to_detection_ratio"] = out["B_filtered_rmse"] / out["B_detection_rmse"]
     gated_error = D_gated["means"][1:, :3] - D_gated["truth"][1:]
-    out["D_with_rejection_rmse_visible_frames"] = rmse(gated_error[visible])[1]
-    out["D_with_rejection_rmse_blank_frames"] = (rmse(gated_error[~visible])[1]
+    out["D_with_rejection_rmse_visible_frames"] = rms_norm(gated_error[visible])
+    out["D_with_rejection_rmse_blank_frames"] = (rms_norm(gated_error[~visible])
                                                  if (~visible).any() else None)
-    gated_std = np.sqrt(np.trace(D_gated["covs"][1:, :3, :3], axis1=1, axis2=2))
+    gated_std = posterior_std(D_gated["covs"][1:, :3, :3])  # its 3D RMS: sqrt(trace P)
     out["D_with_rejection_predicted_std_blank_frames"] = (
-        float(np.sqrt(np.mean(gated_std[~visible] ** 2))) if (~visible).any() else None)
+        rms_norm(gated_std[~visible]) if (~visible).any() else None)
     out["D_bound_exact_detections_rmse"] = occlusion_bound(D_gated["truth"], blank)
     out["D_bound_to_B_ratio"] = out["D_bound_exact_detections_rmse"] / out["B_filtered_rmse"]
     out["D_with_rejection_to_bound_ratio"] = (out["D_with_rejection_filtered_rmse"]
@@ -704,8 +700,8 @@ def tracking_metrics(B: dict, D_plain: dict, D_gated: dict, blank: np.ndarray) -
     out["D_with_rejection_to_B_ratio"] = out["D_with_rejection_filtered_rmse"] / out[
         "B_filtered_rmse"]
     # Consistency: the filter's own predicted standard deviation against its error.
-    std = np.sqrt(np.diagonal(B["covs"][1:, :3, :3], axis1=1, axis2=2))
-    out["B_predicted_std_xyz"] = np.sqrt(np.mean(std**2, axis=0))
+    std = posterior_std(B["covs"][1:, :3, :3])
+    out["B_predicted_std_xyz"] = rmse(std)  # the RMS of the predicted std
     out["B_actual_to_predicted_std_ratio_xyz"] = (out["B_filtered_rmse_xyz"]
                                                   / out["B_predicted_std_xyz"])
     out["B_mean_nis"] = float(np.nanmean(B["nis"]))
@@ -900,7 +896,7 @@ def plot_trajectory_b(run: dict, metrics: dict, y_dir: str = "up"):
     ax3.set_title(f"Q4B: RMSE detections {metrics['B_detection_rmse']:.3f} m, "
                   f"filtered {metrics['B_filtered_rmse']:.3f} m (3D)", fontsize=10)
     times = np.arange(len(truth)) * process.DT
-    std = np.sqrt(np.diagonal(run["covs"][:, :3, :3], axis1=1, axis2=2))
+    std = posterior_std(run["covs"][:, :3, :3])
     for k, name in enumerate("xyz"):
         ax = fig.add_subplot(3, 2, 2 * k + 2)
         ax.plot(times[1:], det[1:, k], ".", ms=1.5, color="tab:orange", label="detections")

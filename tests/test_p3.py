@@ -18,6 +18,7 @@ from common import process
 from common.camera import BASELINE, FOCAL, K
 from common.consistency import consistency_summary, normalized_squared
 from common.kalman import run_filter
+from common.metrics import rmse
 from p3 import Q3_solution, to_right_image
 
 EXPECTED_R = np.array([[5.0, 0.0, 5.0], [0.0, 5.0, 0.0], [5.0, 0.0, 10.0]])
@@ -145,7 +146,7 @@ def test_stereo_ekf_is_consistent_over_monte_carlo_runs(tmp_path):
 def test_stereo_beats_mono_in_depth_on_the_same_trajectories():
     states, z = p3.simulate_runs(100, seed=78)
     mono, stereo = p3.run_ekfs(z)
-    stereo_rmse, mono_rmse = p3.rmse(states, stereo.means), p3.rmse(states, mono.means)
+    stereo_rmse, mono_rmse = rmse(stereo.means - states), rmse(mono.means - states)
     # Measured: z RMSE 0.27 m (stereo) vs 0.69 m (mono); x and y also about 2.7x better.
     assert stereo_rmse[2] < 0.6 * mono_rmse[2], (stereo_rmse, mono_rmse)
     assert np.all(stereo_rmse[:3] < mono_rmse[:3])
