@@ -15,7 +15,7 @@ median ratio with its spread (10th to 90th percentile of the per-repeat ratios).
 
 The sampler is grid_sample itself (the same forward and backward kernels, on a grid of
 the same size) plus four small passes over the (B, H, W) field: the grid from the
-disparity (addcmul, nan_to_num, complex) and the disparity gradient from the grid's (one
+disparity (addcmul, nan_to_num, the y plane) and the disparity gradient from the grid's (one
 multiply by 2 W / P). Those passes are its whole excess over grid_sample, so its ratio
 stays above 1.0 (about 1.1 - 1.2 on an idle 2-core machine); ``profile`` (or
 ``python -m benchmarks.bench_sampler --profile``) gives the per-op times of both side by

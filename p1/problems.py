@@ -210,7 +210,7 @@ class _ShiftRows(torch.autograd.Function):
 
     One ``grid_sample`` call forward and one ``grid_sampler_2d_backward`` call backward: the
     same two kernels as a bare ``grid_sample``, plus four small passes over the (N, H, W)
-    field (the grid: addcmul, nan_to_num, complex; the disparity gradient: one multiply), so
+    field (the grid: addcmul, nan_to_num, the y plane; the disparity gradient: a multiply), so
     it costs a bare ``grid_sample`` plus those passes (``benchmarks/bench_sampler.py``, and
     its ``profile`` for the per-op times). The CPU kernel always computes the grid gradient
     (``output_mask`` only skips the image gradient), and its image gradient, a scatter of 4
@@ -241,21 +241,26 @@ class _ShiftRows(torch.autograd.Function):
         # v = 2 padded_width is a power of two, so this is the one rounding of scale disp,
         # and every disparity that would overflow grid_sample's un-normalisation overflows
         # here, to +-inf. NaN and +-inf then become -3 and +-3, over a width outside the
-        # image: output 0, gradients 0. The grid is contiguous (N, H, W, 2), (x, y)
-        # interleaved (grid_sample's fastest layout), y the row's centre (0 when folded).
+        # image: output 0, gradients 0. The grid is two planes of one (2, N, H, W) buffer,
+        # x then y (the row's centre; 0 when folded), seen as (N, H, W, 2): grid_sample
+        # reads each plane's (H, W) contiguously, and no (N, H, W) temporary is allocated.
+        # (The interleaved (x, y) grid needed that temporary and a third pass: 3-5 % slower
+        # per forward + backward at one thread, page faults included; per-row planes
+        # (N, H, 2, W) are slower still: grid_sample reads them row by row.)
         scale = 2.0 * width / padded_width  # d(grid x) / d(disp): exact (a power of two times W)
         centres = _centres(width, padded_width, img.dtype, img.device)
-        x = torch.addcmul(centres, disp, centres.new_tensor(width / padded_width ** 2),
-                          value=2.0 * padded_width)
-        x.nan_to_num_(nan=-_OUTSIDE, posinf=_OUTSIDE, neginf=-_OUTSIDE)
+        planes = torch.empty((2, count, height, width), dtype=img.dtype, device=img.device)
+        torch.addcmul(centres, disp, centres.new_tensor(width / padded_width ** 2),
+                      value=2.0 * padded_width, out=planes[0])
+        planes[0].nan_to_num_(nan=-_OUTSIDE, posinf=_OUTSIDE, neginf=-_OUTSIDE)
+        grid = planes.permute(1, 2, 3, 0)  # (N, H, W, 2), strides (H W, W, 1, N H W)
         if fold:  # an input of height 1: row 0 exactly
-            grid = torch.view_as_real(x.to(torch.complex128 if x.dtype == torch.float64
-                                           else torch.complex64))
+            planes[1].zero_()
             source = source.reshape(count * height, 1, 1, padded_width)
-            grid = grid.view(count * height, 1, width, 2)
+            grid = grid.reshape(count * height, 1, width, 2)  # a view
         else:
             y = _centres(height, padded_height, img.dtype, img.device).view(height, 1)
-            grid = torch.view_as_real(torch.complex(x, y.expand_as(x)))
+            planes[1].copy_(y.expand(count, height, width))
         ctx.save_for_backward(source, grid)
         ctx.geometry = (count, channels, height, width, padded_height, padded_width, scale)
         return torch.grid_sampler_2d(source, grid, 0, 0, False).view(count, channels, height,

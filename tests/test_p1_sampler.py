@@ -390,13 +390,13 @@ def test_the_sampler_runs_each_grid_sample_kernel_once_per_pass():
         for kernel in ("aten::grid_sampler_2d", "aten::grid_sampler_2d_backward"):
             assert numbers[name][kernel][1] == 1, (name, kernel, numbers[name].get(kernel))
     assert "aten::grid_sampler_2d_backward" in table and "total" in table
-    # ops grid_sample does not run: the grid (addcmul, nan_to_num, complex), the disparity
-    # gradient's multiply, views, and the scalar factor's tensor; no pad, copy of an image,
-    # gather or scatter (this size needs no padding)
+    # ops grid_sample does not run: the grid's planes (addcmul, nan_to_num, the y plane's
+    # copy_), the disparity gradient's multiply, views, and the scalar factor's tensor; no
+    # pad, copy of an image, gather or scatter (this size needs no padding)
     extra = {op for op in numbers["sampler"] if op.startswith("aten::")}
     extra -= set(numbers["grid_sample"])
-    assert extra <= {"aten::addcmul", "aten::nan_to_num", "aten::nan_to_num_", "aten::complex",
-                     "aten::mul", "aten::view_as_real", "aten::reshape", "aten::expand",
-                     "aten::expand_as", "aten::view", "aten::select", "aten::as_strided",
-                     "aten::to", "aten::_to_copy", "aten::copy_", "aten::empty_strided",
-                     "aten::lift_fresh", "aten::detach_"}, extra
+    assert extra <= {"aten::addcmul", "aten::nan_to_num", "aten::nan_to_num_", "aten::copy_",
+                     "aten::mul", "aten::permute", "aten::reshape", "aten::expand",
+                     "aten::view", "aten::select", "aten::as_strided", "aten::to",
+                     "aten::_to_copy", "aten::empty_strided", "aten::lift_fresh",
+                     "aten::detach_"}, extra
