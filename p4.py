@@ -52,7 +52,7 @@ from common.kalman import gate_threshold, run_filter
 from common.metrics import posterior_std, rms_norm, rmse
 
 if TYPE_CHECKING:
-    from ball.detector import BallImageDataset, TrainConfig
+    from ball.detector import BallImageDataset, DetectorConfig
 
 #: The gate: a detection is rejected when its NIS exceeds GATE_MARGIN times the largest
 #: normalised error rᵀ R⁻¹ r of the detector on the Q4A test images whose ball is in view
@@ -75,7 +75,7 @@ NOISE_FILE = "Q4_observation_noise.json"
 #: ``Q4{name}_predictions.npy``, its (1000,) float32 probability that a ball is visible
 #: ``Q4{name}_visible.npy`` (optional).
 TRAJECTORIES = ("B", "D")
-#: The training configurations (``TrainConfig`` fields) of ``--fast`` (CI, the notebooks'
+#: The training configurations (``DetectorConfig`` fields) of ``--fast`` (CI, the notebooks'
 #: tests) and of the full ``pset4 train``.
 FAST_TRAINING = {"epochs": 2, "train_limit": 300}
 FULL_TRAINING: dict = {}
@@ -116,11 +116,11 @@ def visibility_path(name: str) -> Path:
     return data_dir() / f"Q4{name}_visible.npy"
 
 
-def config_for(fast: bool = False) -> TrainConfig:
+def config_for(fast: bool = False) -> DetectorConfig:
     """The training configuration of ``--fast`` or of the full run."""
-    from ball.detector import TrainConfig
+    from ball.detector import DetectorConfig
 
-    return TrainConfig(**(FAST_TRAINING if fast else FULL_TRAINING))
+    return DetectorConfig(**(FAST_TRAINING if fast else FULL_TRAINING))
 
 
 def _noise() -> dict | None:
@@ -285,7 +285,7 @@ def check_writable(paths) -> None:
                                   path=path) from None
 
 
-def _checkpoint_matches(path: Path, config: TrainConfig) -> bool:
+def _checkpoint_matches(path: Path, config: DetectorConfig) -> bool:
     """Whether ``path`` holds a current-format checkpoint trained with ``config``."""
     from ball.detector import CHECKPOINT_FORMAT, read_checkpoint
     from pset4.errors import BadInputError
@@ -299,7 +299,7 @@ def _checkpoint_matches(path: Path, config: TrainConfig) -> bool:
     return info.get("format") == CHECKPOINT_FORMAT and info.get("config") == asdict(config)
 
 
-def train_and_save(config: TrainConfig, progress: bool = True, path=None) -> dict:
+def train_and_save(config: DetectorConfig, progress: bool = True, path=None) -> dict:
     """Train the detector with ``config`` on Q4A_data and save the checkpoint at ``path``.
 
     ``path`` defaults to ``checkpoint_path(config == config_for(True))``. Returns the
@@ -307,7 +307,7 @@ def train_and_save(config: TrainConfig, progress: bool = True, path=None) -> dic
     ``epoch_seconds``) with ``device`` and ``load_average`` (1 min, at the end) added.
     For the notebook: shows a tqdm bar.
     """
-    from ball.detector import BallImageDataset, save_checkpoint, train_detector
+    from ball.detector import BallImageDataset, save_detector, train_detector
     from pset4.device import choose_device
 
     path = checkpoint_path(config == config_for(True)) if path is None else Path(path)
@@ -321,7 +321,7 @@ def train_and_save(config: TrainConfig, progress: bool = True, path=None) -> dic
     model, history = train_detector(train_set, test_set, config, device=device, progress=progress)
     history["device"] = str(device)
     history["load_average"] = [load_before, os.getloadavg()[0]]
-    save_checkpoint(path, model, config, history)
+    save_detector(path, model, config, history)
     return history
 
 
@@ -483,12 +483,12 @@ def train(force: bool = False, fast: bool = False) -> dict:
     metrics (``detector_metrics``) with ``kept_predictions``, the data sets whose
     predictions file was kept.
     """
-    from ball.detector import BallImageDataset, load_checkpoint
+    from ball.detector import BallImageDataset, load_detector
     from ball.noise import save_noise
 
     validate_training_inputs(fast)
     path, reused, seconds = fit_or_reuse(fast, force)
-    model, info = load_checkpoint(path)
+    model, info = load_detector(path)
     train_set = BallImageDataset.from_folder("train", data_dir=data_dir())
     test_set = BallImageDataset.from_folder("test", data_dir=data_dir())
     metrics = detector_metrics(model, test_set, train_set)
@@ -785,10 +785,10 @@ def show_test_examples(count: int = 6, start: int = 0, fast: bool = False):
     ``start``-th) with the detector's predictions (for the notebook)."""
     import matplotlib.pyplot as plt
 
-    from ball.detector import BallImageDataset, detect, label_masks, load_checkpoint
+    from ball.detector import BallImageDataset, detect, label_masks, load_detector
     from ball.render import read_png
 
-    model, _ = load_checkpoint(checkpoint_path(fast))
+    model, _ = load_detector(checkpoint_path(fast))
     test_set = BallImageDataset.from_folder("test", data_dir=data_dir(), progress=False)
     in_view, _ = label_masks(test_set.images, test_set.positions.numpy(), model.camera)
     index = np.flatnonzero(in_view)[start:start + count]
@@ -934,11 +934,11 @@ def make_figures(fast: bool = False) -> dict:
     import matplotlib.pyplot as plt
 
     from ball import render as ball_render
-    from ball.detector import load_checkpoint
+    from ball.detector import load_detector
     from pset4.io import save_figure
 
     validate_inputs(fast)
-    _, info = load_checkpoint(checkpoint_path(fast))
+    _, info = load_detector(checkpoint_path(fast))
     y_dir = y_direction(info["camera"])
     blank = np.asarray(ball_render.blank_frames(data_dir()), dtype=bool)
     B = track("B", remove_outliers=False)

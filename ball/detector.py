@@ -29,7 +29,7 @@ used for back-projection, for the flips of the augmentation and for the plots.
 **Training** minimises the mean squared error of (x, y, z) (m²) over the images whose
 ball is wholly in view plus a small weight times the binary cross-entropy of
 visibility over all images, including the training set's out-of-view balls and
-synthetic white frames (``TrainConfig.blank_fraction``): positions of balls not wholly
+synthetic white frames (``DetectorConfig.blank_fraction``): positions of balls not wholly
 in view are *not* regressed (their image does not show the centre). AdamW, a
 one-cycle learning rate, a fixed seed, on ``pset4.device.choose_device``.
 
@@ -287,7 +287,8 @@ def classical_estimate(measurements: dict, camera: dict) -> np.ndarray:
 # ----------------------------------------------------------------------------- network
 
 
-def _conv(cin: int, cout: int, kernel: int = 3, stride: int = 1) -> nn.Sequential:
+def _conv_bn_relu(cin: int, cout: int, kernel: int = 3, stride: int = 1) -> nn.Sequential:
+    """kernel x kernel convolution (zero padding, no bias), batch norm, ReLU."""
     return nn.Sequential(nn.Conv2d(cin, cout, kernel, stride, kernel // 2, bias=False),
                          nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
@@ -338,9 +339,10 @@ class BallNet(nn.Module):
                                     nn.Conv2d(8, 1, 3, padding=1))
         nn.init.zeros_(self.refine[2].weight)
         nn.init.zeros_(self.refine[2].bias)
-        self.stem = nn.Sequential(nn.PixelUnshuffle(4), _conv(48, width, 1), _conv(width, width),
-                                  _conv(width, width))
-        self.body = nn.Sequential(_conv(width, 2 * width, 3, 2), _conv(2 * width, 2 * width))
+        self.stem = nn.Sequential(nn.PixelUnshuffle(4), _conv_bn_relu(48, width, 1),
+                                  _conv_bn_relu(width, width), _conv_bn_relu(width, width))
+        self.body = nn.Sequential(_conv_bn_relu(width, 2 * width, 3, 2),
+                                  _conv_bn_relu(2 * width, 2 * width))
         features = 5 * width + 6
         self.depth = nn.Sequential(nn.Linear(features, 64), nn.ReLU(inplace=True),
                                    nn.Linear(64, 1))
@@ -414,7 +416,7 @@ class BallNet(nn.Module):
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class DetectorConfig:
     """Hyper-parameters of ``train_detector`` (the default is ``pset4 train``'s)."""
 
     #: 15 epochs: about 1 min on 2 idle CPU cores, under 3 min with the machine shared.
@@ -469,14 +471,12 @@ def detect(model: nn.Module, images: torch.Tensor, batch_size: int = 128, device
             torch.cat(visible).numpy().astype(np.float32))
 
 
-def evaluate(model: nn.Module, images: torch.Tensor, positions: torch.Tensor | None = None,
-             batch_size: int = 128, device=None, in_view=None):
-    """Predictions (N, 3) float32 numpy of uint8 ``images`` (N, 3, h, w); with
-    ``positions`` also the mean squared error (m², averaged over the 3 axes) over the
-    rows ``in_view`` (bool (N,); default all)."""
+def detection_mse(model: nn.Module, images: torch.Tensor, positions, in_view=None,
+                  batch_size: int = 128, device=None) -> tuple[np.ndarray, float]:
+    """(predictions (N, 3) float32, mean squared error (m², averaged over the 3 axes)) of
+    ``model`` on uint8 ``images`` (N, 3, h, w) against label ``positions`` (N, 3), the error
+    over the rows ``in_view`` (bool (N,); default all; NaN when none)."""
     predictions, _ = detect(model, images, batch_size, device)
-    if positions is None:
-        return predictions
     keep = np.ones(len(predictions), bool) if in_view is None else np.asarray(in_view, bool)
     error = predictions[keep] - np.asarray(positions)[keep]
     return predictions, float(np.mean(error**2)) if len(error) else float("nan")
@@ -494,7 +494,7 @@ def label_masks(images: torch.Tensor, positions, camera: dict) -> tuple[np.ndarr
 
 
 def train_detector(train_set: BallImageDataset, test_set: BallImageDataset | None = None,
-                   config: TrainConfig = TrainConfig(), device=None, progress: bool = True):
+                   config: DetectorConfig = DetectorConfig(), device=None, progress: bool = True):
     """Fit the label camera, then train a ``BallNet`` on ``train_set``; return ``(model, history)``.
 
     ``history`` = {"epoch", "train_mse", "test_mse", "seconds", "epoch_seconds",
@@ -561,7 +561,7 @@ def train_detector(train_set: BallImageDataset, test_set: BallImageDataset | Non
             total += float(position_loss.detach()) * float(weight.sum())
             counted += int(weight.sum())
         train_mse = total / max(counted, 1)
-        test_mse = (evaluate(model, *test_set.tensors(), device=device, in_view=test_in_view)[1]
+        test_mse = (detection_mse(model, *test_set.tensors(), test_in_view, device=device)[1]
                     if test_set is not None else float("nan"))
         history["epoch"].append(epoch)
         history["train_mse"].append(train_mse)
@@ -572,7 +572,7 @@ def train_detector(train_set: BallImageDataset, test_set: BallImageDataset | Non
     return model.cpu(), history
 
 
-def save_checkpoint(path: Path, model: BallNet, config: TrainConfig, history: dict,
+def save_detector(path: Path, model: BallNet, config: DetectorConfig, history: dict,
                     extra: dict | None = None) -> Path:
     """Write the model's weights, config, fitted camera and history to ``path`` atomically.
 
@@ -627,11 +627,11 @@ def _unpickling_reason(error: Exception) -> str:
     return reason.split(" Please use")[0].rstrip(".")[:160]
 
 
-def load_checkpoint(path: Path) -> tuple[BallNet, dict]:
+def load_detector(path: Path) -> tuple[BallNet, dict]:
     """``(model on the CPU in eval mode, the checkpoint's other entries)`` from ``path``
     (``read_checkpoint``: weights only)."""
     payload = read_checkpoint(path)
-    config = TrainConfig(**payload["config"])
+    config = DetectorConfig(**payload["config"])
     model = BallNet(config.width, input_size=tuple(payload["input_size"]),
                     coverage_floor=config.coverage_floor, camera=payload["camera"])
     try:

@@ -155,7 +155,7 @@ def predict(model, images, batch_size: int = 16, device=None) -> dict:
     return {k: torch.cat(v).cpu().numpy().astype(np.float32) for k, v in parts.items()}
 
 
-def evaluate(model, data: dict, rig: StereoRig, device=None) -> dict:
+def evaluate_depth(model, data: dict, rig: StereoRig, device=None) -> dict:
     """Every number of the evaluation of ``model`` on held-out pairs ``data`` (make_dataset).
 
     Returns {'plain': metrics of the left disparity, 'post_processed': the same after

@@ -23,7 +23,7 @@ from p1.problems import _check_tensor_shape
 DEFAULT_CHANNELS = (16, 32, 48, 64, 96)
 
 
-def _conv(c_in: int, c_out: int, stride: int = 1, norm: bool = True) -> nn.Sequential:
+def _conv_bn_elu(c_in: int, c_out: int, stride: int = 1, norm: bool = True) -> nn.Sequential:
     """3x3 convolution (reflection padding, as Monodepth), batch norm if ``norm``, ELU."""
     layers = [nn.ReflectionPad2d(1), nn.Conv2d(c_in, c_out, 3, stride, bias=not norm)]
     if norm:
@@ -57,8 +57,8 @@ class DepthNet(nn.Module):
         self.encoder = nn.ModuleList()
         c_prev = 3
         for c_out in c:
-            self.encoder.append(nn.Sequential(_conv(c_prev, c_out, 2, norm),
-                                              _conv(c_out, c_out, 1, norm)))
+            self.encoder.append(nn.Sequential(_conv_bn_elu(c_prev, c_out, 2, norm),
+                                              _conv_bn_elu(c_out, c_out, 1, norm)))
             c_prev = c_out
         # Decoder level k works at 1/2^k of the input (k = 4 .. 1); its skip is encoder
         # stage k (also at 1/2^k). Heads at levels 1 .. scales.
@@ -70,8 +70,8 @@ class DepthNet(nn.Module):
         c_prev = c[-1]
         for k in range(len(c) - 1, 0, -1):
             extra = 2 if k < scales else 0  # the coarser disparity, upsampled
-            self.up.append(_conv(c_prev, widths[k], 1, norm))
-            self.fuse.append(_conv(widths[k] + skips[k] + extra, widths[k], 1, norm))
+            self.up.append(_conv_bn_elu(c_prev, widths[k], 1, norm))
+            self.fuse.append(_conv_bn_elu(widths[k] + skips[k] + extra, widths[k], 1, norm))
             if k <= scales:
                 head = nn.Conv2d(widths[k], 2, 3, padding=1, padding_mode="reflect")
                 nn.init.zeros_(head.weight)

@@ -16,11 +16,11 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from p1.depth_eval import EDGE_FRACTION, INTERIOR, evaluate
+from p1.depth_eval import EDGE_FRACTION, INTERIOR, evaluate_depth
 from p1.depth_seed_study import load_study
 from p1.problems import generate_image_left
 from p1.synthetic import TEST_SEED, make_dataset
-from p1.train_depth import ABLATION_CHECKPOINT, SHIPPED_CHECKPOINT, load_checkpoint
+from p1.train_depth import ABLATION_CHECKPOINT, SHIPPED_CHECKPOINT, load_depth_checkpoint
 from pset4.device import free_cpu_threads
 from pset4.errors import BadInputError, MissingInputError, UserError
 from pset4.io import save_figure
@@ -199,7 +199,7 @@ def missing_inputs(fast: bool = False) -> list[tuple]:
 
 
 def read_checkpoint(path: Path):
-    """``load_checkpoint(path)`` on the CPU, with a ``pset4.errors`` kind naming the file
+    """``load_depth_checkpoint(path)`` on the CPU, with a ``pset4.errors`` kind naming the file
     and the command that remakes it when it is missing, corrupt or of another format."""
     import pickle
 
@@ -208,7 +208,7 @@ def read_checkpoint(path: Path):
         raise MissingInputError("checkpoint is missing (restore it from the repository, or "
                                 "retrain it)", path=path, command=command)
     try:
-        return load_checkpoint(path, device="cpu")
+        return load_depth_checkpoint(path, device="cpu")
     except (RuntimeError, OSError, EOFError, KeyError, TypeError, ValueError, AttributeError,
             pickle.UnpicklingError) as error:
         # torch's own text can advise weights_only=False, which would run a planted file.
@@ -294,17 +294,17 @@ def make_figures(fast: bool) -> dict:
 
 def _make_figures(fast: bool) -> dict:
     start = time.perf_counter()
-    model, config, rig, info = load_checkpoint(SHIPPED_CHECKPOINT)
+    model, config, rig, info = load_depth_checkpoint(SHIPPED_CHECKPOINT)
     pairs = FAST_HELD_OUT_PAIRS if fast else HELD_OUT_PAIRS
     data = make_dataset(pairs, TEST_SEED, rig)
-    result = evaluate(model, data, rig) | {"pairs": pairs}
+    result = evaluate_depth(model, data, rig) | {"pairs": pairs}
     results, infos = {"default": result}, {"default": info}
     if ABLATION_CHECKPOINT.exists():
-        ablation, _, ablation_rig, ablation_info = load_checkpoint(ABLATION_CHECKPOINT)
+        ablation, _, ablation_rig, ablation_info = load_depth_checkpoint(ABLATION_CHECKPOINT)
         if ablation_rig != rig:
             raise ValueError(f"{ABLATION_CHECKPOINT} was trained on another rig: "
                              f"{ablation_rig} != {rig}")
-        results["no_lr"] = evaluate(ablation, data, rig) | {"pairs": pairs}
+        results["no_lr"] = evaluate_depth(ablation, data, rig) | {"pairs": pairs}
         infos["no_lr"] = ablation_info
     pred, width = result["predictions"], rig.width
     band = result["edges"]["band_columns"]

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from p1.depth_eval import evaluate
+from p1.depth_eval import evaluate_depth
 from p1.depth_net import DEFAULT_CHANNELS, DepthNet, count_parameters, upsample
 from p1.losses import monodepth_loss
 from p1.problems import StereoRandomFlip
@@ -50,7 +50,7 @@ TRAIN_EVAL_PAIRS = 64
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class DepthTrainConfig:
     """Hyper-parameters of one training run (the loss weights are Godard et al.'s)."""
 
     steps: int = 1000
@@ -70,7 +70,7 @@ class TrainConfig:
 
 
 #: The default run (the shipped checkpoint) and the CI run.
-DEFAULT = TrainConfig()
+DEFAULT = DepthTrainConfig()
 FAST = replace(DEFAULT, steps=50, train_pairs=48)
 
 
@@ -80,7 +80,7 @@ def summary_path(checkpoint: Path) -> Path:
 
 
 def multiscale_loss(outputs: list, left: torch.Tensor, right: torch.Tensor,
-                    config: TrainConfig) -> dict:
+                    config: DepthTrainConfig) -> dict:
     """Mean over scales of :func:`monodepth_loss` with each disparity upsampled to (H, W).
 
     outputs: the network's list of (B, 2, h, w) disparities, finest first; left, right:
@@ -99,7 +99,7 @@ def multiscale_loss(outputs: list, left: torch.Tensor, right: torch.Tensor,
     return totals
 
 
-def make_model(config: TrainConfig) -> DepthNet:
+def make_model(config: DepthTrainConfig) -> DepthNet:
     """The network of a configuration."""
     return DepthNet(channels=tuple(config.channels), scales=config.scales, norm=config.norm)
 
@@ -113,7 +113,7 @@ def _batch(left, right, indices, flip):
             torch.stack([p["right_image"] for p in pairs]))
 
 
-def train(config: TrainConfig = DEFAULT, rig: StereoRig | None = None, device=None,
+def train(config: DepthTrainConfig = DEFAULT, rig: StereoRig | None = None, device=None,
           progress: bool = True, data: dict | None = None):
     """Train a network; return (model, info) with the loss history and the timing.
 
@@ -161,7 +161,7 @@ def train(config: TrainConfig = DEFAULT, rig: StereoRig | None = None, device=No
     return model, info
 
 
-def save_checkpoint(path: Path, model: DepthNet, config: TrainConfig, rig: StereoRig,
+def save_depth_checkpoint(path: Path, model: DepthNet, config: DepthTrainConfig, rig: StereoRig,
                     info: dict) -> Path:
     """Write the weights, configuration, rig and training info to ``path`` atomically."""
     payload = {"state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
@@ -172,13 +172,14 @@ def save_checkpoint(path: Path, model: DepthNet, config: TrainConfig, rig: Stere
     return Path(path)
 
 
-def load_checkpoint(path: Path, device=None):
-    """Load a checkpoint: returns (model in eval mode, TrainConfig, StereoRig, info)."""
+def load_depth_checkpoint(path: Path, device=None):
+    """Load a checkpoint: returns (model in eval mode, DepthTrainConfig, StereoRig, info)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path} is missing; run `pset4 train-depth` to train it")
     payload = torch.load(path, map_location="cpu", weights_only=True)
-    config = TrainConfig(**(payload["config"] | {"channels": tuple(payload["config"]["channels"])}))
+    fields = payload["config"]
+    config = DepthTrainConfig(**(fields | {"channels": tuple(fields["channels"])}))
     rig = StereoRig(**payload["rig"])
     model = make_model(config)
     model.load_state_dict(payload["state_dict"])
@@ -189,12 +190,12 @@ def load_checkpoint(path: Path, device=None):
 def evaluation_summary(model, rig: StereoRig, pairs: int = TRAIN_EVAL_PAIRS) -> dict:
     """Evaluate on ``pairs`` held-out pairs (TEST_SEED); the numbers without the arrays."""
     data = make_dataset(pairs, TEST_SEED, rig)
-    result = evaluate(model, data, rig)
+    result = evaluate_depth(model, data, rig)
     result.pop("predictions")
     return result | {"held_out_pairs": pairs}
 
 
-def run(checkpoint: Path, config: TrainConfig, force: bool, label: str) -> dict | None:
+def run(checkpoint: Path, config: DepthTrainConfig, force: bool, label: str) -> dict | None:
     """Train ``config`` and write ``checkpoint`` + its JSON summary, keeping existing files.
 
     Returns the summary, or None when an existing checkpoint was kept (no ``force``).
@@ -214,7 +215,7 @@ def run(checkpoint: Path, config: TrainConfig, force: bool, label: str) -> dict 
     start = time.perf_counter()
     summary = evaluation_summary(model, rig)
     info["eval_seconds"] = time.perf_counter() - start
-    save_checkpoint(checkpoint, model, config, rig, info)
+    save_depth_checkpoint(checkpoint, model, config, rig, info)
     summary = {"config": asdict(config) | {"channels": list(config.channels)},
                "train_seconds": info["train_seconds"], "threads": info["threads"],
                "device": info["device"], "parameters": info["parameters"],

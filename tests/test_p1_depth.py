@@ -25,11 +25,11 @@ from p1.synthetic import StereoRig, make_dataset, render, scene_for, visible_in_
 from p1.train_depth import (
     FAST,
     SHIPPED_CHECKPOINT,
-    load_checkpoint,
+    load_depth_checkpoint,
     make_model,
     multiscale_loss,
     run,
-    save_checkpoint,
+    save_depth_checkpoint,
     train,
 )
 
@@ -138,8 +138,8 @@ def test_a_few_training_steps_lower_the_loss(tmp_path):
     assert after < 0.85 * before
     assert len(info["history"]["step"]) >= 3
     # What training returns can be saved and loaded with torch.load(weights_only=True).
-    loaded, *_ , loaded_info = load_checkpoint(save_checkpoint(tmp_path / "t.pt", model, config,
-                                                               SMALL, info))
+    saved = save_depth_checkpoint(tmp_path / "t.pt", model, config, SMALL, info)
+    loaded, *_ , loaded_info = load_depth_checkpoint(saved)
     assert loaded_info["history"] == info["history"]
 
 
@@ -150,8 +150,8 @@ def test_checkpoint_round_trip(tmp_path):
     for p in model.parameters():  # non-trivial weights, heads included
         p.data.normal_(0, 0.1)
     model.eval()
-    path = save_checkpoint(tmp_path / "net.pt", model, config, SMALL, {"note": "test"})
-    loaded, loaded_config, rig, info = load_checkpoint(path, device=torch.device("cpu"))
+    path = save_depth_checkpoint(tmp_path / "net.pt", model, config, SMALL, {"note": "test"})
+    loaded, loaded_config, rig, info = load_depth_checkpoint(path, device=torch.device("cpu"))
     image = torch.rand(1, 3, 64, 64)
     with torch.no_grad():
         torch.testing.assert_close(loaded.predict(image), model.predict(image))
@@ -167,7 +167,7 @@ def test_an_existing_checkpoint_is_kept_without_force(tmp_path):
 
 def test_missing_checkpoint_says_how_to_train(tmp_path):
     with pytest.raises(FileNotFoundError, match="pset4 train-depth"):
-        load_checkpoint(tmp_path / "absent.pt")
+        load_depth_checkpoint(tmp_path / "absent.pt")
 
 
 # ----------------------------------------------------------------------------- evaluation

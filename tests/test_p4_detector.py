@@ -16,16 +16,17 @@ from skimage.measure import label, regionprops
 from ball.detector import (
     BallImageDataset,
     BallNet,
-    TrainConfig,
+    DetectorConfig,
     blob_measurements,
     classical_estimate,
-    evaluate,
+    detect,
+    detection_mse,
     fit_label_camera,
     label_masks,
-    load_checkpoint,
+    load_detector,
     load_small_images,
     random_flips,
-    save_checkpoint,
+    save_detector,
     train_detector,
     view_status,
 )
@@ -123,20 +124,20 @@ def tiny_sets(course_like):
 
 def test_tiny_training_lowers_the_loss_and_round_trips_weights_only(course_like, tmp_path):
     train_set, test_set = tiny_sets(course_like)
-    config = TrainConfig(epochs=3, batch_size=16, seed=1)
+    config = DetectorConfig(epochs=3, batch_size=16, seed=1)
     model, history = train_detector(train_set, test_set, config, device="cpu", progress=False)
     torch.manual_seed(config.seed)
     initial = BallNet(config.width, camera=model.camera)
     in_view = label_masks(*train_set.tensors(), model.camera)[0]
-    _, before = evaluate(initial, *train_set.tensors(), in_view=in_view)
-    _, after = evaluate(model, *train_set.tensors(), in_view=in_view)
+    _, before = detection_mse(initial, *train_set.tensors(), in_view)
+    _, after = detection_mse(model, *train_set.tensors(), in_view)
     assert after < 0.8 * before
     assert len(history["train_mse"]) == len(history["epoch_seconds"]) == 3
-    path = save_checkpoint(tmp_path / "net.pt", model, config, history)
+    path = save_detector(tmp_path / "net.pt", model, config, history)
     torch.load(path, weights_only=True)  # only tensors and plain data
-    loaded, info = load_checkpoint(path)
+    loaded, info = load_detector(path)
     images = test_set.tensors()[0]
-    assert np.array_equal(evaluate(loaded, images), evaluate(model, images))
+    assert np.array_equal(detect(loaded, images)[0], detect(model, images)[0])
     assert info["config"]["epochs"] == 3 and info["history"] == history
     assert info["camera"]["fy"] < 0 and loaded.camera == model.camera
 
@@ -156,7 +157,7 @@ def test_a_checkpoint_with_a_pickled_callable_is_refused_and_not_run(tmp_path):
     path = tmp_path / "planted.pt"
     torch.save({"format": 2, "state_dict": {}, "hook": _Planted(marker)}, path)
     with pytest.raises(BadInputError, match="refused: not a weights-only checkpoint") as caught:
-        load_checkpoint(path)
+        load_detector(path)
     assert "pset4 train --force" in str(caught.value)
     assert not marker.exists()
     # The same file does run code when loaded without weights_only: the test can fail.
@@ -168,13 +169,13 @@ def test_old_or_corrupt_checkpoints_name_the_command(tmp_path):
     old = tmp_path / "old.pt"
     torch.save({"state_dict": {}, "config": {}, "input_size": [160, 120]}, old)
     with pytest.raises(BadInputError, match="format 2"):
-        load_checkpoint(old)
+        load_detector(old)
     broken = tmp_path / "broken.pt"
     broken.write_bytes(b"not a checkpoint")
     with pytest.raises(BadInputError, match="pset4 train --force"):
-        load_checkpoint(broken)
+        load_detector(broken)
     with pytest.raises(MissingInputError, match="pset4 train"):
-        load_checkpoint(tmp_path / "none.pt")
+        load_detector(tmp_path / "none.pt")
 
 
 def test_the_network_needs_a_fitted_camera():

@@ -10,7 +10,7 @@ import torch
 
 from ball.detector import (
     BallImageDataset,
-    TrainConfig,
+    DetectorConfig,
     detect,
     label_masks,
     train_detector,
@@ -40,7 +40,7 @@ def _train(labels, small, y_sign):
     flip = np.array([1.0, y_sign, 1.0])
     train = BallImageDataset(small[:75], labels[:75] * flip)
     test = BallImageDataset(small[75:], labels[75:] * flip)
-    config = TrainConfig(epochs=3, batch_size=16, seed=3)
+    config = DetectorConfig(epochs=3, batch_size=16, seed=3)
     model, history = train_detector(train, test, config, device="cpu", progress=False)
     return model, history, test
 

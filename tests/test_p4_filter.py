@@ -237,10 +237,10 @@ def test_visibility_and_gate_together_find_the_blank_frames(monkeypatch):
 
 
 def _fake_checkpoint(path, config):
-    from ball.detector import BallNet, save_checkpoint
+    from ball.detector import BallNet, save_detector
 
     camera = {"fx": 500.0, "cx": 320.0, "fy": -500.0, "cy": 240.0, "k": 100.0}
-    save_checkpoint(path, BallNet(config.width, camera=camera), config, {"epoch": []})
+    save_detector(path, BallNet(config.width, camera=camera), config, {"epoch": []})
 
 
 @pytest.mark.parametrize("present", ["none", "fast", "full", "both"])
