@@ -323,28 +323,9 @@ def make_figures(fast: bool = False) -> dict:
     }
 
 
-def main() -> None:
-    """``python p2.py``: make the data if missing, then the figures and the numbers of 2f."""
-    import json
-
-    from pset4.io import update_metrics
-    from pset4.paths import FIGURE_DIR
-
-    generate_data()
-    validate_inputs()
-    metrics = make_figures()
-    update_metrics("p2", metrics)
-    print(json.dumps(metrics["data_run"], indent=2))
-    print(f"figures in {FIGURE_DIR}")
-
-
-if __name__ == "__main__":
+if __name__ == "__main__":  # `python p2.py [--fast] [--force]`, as `pset4` runs it
     import sys
 
-    from pset4.errors import UserError
+    from pset4.cli import stage_main
 
-    try:
-        main()
-    except UserError as error:  # a user's mistake: one line, no traceback, nothing written
-        print(f"python p2.py: {error}", file=sys.stderr)
-        sys.exit(2)
+    sys.exit(stage_main("p2"))

@@ -531,22 +531,9 @@ def make_figures(fast: bool = False, data_dir=None, figure_dir=None) -> dict:
     }
 
 
-if __name__ == "__main__":
-    import json
+if __name__ == "__main__":  # `python p3.py [--fast] [--force]`, as `pset4` runs it
     import sys
 
-    import matplotlib
+    from pset4.cli import stage_main
 
-    matplotlib.use("Agg")
-    from pset4.errors import UserError
-    from pset4.io import update_metrics
-
-    try:
-        generate_data(force=False)
-        validate_inputs()  # every input checked before anything is written
-        numbers = make_figures(fast="--fast" in sys.argv)
-        update_metrics("p3", numbers)
-    except UserError as error:  # a user's mistake: one line, no traceback
-        print(f"python p3.py: {error}", file=sys.stderr)
-        sys.exit(2)
-    print(json.dumps(numbers, indent=2))
+    sys.exit(stage_main("p3"))

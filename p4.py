@@ -982,13 +982,9 @@ def make_figures(fast: bool = False) -> dict:
     return metrics
 
 
-if __name__ == "__main__":
-    import matplotlib
+if __name__ == "__main__":  # `python p4.py [--fast] [--force]`, as `pset4` runs it
+    import sys
 
-    matplotlib.use("Agg")
-    from pset4.io import update_metrics
-    from pset4.notebook import print_metrics
+    from pset4.cli import stage_main
 
-    generate_data()
-    update_metrics("p4", train())
-    print_metrics(update_metrics("p4", make_figures())["p4"])
+    sys.exit(stage_main("p4"))

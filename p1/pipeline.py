@@ -320,16 +320,11 @@ def make_figures(fast: bool) -> dict:
 
 
 def main() -> None:
-    """``python p1/problems.py``: the problem-1 data (kept if present) and figures, through
-    the same code path as ``pset4 data --only p1`` and ``pset4 figures --only p1`` (every
-    input checked first, a user error printed as one line and exit status 2); prints the
-    numbers."""
-    from pset4.cli import main as pset4
-    from pset4.io import load_metrics
+    """``python p1/problems.py [--fast] [--force]``: the problem-1 stage as ``pset4`` runs
+    it (``pset4.cli.stage_main``: data kept if present, every input checked first, the
+    figures, a user error printed as one line and exit status 2)."""
+    from pset4.cli import stage_main
 
-    status = pset4(["data", "--only", "p1"]) or pset4(["figures", "--only", "p1"])
-    if status == 0:
-        for key, value in load_metrics().get("p1", {}).items():
-            print(f"  {key}: {value:.4g}" if isinstance(value, float) else f"  {key}: {value}")
+    status = stage_main("p1")
     if status:
         raise SystemExit(status)

@@ -246,6 +246,14 @@ def _train_depth(function: str, args) -> None:
 ALL_STEPS = ["data", "train", "figures", "bench", "report", "zip"]
 
 
+def add_run_options(parser: argparse.ArgumentParser) -> None:
+    """``--fast`` and ``--force``, the options of every command (and of ``python pN.py``)."""
+    parser.add_argument("--fast", action="store_true",
+                        help="small configuration (as PSET4_FAST=1), for CI and quick checks")
+    parser.add_argument("--force", action="store_true",
+                        help="regenerate or retrain even where results exist")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pset4",
                                      description=__doc__.splitlines()[0].replace("``", ""))
@@ -260,10 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
     }
     for name, (function, help_text) in commands.items():
         p = sub.add_parser(name, help=help_text)
-        p.add_argument("--fast", action="store_true",
-                       help="small configuration (as PSET4_FAST=1), for CI and quick checks")
-        p.add_argument("--force", action="store_true",
-                       help="regenerate or retrain even where results exist")
+        add_run_options(p)
         if name in ("data", "train", "figures"):
             p.add_argument("--only", type=_stage_list, default=None, metavar="STAGE[,STAGE]",
                            help="only these stages: " + ", ".join(STAGES))
@@ -320,8 +325,9 @@ HEADLINES = {
 }
 
 
-def summary() -> str:
-    """Where everything is, and the headline numbers of this run's metrics."""
+def summary(stage: str | None = None) -> str:
+    """Where everything is, and the headline numbers of this run's metrics (of problem
+    ``stage`` alone when given: "p1" .. "p4")."""
     from pset4.io import load_metrics
     from pset4.paths import DATA_DIR, FIGURE_DIR, METRICS_PATH, OUTPUT_DIR
 
@@ -332,6 +338,8 @@ def summary() -> str:
              f"  data        {DATA_DIR}"]
     metrics = load_metrics()
     for label, text in HEADLINES.items():
+        if stage is not None and label[0] != stage[-1]:
+            continue
         try:
             lines.append(f"  {label:60s} {text(metrics)}")
         except KeyError:
@@ -399,8 +407,13 @@ def sweep(folders=None) -> list:
     return removed
 
 
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+def run(args) -> int:
+    """Run the parsed command ``args.function(args)`` as ``pset4`` does; its exit status.
+
+    Off a terminal the progress bars are quietened (``quiet_progress_bars``); the
+    environment is checked, stale temporaries swept; a user's mistake is printed as one
+    line (exit status 2), a bug keeps its traceback.
+    """
     quiet_progress_bars()
     try:
         import matplotlib
@@ -419,6 +432,41 @@ def main(argv=None) -> int:
         _say(f"error: {text}")
         return 2
     return 0
+
+
+def main(argv=None) -> int:
+    """The ``pset4`` command (``python -m pset4``): parse ``argv`` and :func:`run` it."""
+    return run(build_parser().parse_args(argv))
+
+
+#: The script of each stage that ``python <script>`` runs through :func:`stage_main`.
+STAGE_SCRIPTS = {"p1": "p1/problems.py", "p2": "p2.py", "p3": "p3.py", "p4": "p4.py"}
+
+
+def stage_main(stage: str, argv=None) -> int:
+    """``python pN.py [--fast] [--force]``: that problem's stage through ``pset4``'s own path.
+
+    ``pset4 data``, ``pset4 train`` (where the stage trains) and ``pset4 figures``, each
+    ``--only`` this stage, with the same checks, options (:func:`add_run_options`) and
+    error handling (:func:`run`); then the stage's headline numbers. Returns the exit
+    status.
+    """
+    parser = argparse.ArgumentParser(
+        prog=f"python {STAGE_SCRIPTS[stage]}",
+        description=f"pset4 data, train and figures of stage {stage} alone")
+    add_run_options(parser)
+    args = parser.parse_args(argv)
+    trains = any(True for _ in _stage_functions("train", [stage]))
+
+    def steps(args) -> None:
+        cmd_data(args)
+        if trains:
+            cmd_train(args)
+        cmd_figures(args)
+        print(summary(stage), flush=True)
+
+    args.only, args.function = [stage], steps
+    return run(args)
 
 
 if __name__ == "__main__":

@@ -327,8 +327,9 @@ def test_python_p2_refuses_a_bad_input_before_writing(tmp_path):
     env = dict(os.environ, PSET4_ROOT=str(tmp_path), MPLBACKEND="Agg")
     result = subprocess.run([sys.executable, "p2.py"], cwd=Path(p2.__file__).parent, env=env,
                             capture_output=True, text=True, timeout=120)
-    assert result.returncode == 2
-    assert result.stderr.strip().splitlines() == [
-        f"python p2.py: {tmp_path / 'data' / 'Q2E_state.npy'}: expected shape (N, 6), got "
+    assert result.returncode == 2, result.stderr
+    said = [line for line in result.stdout.splitlines() if "error" in line]
+    assert said == [  # the same line as `pset4 figures --only p2` prints
+        f"[pset4] error: {tmp_path / 'data' / 'Q2E_state.npy'}: expected shape (N, 6), got "
         "(99, 3) (run `pset4 data --force`)"]
-    assert not (tmp_path / "outputs").exists()
+    assert not result.stderr and not (tmp_path / "outputs").exists()
