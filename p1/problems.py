@@ -339,6 +339,7 @@ def generate_image_left(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
     out[x] = img[x - disp W] (a left pixel x sees the right pixel x - d). Shapes as
     :func:`bilinear_sampler`; disp >= 0 as a fraction of W.
     """
+    _check_sampler_inputs(img, disp)  # before negating: a bad disp gets the sampler's message
     return bilinear_sampler(img, -disp)
 
 

@@ -686,14 +686,15 @@ def kf_cases() -> list[Case]:
         cases.append(Case(name, label, lambda: cls().KF(obs, mu_0, sigma_0, remove), "error",
                           names))
 
-    def good(label, obs=z, mu_0=mu, sigma_0=sigma, remove=False, how="value"):
+    def good(label, obs=z, mu_0=mu, sigma_0=sigma, remove=False, how="value",
+             names=("observations", "mu_0", "sigma_0")):
         def check(out):
             ref = reference_ekf(cls, obs, mu_0, sigma_0, GATE_FIXED if remove else None)
             means = np.concatenate([np.asarray(mu_0, float)[None], ref[0]])
             covs = np.concatenate([np.asarray(sigma_0, float)[None], ref[1]])
             return _compare_filter(out, (means, covs, ref[2], ref[3]))
         cases.append(Case(name, label, lambda: cls().KF(obs, mu_0, sigma_0, remove), how,
-                          ("observations", "mu_0", "sigma_0"), check))
+                          names, check))
 
     bad("observations (N, 2)", z[:, :2])
     bad("observations (N,)", z[:, 0])
@@ -726,7 +727,8 @@ def kf_cases() -> list[Case]:
     bad("sigma_0 (3, 3)", sigma_0=np.eye(3), names=s_names)
     bad("sigma_0 batch (2, 6, 6)", sigma_0=np.stack([sigma, sigma]), names=s_names)
     bad("remove_outliers 'no' (a string)", remove="no", names=("remove_outliers",))
-    good("remove_outliers None (falsy: no gating)", remove=None, how="either")
+    good("remove_outliers None (falsy: no gating)", remove=None, how="either",
+         names=("remove_outliers",))
     good("the data, no gating")
     good("the data, gating", remove=True)
     missing = z.copy()
