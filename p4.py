@@ -484,7 +484,6 @@ def train(force: bool = False, fast: bool = False) -> dict:
     predictions file was kept.
     """
     from ball.detector import BallImageDataset, load_detector
-    from ball.noise import save_noise
 
     validate_training_inputs(fast)
     path, reused, seconds = fit_or_reuse(fast, force)
@@ -493,27 +492,39 @@ def train(force: bool = False, fast: bool = False) -> dict:
     test_set = BallImageDataset.from_folder("test", data_dir=data_dir())
     metrics = detector_metrics(model, test_set, train_set)
     written = write_detections(model, force)
-    save_noise(metrics.pop("R"), noise_path(), model=path.name, gate=metrics["gate_calibration"],
-               note="diagonal mean squared residual of the detector on the test images whose "
-                    f"ball is wholly in view ({metrics['test_images'] - metrics['test_excluded']}"
-                    f" of {metrics['test_images']})",
-               extra={"baseline_test_mse": metrics["baseline_test_mse"],
-                      "predictions_sha256": written})
+    save_calibration(metrics.pop("R"), metrics, path.name, written)
+    kept = sorted(set(TRAJECTORIES) - set(written))
+    return {**metrics, **training_summary(info, len(train_set)), "train_step_seconds": seconds,
+            "reused_checkpoint": reused, "kept_predictions": kept, "fast": fast}
+
+
+def save_calibration(R, metrics: dict, model: str, written: dict) -> Path:
+    """Write R (3, 3) m², the gate and the baseline's MSE of ``detector_metrics`` and the
+    sha256 of the predictions ``written`` into the noise file, for checkpoint ``model``."""
+    from ball.noise import save_noise
+
+    in_view = metrics["test_images"] - metrics["test_excluded"]
+    return save_noise(R, noise_path(), model=model, gate=metrics["gate_calibration"],
+                      note="diagonal mean squared residual of the detector on the test images "
+                           f"whose ball is wholly in view ({in_view} of {metrics['test_images']})",
+                      extra={"baseline_test_mse": metrics["baseline_test_mse"],
+                             "predictions_sha256": written})
+
+
+def training_summary(info: dict, train_images: int) -> dict:
+    """Part a's training numbers from a checkpoint's ``info`` (``load_detector``): the
+    per-epoch MSEs (m²), epochs, images used, seconds, load average and device."""
     history = info["history"]
+    limit = info["config"].get("train_limit") or train_images
     return {
-        **metrics,
         "train_mse_per_epoch": history["train_mse"],
         "test_mse_per_epoch": history["test_mse"],
         "epoch_seconds": history.get("epoch_seconds", []),
         "epochs": len(history["epoch"]),
-        "train_images": min(len(train_set), info["config"].get("train_limit") or len(train_set)),
+        "train_images": min(train_images, limit),
         "training_seconds": history["seconds"][-1] if history["seconds"] else 0.0,
         "training_load_average": history.get("load_average"),
-        "train_step_seconds": seconds,
         "training_device": history.get("device", "?"),
-        "reused_checkpoint": reused,
-        "kept_predictions": sorted(set(TRAJECTORIES) - set(written)),
-        "fast": fast,
     }
 
 
@@ -574,8 +585,14 @@ def validate_inputs(fast: bool = False) -> None:
 
     Raises ``MissingInputError`` for a missing file and ``BadInputError`` for one that is
     corrupt, of another shape, dtype or range, or that belongs to another detector; the
-    CLI calls it before anything is written.
+    CLI calls it before anything is written (``checked_checkpoint`` does the work).
     """
+    checked_checkpoint(fast)
+
+
+def checked_checkpoint(fast: bool = False) -> dict:
+    """Check every input of ``make_figures`` as ``validate_inputs`` says and return the
+    checkpoint's contents (``read_checkpoint``), so that the caller reads it once."""
     from ball.detector import read_checkpoint
     from ball.render import dataset_layout
     from pset4.errors import BadInputError, MissingInputError
@@ -597,7 +614,7 @@ def validate_inputs(fast: bool = False) -> None:
                             command=train_command)
     if noise["gate"] is None:
         raise BadInputError("no calibrated outlier gate", path=noise_path(), command=train_command)
-    read_checkpoint(checkpoint_path(fast))
+    return read_checkpoint(checkpoint_path(fast))
 
 
 def autocorrelation(errors: np.ndarray, lags=(1, 2, 5, 10)) -> dict:
@@ -780,15 +797,17 @@ def plot_test_examples(axes, images, truth, predictions, camera: dict, half: int
     return axes
 
 
-def show_test_examples(count: int = 6, start: int = 0, fast: bool = False):
+def show_test_examples(count: int = 6, start: int = 0, fast: bool = False, model=None):
     """A figure of ``count`` test images (those whose ball is wholly in view, from the
-    ``start``-th) with the detector's predictions (for the notebook)."""
+    ``start``-th) with the predictions of ``model`` (default: the ``fast`` or full
+    configuration's checkpoint, loaded; for the notebook)."""
     import matplotlib.pyplot as plt
 
     from ball.detector import BallImageDataset, detect, label_masks, load_detector
     from ball.render import read_png
 
-    model, _ = load_detector(checkpoint_path(fast))
+    if model is None:
+        model, _ = load_detector(checkpoint_path(fast))
     test_set = BallImageDataset.from_folder("test", data_dir=data_dir(), progress=False)
     in_view, _ = label_masks(test_set.images, test_set.positions.numpy(), model.camera)
     index = np.flatnonzero(in_view)[start:start + count]
@@ -928,17 +947,17 @@ def render_comparison_figure():
 def make_figures(fast: bool = False) -> dict:
     """``pset4 figures``: filter Q4B and Q4D, draw 4a–4d, return the numbers of parts b–d.
 
-    Every input is checked first (``validate_inputs``); nothing in data/ is written.
+    Every input is checked first (``checked_checkpoint``), the checkpoint read once;
+    nothing in data/ is written.
     The blank frames of Q4D are read from its images (``ball_render.blank_frames``).
     """
     import matplotlib.pyplot as plt
 
     from ball import render as ball_render
-    from ball.detector import load_detector
+    from ball.detector import detector_from_checkpoint
     from pset4.io import save_figure
 
-    validate_inputs(fast)
-    _, info = load_detector(checkpoint_path(fast))
+    model, info = detector_from_checkpoint(checked_checkpoint(fast), checkpoint_path(fast))
     y_dir = y_direction(info["camera"])
     blank = np.asarray(ball_render.blank_frames(data_dir()), dtype=bool)
     B = track("B", remove_outliers=False)
@@ -958,7 +977,7 @@ def make_figures(fast: bool = False) -> dict:
     plot_learning_curve(ax, info["history"], baseline)
     ax.set_title("Q4A: ball detector learning curve (test: balls wholly in view)")
     save_figure(fig, "4a_learning_curve")
-    save_figure(show_test_examples(6, fast=fast), "4a_test_examples")
+    save_figure(show_test_examples(6, model=model), "4a_test_examples")
     save_figure(plot_trajectory_b(B, metrics, y_dir), "4b_trajectory")
 
     fig = plt.figure(figsize=(16, 5))

@@ -630,7 +630,13 @@ def _unpickling_reason(error: Exception) -> str:
 def load_detector(path: Path) -> tuple[BallNet, dict]:
     """``(model on the CPU in eval mode, the checkpoint's other entries)`` from ``path``
     (``read_checkpoint``: weights only)."""
-    payload = read_checkpoint(path)
+    return detector_from_checkpoint(read_checkpoint(path), path)
+
+
+def detector_from_checkpoint(payload: dict, path: Path) -> tuple[BallNet, dict]:
+    """``load_detector`` of contents already read from ``path`` by ``read_checkpoint``
+    (``path`` names the file in errors); the weights are taken out of ``payload``."""
+    payload = dict(payload)
     config = DetectorConfig(**payload["config"])
     model = BallNet(config.width, input_size=tuple(payload["input_size"]),
                     coverage_floor=config.coverage_floor, camera=payload["camera"])

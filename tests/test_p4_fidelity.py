@@ -151,8 +151,16 @@ def test_train_and_figures_run_on_course_files_and_never_write_over_them(tmp_pat
     assert metrics["kept_predictions"] == ["B"]
     assert metrics["camera_fit"]["fy"] < 0 and metrics["test_excluded"] >= 1
     assert p4.load_trajectory_inputs("D")[1].shape == (sizes["trajectory"], 3)
+    import torch
+
+    payload = torch.load(data / "Q4_detector_fast.pt", weights_only=True)
+    assert not set(payload) & set(metrics)  # the metrics stay out of the checkpoint
+    loads = []
+    real_load = torch.load
+    monkeypatch.setattr(torch, "load", lambda *a, **k: loads.append(a) or real_load(*a, **k))
     with pytest.warns(UserWarning) if _no_ball_stats() else contextlib.nullcontext():
         figures = p4.make_figures(fast=True)
+    assert len(loads) == 1  # make_figures reads the checkpoint once (issue 13.8)
     after = {p: digest(p) for p in data.rglob("*") if p.is_file()}
     assert all(after[p] == h for p, h in before.items())  # no course file changed
     written = {p.relative_to(data).as_posix() for p in set(after) - set(before)}
