@@ -96,7 +96,7 @@ class Q2_solution:
 DATA_SEED = 402
 #: Seed and size of the Monte Carlo consistency study.
 MONTE_CARLO_SEED = 20
-MONTE_CARLO_RUNS = 200
+MONTE_CARLO_RUNS = {False: 200, True: 100}  # by ``fast``
 
 
 def data_paths():
@@ -303,7 +303,7 @@ def make_figures(fast: bool = False) -> dict:
     axes[0].set_title("2e: mono EKF estimate ±2σ against the truth, per state axis")
     save_figure(fig, "2e_per_axis")
 
-    runs = 100 if fast else MONTE_CARLO_RUNS
+    runs = MONTE_CARLO_RUNS[fast]
     mc_states, mc_result = monte_carlo(Q2_solution, runs)
     nees, nis = consistency(mc_states, mc_result)
     fig, (ax_nees, ax_nis) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)

@@ -31,17 +31,13 @@ STEPS = 100
 DATA_SEED = 315
 MONTE_CARLO_SEED = 3100
 PARTICLE_SEED = 3200
-#: Full configuration: EKF Monte Carlo runs; particle-filter runs (a subset) and particles.
-MONTE_CARLO_RUNS = 200
-PARTICLE_RUNS = 32
-#: Runs with a second particle-filter replica (the particle filter's own Monte Carlo error).
-CHECK_RUNS = 8
-FAST_CHECK_RUNS = 2
-PARTICLES = 20_000
-#: The fast configuration (CI, notebooks).
-FAST_MONTE_CARLO_RUNS = 100
-FAST_PARTICLE_RUNS = 4
-FAST_PARTICLES = 2_000
+#: By ``fast`` (False: the full run, True: CI and notebooks): EKF Monte Carlo runs;
+#: particle-filter runs (a subset of them) and particles; runs with a second
+#: particle-filter replica (the particle filter's own Monte Carlo error).
+MONTE_CARLO_RUNS = {False: 200, True: 100}
+PARTICLE_RUNS = {False: 32, True: 4}
+PARTICLES = {False: 20_000, True: 2_000}
+CHECK_RUNS = {False: 8, True: 2}
 STATE_FILE = "Q3D_state.npy"
 MEASUREMENT_FILE = "Q3D_measurement.npy"
 
@@ -473,10 +469,8 @@ def make_figures(fast: bool = False, data_dir=None, figure_dir=None) -> dict:
     """
     from pset4.io import save_figure
 
-    runs = FAST_MONTE_CARLO_RUNS if fast else MONTE_CARLO_RUNS
-    pf_runs = FAST_PARTICLE_RUNS if fast else PARTICLE_RUNS
-    check_runs = FAST_CHECK_RUNS if fast else CHECK_RUNS
-    particles = FAST_PARTICLES if fast else PARTICLES
+    runs, pf_runs = MONTE_CARLO_RUNS[fast], PARTICLE_RUNS[fast]
+    check_runs, particles = CHECK_RUNS[fast], PARTICLES[fast]
 
     print("  p3: stereo and mono EKF on the 3d data set", flush=True)
     states, measurements = load_data(data_dir)

@@ -75,10 +75,9 @@ NOISE_FILE = "Q4_observation_noise.json"
 #: ``Q4{name}_predictions.npy``, its (1000,) float32 probability that a ball is visible
 #: ``Q4{name}_visible.npy`` (optional).
 TRAJECTORIES = ("B", "D")
-#: The training configurations (``DetectorConfig`` fields) of ``--fast`` (CI, the notebooks'
-#: tests) and of the full ``pset4 train``.
-FAST_TRAINING = {"epochs": 2, "train_limit": 300}
-FULL_TRAINING: dict = {}
+#: The training configuration (``DetectorConfig`` fields other than its defaults) by
+#: ``fast``: the full ``pset4 train``, and ``--fast`` (CI, the notebooks' tests).
+TRAINING = {False: {}, True: {"epochs": 2, "train_limit": 300}}
 #: Frames in each trajectory (row 0 is t = 0).
 TRAJECTORY_FRAMES = 1000
 
@@ -120,7 +119,7 @@ def config_for(fast: bool = False) -> DetectorConfig:
     """The training configuration of ``--fast`` or of the full run."""
     from ball.detector import DetectorConfig
 
-    return DetectorConfig(**(FAST_TRAINING if fast else FULL_TRAINING))
+    return DetectorConfig(**TRAINING[bool(fast)])
 
 
 def _noise() -> dict | None:

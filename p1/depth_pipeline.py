@@ -21,13 +21,14 @@ from p1.depth_seed_study import load_study
 from p1.problems import generate_image_left
 from p1.synthetic import TEST_SEED, make_dataset
 from p1.train_depth import ABLATION_CHECKPOINT, SHIPPED_CHECKPOINT, load_depth_checkpoint
+from p1.train_depth import HELD_OUT_PAIRS as TRAIN_HELD_OUT_PAIRS
 from pset4.device import free_cpu_threads
 from pset4.errors import BadInputError, MissingInputError, UserError
 from pset4.io import save_figure
 
-#: Held-out pairs evaluated at figure time (the same 64 as at the end of training).
-HELD_OUT_PAIRS = 64
-FAST_HELD_OUT_PAIRS = 16
+#: Held-out pairs evaluated at figure time, by ``fast``: the full run evaluates the same
+#: pairs as the end of training (``train_depth.HELD_OUT_PAIRS``).
+HELD_OUT_PAIRS = {False: TRAIN_HELD_OUT_PAIRS, True: 16}
 #: Held-out pairs shown in Figure 3.
 FIGURE3_EXAMPLES = (0, 1, 2)
 
@@ -295,7 +296,7 @@ def make_figures(fast: bool) -> dict:
 def _make_figures(fast: bool) -> dict:
     start = time.perf_counter()
     model, config, rig, info = load_depth_checkpoint(SHIPPED_CHECKPOINT)
-    pairs = FAST_HELD_OUT_PAIRS if fast else HELD_OUT_PAIRS
+    pairs = HELD_OUT_PAIRS[fast]
     data = make_dataset(pairs, TEST_SEED, rig)
     result = evaluate_depth(model, data, rig) | {"pairs": pairs}
     results, infos = {"default": result}, {"default": info}

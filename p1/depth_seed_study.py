@@ -16,7 +16,13 @@ from dataclasses import replace
 from pathlib import Path
 
 from p1.synthetic import StereoRig
-from p1.train_depth import ABLATION_CHECKPOINT, DEFAULT, SHIPPED_CHECKPOINT, evaluation_summary
+from p1.train_depth import (
+    ABLATION_CHECKPOINT,
+    DEFAULT,
+    SHIPPED_CHECKPOINT,
+    evaluation_summary,
+    summary_path,
+)
 from p1.train_depth import train as train_network
 from pset4.io import atomic_path
 
@@ -33,7 +39,7 @@ def shipped_rows() -> list:
     """Seed 0: the evaluations written beside the shipped checkpoints."""
     rows = []
     for path, lr_weight in ((SHIPPED_CHECKPOINT, 1.0), (ABLATION_CHECKPOINT, 0.0)):
-        summary_file = path.with_suffix(".json")
+        summary_file = summary_path(path)
         if summary_file.exists():
             s = json.loads(summary_file.read_text())
             rows.append(_row(s["config"]["seed"], lr_weight, s["train_seconds"],

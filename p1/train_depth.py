@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from p1.depth_eval import evaluate_depth
 from p1.depth_net import DEFAULT_CHANNELS, DepthNet, count_parameters, upsample
-from p1.losses import monodepth_loss
+from p1.losses import ALPHA, APPEARANCE_WEIGHT, LR_WEIGHT, SMOOTHNESS_WEIGHT, monodepth_loss
 from p1.problems import StereoRandomFlip
 from p1.synthetic import TEST_SEED, TRAIN_SEED, StereoRig, make_dataset
 from pset4.device import choose_device, free_cpu_threads
@@ -45,8 +45,8 @@ SHIPPED_CHECKPOINT = Path(__file__).with_name("depth_checkpoint.pt")
 ABLATION_CHECKPOINT = Path(__file__).with_name("depth_checkpoint_no_lr.pt")
 #: Where fast runs and backups go (never p1/).
 FAST_DIR = OUTPUT_DIR / "depth"
-#: Held-out pairs evaluated at the end of training.
-TRAIN_EVAL_PAIRS = 64
+#: Held-out pairs evaluated at the end of training and at figure time (``depth_pipeline``).
+HELD_OUT_PAIRS = 64
 
 
 @dataclass(frozen=True)
@@ -58,10 +58,10 @@ class DepthTrainConfig:
     learning_rate: float = 2e-3
     lr_drop_at: float = 0.8  # the learning rate drops tenfold after this fraction of steps
     train_pairs: int = 400
-    appearance_weight: float = 1.0
-    lr_weight: float = 1.0
-    smoothness_weight: float = 0.1
-    alpha: float = 0.85
+    appearance_weight: float = APPEARANCE_WEIGHT
+    lr_weight: float = LR_WEIGHT
+    smoothness_weight: float = SMOOTHNESS_WEIGHT
+    alpha: float = ALPHA
     flip: bool = True
     seed: int = 0
     channels: tuple = DEFAULT_CHANNELS
@@ -69,9 +69,13 @@ class DepthTrainConfig:
     norm: bool = True
 
 
-#: The default run (the shipped checkpoint) and the CI run.
+#: The default run (the shipped checkpoint) and the CI run, by ``fast``; where each writes
+#: (its plain run, and the run without left-right consistency).
 DEFAULT = DepthTrainConfig()
 FAST = replace(DEFAULT, steps=50, train_pairs=48)
+CONFIGS = {False: DEFAULT, True: FAST}
+CHECKPOINTS = {False: (SHIPPED_CHECKPOINT, ABLATION_CHECKPOINT),
+               True: (FAST_DIR / "fast_checkpoint.pt", FAST_DIR / "fast_checkpoint_no_lr.pt")}
 
 
 def summary_path(checkpoint: Path) -> Path:
@@ -187,7 +191,7 @@ def load_depth_checkpoint(path: Path, device=None):
     return model, config, rig, payload["info"]
 
 
-def evaluation_summary(model, rig: StereoRig, pairs: int = TRAIN_EVAL_PAIRS) -> dict:
+def evaluation_summary(model, rig: StereoRig, pairs: int = HELD_OUT_PAIRS) -> dict:
     """Evaluate on ``pairs`` held-out pairs (TEST_SEED); the numbers without the arrays."""
     data = make_dataset(pairs, TEST_SEED, rig)
     result = evaluate_depth(model, data, rig)
@@ -230,20 +234,14 @@ def run(checkpoint: Path, config: DepthTrainConfig, force: bool, label: str) -> 
 
 def train_depth_command(args) -> None:
     """``pset4 train-depth``: the default run into p1/ (fast: outputs/depth/), see the module."""
-    if args.fast:
-        run(FAST_DIR / "fast_checkpoint.pt", FAST, args.force, "the fast run")
-    else:
-        run(SHIPPED_CHECKPOINT, DEFAULT, args.force, "the default run")
+    run(CHECKPOINTS[args.fast][0], CONFIGS[args.fast], args.force,
+        "the fast run" if args.fast else "the default run")
 
 
 def train_ablation_command(args) -> None:
     """``pset4 train-depth-ablation``: the same run without the left-right consistency term."""
-    if args.fast:
-        run(FAST_DIR / "fast_checkpoint_no_lr.pt", replace(FAST, lr_weight=0.0), args.force,
-            "the fast run without left-right consistency")
-    else:
-        run(ABLATION_CHECKPOINT, replace(DEFAULT, lr_weight=0.0), args.force,
-            "the run without left-right consistency")
+    run(CHECKPOINTS[args.fast][1], replace(CONFIGS[args.fast], lr_weight=0.0), args.force,
+        f"the {'fast ' if args.fast else ''}run without left-right consistency")
 
 
 def history_arrays(summary: dict) -> dict:

@@ -246,6 +246,19 @@ def _train_depth(function: str, args) -> None:
 ALL_STEPS = ["data", "train", "figures", "bench", "report", "zip"]
 
 
+def commands() -> dict:
+    """The command table: name -> (function, help), the one list that the parser and
+    ``pset4 all`` (its ``ALL_STEPS``) both read."""
+    return {
+        "data": (cmd_data, "generate every data set (never overwrites without --force)"),
+        "train": (cmd_train, "train the learned models and write their predictions"),
+        "figures": (cmd_figures, "run the filters, draw every figure, write outputs/metrics.json"),
+        "bench": (cmd_bench, "run the benchmarks and print their tables"),
+        **EXTRA_COMMANDS,
+        "all": (cmd_all, "every step in order: " + ", ".join(ALL_STEPS)),
+    }
+
+
 def add_run_options(parser: argparse.ArgumentParser) -> None:
     """``--fast`` and ``--force``, the options of every command (and of ``python pN.py``)."""
     parser.add_argument("--fast", action="store_true",
@@ -258,15 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pset4",
                                      description=__doc__.splitlines()[0].replace("``", ""))
     sub = parser.add_subparsers(dest="command", required=True)
-    commands = {
-        "data": (cmd_data, "generate every data set (never overwrites without --force)"),
-        "train": (cmd_train, "train the learned models and write their predictions"),
-        "figures": (cmd_figures, "run the filters, draw every figure, write outputs/metrics.json"),
-        "bench": (cmd_bench, "run the benchmarks and print their tables"),
-        **EXTRA_COMMANDS,
-        "all": (cmd_all, "every step in order: " + ", ".join(ALL_STEPS)),
-    }
-    for name, (function, help_text) in commands.items():
+    for name, (function, help_text) in commands().items():
         p = sub.add_parser(name, help=help_text)
         add_run_options(p)
         if name in ("data", "train", "figures"):
@@ -287,8 +292,7 @@ def _stage_list(text: str) -> list[str]:
 
 
 def cmd_all(args) -> None:
-    commands = {"data": cmd_data, "train": cmd_train, "figures": cmd_figures, "bench": cmd_bench}
-    commands.update({name: function for name, (function, _) in EXTRA_COMMANDS.items()})
+    table = commands()
     paths = _paths()
     # Every folder that some step writes, checked before the first step writes anything.
     _raise_all("pset4 all", preflight_problems(
@@ -297,7 +301,7 @@ def cmd_all(args) -> None:
     for step in ALL_STEPS:
         start = time.perf_counter()
         _say(f"== {step} ==")
-        commands[step](args)
+        table[step][0](args)
         _say(f"{step} done in {time.perf_counter() - start:.1f} s")
     _say(f"all done in {time.perf_counter() - begin:.0f} s")
     print(summary(), flush=True)

@@ -257,7 +257,7 @@ def test_stage_evaluates_the_shipped_checkpoint(tmp_path, monkeypatch):
                         lambda fig, name: io.save_figure(fig, name, directory=tmp_path))
     metrics = depth_pipeline.make_figures(fast=True)
     assert {p.name for p in tmp_path.iterdir()} >= {"1e_figure3.png", "1e_edge_error.png"}
-    assert metrics["held_out_pairs"] == depth_pipeline.FAST_HELD_OUT_PAIRS
+    assert metrics["held_out_pairs"] == depth_pipeline.HELD_OUT_PAIRS[True]
     for key in ("plain", "post_processed"):
         assert 0 < metrics[key]["abs_rel"] < 0.3 and 0.5 < metrics[key]["a1"] <= 1
     # The shipped network learnt something: far better than predicting one disparity.

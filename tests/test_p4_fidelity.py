@@ -137,7 +137,7 @@ def test_train_and_figures_run_on_course_files_and_never_write_over_them(tmp_pat
     blank = _write_course_data(data, np.random.default_rng(5), sizes)
     monkeypatch.setattr("pset4.paths.DATA_DIR", data)
     monkeypatch.setattr("pset4.paths.FIGURE_DIR", tmp_path / "figures")
-    monkeypatch.setattr(p4, "FAST_TRAINING", {"epochs": 2, "batch_size": 16})
+    monkeypatch.setitem(p4.TRAINING, True, {"epochs": 2, "batch_size": 16})
 
     def digest(path):
         return hashlib.sha256(path.read_bytes()).hexdigest()
