@@ -48,11 +48,11 @@ import numpy as np
 import torch
 from scipy import ndimage
 from torch import nn
-from tqdm.auto import tqdm
 
 from ball.render import DETECTOR_SIZE, dataset_layout, downsample, read_png
 from common.camera import HEIGHT, WIDTH, PinholeCamera, fit_pinhole, robust_line
 from common.checks import check_shape
+from common.progress import progress_bar
 from pset4.device import choose_device, free_cpu_threads
 from pset4.errors import BadInputError, MissingInputError
 from pset4.io import atomic_path, load_array
@@ -94,8 +94,8 @@ def load_small_images(paths, cache: Path | None = None, size=DETECTOR_SIZE,
                     and small.shape == (len(paths), size[1], size[0], 3)):
                 return np.asarray(small)
     out = np.empty((len(paths), size[1], size[0], 3), dtype=np.uint8)
-    for i, path in enumerate(tqdm(paths, desc=f"reading {paths[0].parent.name}", unit="img",
-                                  disable=not progress)):
+    for i, path in enumerate(progress_bar(paths, desc=f"reading {paths[0].parent.name}",
+                                          unit="img", enabled=progress)):
         try:
             image = read_png(path)
         except OSError as error:
@@ -531,8 +531,8 @@ def train_detector(train_set: BallImageDataset, test_set: BallImageDataset | Non
                "train_in_view": int(in_view.sum()), "train_visible": int(visible.sum()),
                "test_in_view": None if test_in_view is None else int(test_in_view.sum())}
     start = time.perf_counter()
-    bar = tqdm(range(1, config.epochs + 1), desc="training the ball detector", unit="epoch",
-               disable=not progress)
+    bar = progress_bar(range(1, config.epochs + 1), desc="training the ball detector",
+                       unit="epoch", enabled=progress)
     for epoch in bar:
         epoch_start = time.perf_counter()
         model.train()

@@ -68,12 +68,12 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
-from tqdm.auto import tqdm
 
 from common import process
 from common.camera import CAMERA, HEIGHT, WIDTH, project, sphere_extent
 from common.camera import silhouette_ellipse as sphere_ellipse
 from common.checks import check_shape
+from common.progress import progress_bar
 from pset4.errors import BadInputError, MissingInputError
 from pset4.io import atomic_path, load_array, save_npy
 from pset4.paths import DATA_DIR
@@ -733,9 +733,9 @@ def _run_jobs(jobs, description: str, workers: int) -> list:
     if workers > 1 and len(jobs) >= POOL_MIN_JOBS:
         with ProcessPoolExecutor(workers, initializer=_exit_with_parent,
                                  initargs=(os.getpid(),)) as pool:
-            return list(tqdm(pool.map(_render_job, jobs, chunksize=16), total=len(jobs),
-                             desc=description, unit="img"))
-    return [_render_job(job) for job in tqdm(jobs, desc=description, unit="img")]
+            return list(progress_bar(pool.map(_render_job, jobs, chunksize=16),
+                                     total=len(jobs), desc=description, unit="img"))
+    return [_render_job(job) for job in progress_bar(jobs, desc=description, unit="img")]
 
 
 def _not_ours(name: str, folder: Path, what: str, path: Path, count: int, missing: bool):

@@ -25,10 +25,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm import tqdm
 
 from common.checks import check_covariance, check_finite, check_shape
 from common.kalman import check_model, check_observations
+from common.progress import progress_bar
 
 
 @dataclass(frozen=True)
@@ -164,8 +164,8 @@ def bootstrap_filter(
     resampled = np.zeros((runs, steps), dtype=bool)
     per_chunk = max(1, chunk_particles // particles)
     chunks = [slice(lo, min(lo + per_chunk, runs)) for lo in range(0, runs, per_chunk)]
-    with tqdm(total=len(chunks) * steps, desc="particle filter (run chunks x steps)",
-              disable=not progress, leave=False) as bar:
+    with progress_bar(total=len(chunks) * steps, desc="particle filter (run chunks x steps)",
+                      enabled=progress, leave=False) as bar:
         for rows in chunks:
             out = (means[rows], covs[rows], sizes[rows], resampled[rows])
             _filter_chunk(model, z[rows], missing[rows], mean0[rows], cov0[rows], particles,

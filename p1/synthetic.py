@@ -25,7 +25,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm import tqdm
+
+from common.progress import progress_bar
 
 #: Seeds of the training pairs and of the held-out pairs (disjoint streams).
 TRAIN_SEED = 0
@@ -324,8 +325,8 @@ def make_dataset(count: int, seed: int = TRAIN_SEED, rig: StereoRig | None = Non
     left = np.zeros((count, 3, rig.height, rig.width), np.float32)
     right = np.zeros_like(left)
     disparities = np.zeros((count, 2, rig.height, rig.width), np.float32)
-    for i in tqdm(range(count), desc=f"rendering synthetic stereo pairs (seed {seed})",
-                  disable=not progress, leave=False):
+    for i in progress_bar(range(count), desc=f"rendering synthetic stereo pairs (seed {seed})",
+                          enabled=progress, leave=False):
         left[i], right[i], disparities[i] = render_pair(scene_for(seed, i, rig), rig)
     return {"left_image": left, "right_image": right, "disparities": disparities}
 

@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
+from common.progress import progress_bar
 from p1.depth_eval import evaluate_depth
 from p1.depth_net import DEFAULT_CHANNELS, DepthNet, count_parameters, upsample
 from p1.losses import ALPHA, APPEARANCE_WEIGHT, LR_WEIGHT, SMOOTHNESS_WEIGHT, monodepth_loss
@@ -140,8 +140,8 @@ def train(config: DepthTrainConfig = DEFAULT, rig: StereoRig | None = None, devi
     flip = StereoRandomFlip(generator=generator) if config.flip else None
     history = {"step": [], "total": [], "appearance": [], "lr_consistency": [], "smoothness": []}
     drop_step = int(config.lr_drop_at * config.steps)
-    bar = tqdm(range(config.steps), disable=not progress,
-               desc=f"training the disparity network ({device}, {threads} thread(s))")
+    bar = progress_bar(range(config.steps), enabled=progress,
+                       desc=f"training the disparity network ({device}, {threads} thread(s))")
     model.train()
     for step in bar:
         if step == drop_step:

@@ -378,26 +378,6 @@ def user_error_text(error: BaseException) -> str | None:
     return None
 
 
-def quiet_progress_bars(stream=None, interval_s: float = 60.0, environ=None) -> bool:
-    """Off a terminal (a log file, CI, nohup), make tqdm redraw a bar at most every
-    ``interval_s`` seconds, so a log holds a few lines per bar, not one per update.
-
-    Sets tqdm's default through ``TQDM_MININTERVAL`` (unless the user set it), which tqdm
-    reads when it is imported: call this first (``main`` does), so that every bar of this
-    process and of its worker processes uses it (``environ``, default
-    ``os.environ``); a terminal (``stream``, default stderr, where tqdm writes) and
-    notebooks keep live bars. Returns whether it did.
-    """
-    import os
-
-    stream = sys.stderr if stream is None else stream
-    environ = os.environ if environ is None else environ
-    if getattr(stream, "isatty", lambda: False)():
-        return False
-    environ.setdefault("TQDM_MININTERVAL", f"{interval_s:g}")
-    return True
-
-
 def sweep(folders=None) -> list:
     """Remove the stale temporaries of killed runs under data/, outputs/ and p1/; say so."""
     from pset4.io import sweep_stale_temporaries
@@ -414,11 +394,10 @@ def sweep(folders=None) -> list:
 def run(args) -> int:
     """Run the parsed command ``args.function(args)`` as ``pset4`` does; its exit status.
 
-    Off a terminal the progress bars are quietened (``quiet_progress_bars``); the
-    environment is checked, stale temporaries swept; a user's mistake is printed as one
-    line (exit status 2), a bug keeps its traceback.
+    The environment is checked, stale temporaries swept; a user's mistake is printed as
+    one line (exit status 2), a bug keeps its traceback. The progress bars draw only on a
+    terminal or in a notebook (``common.progress.progress_bar``).
     """
-    quiet_progress_bars()
     try:
         import matplotlib
 

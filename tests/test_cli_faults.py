@@ -392,35 +392,34 @@ def test_concurrent_real_data_runs_in_one_root_are_identical(world):
 
 BARS = """
 import sys, time
-import pset4.cli as cli
-if sys.argv[1] == "quiet":
-    cli.quiet_progress_bars()  # stderr is a pipe here, as in `pset4 all > log 2>&1`
 from tqdm import tqdm
-for _ in tqdm(range(300)):
-    time.sleep(0.002)
+from common.progress import progress_bar
+bar = progress_bar(range(300)) if sys.argv[1] == "project" else tqdm(range(300), mininterval=60)
+for i in bar:
+    bar.set_postfix(step=i)  # refreshes by default: tqdm's mininterval does not hold it back
+    time.sleep(0.001)
 """
 
 
-def test_progress_bars_off_a_terminal_redraw_rarely(world):
+def test_progress_bars_draw_nothing_off_a_terminal(world):
     import io
 
-    from pset4.cli import quiet_progress_bars
+    from common.progress import bars_wanted, in_notebook
 
     class Terminal(io.StringIO):
         def isatty(self):
             return True
 
-    environ = {}
-    assert quiet_progress_bars(Terminal(), environ=environ) is False and environ == {}
-    assert quiet_progress_bars(io.StringIO(), environ=environ) is True
-    assert float(environ["TQDM_MININTERVAL"]) >= 10
+    assert bars_wanted(Terminal()) and not bars_wanted(io.StringIO()) and not in_notebook()
     redraws = {}
-    for mode in ("quiet", "default"):
+    for mode in ("project", "tqdm"):
         result = subprocess.run([sys.executable, "-c", BARS, mode], capture_output=True,
                                 env=world["env"], cwd=world["cwd"], timeout=60)  # bytes: "\r"
         assert result.returncode == 0, result.stderr
         redraws[mode] = result.stderr.count(b"\r")
-    assert redraws["quiet"] <= 3 < redraws["default"], redraws  # first and last state only
+    # stderr is a pipe, as in `pset4 all > log 2>&1`: no bar at all, where tqdm's own
+    # mininterval still lets every set_postfix through.
+    assert redraws["project"] == 0 and redraws["tqdm"] >= 300, redraws
 
 
 # ---------------------------------------------------------------- the problem-1 inputs
