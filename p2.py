@@ -7,6 +7,8 @@ with h the pinhole projection through K. Run ``python p2.py`` for the figures.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from common import process
@@ -132,7 +134,7 @@ def generate_data(force: bool = False, fast: bool = False) -> None:
             print(f"  wrote {path}")
 
 
-def missing_inputs(fast: bool = False) -> list[str]:
+def missing_inputs(fast: bool = False) -> list[tuple[Path, str]]:
     """(path, command that makes it) of each input of ``make_figures`` that is missing."""
     return [(path, "pset4 data") for path in data_paths() if not path.exists()]
 

@@ -9,6 +9,8 @@ Run ``pset4 data`` then ``pset4 figures`` (or ``python p3.py``) for the figures 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from common import process
@@ -145,8 +147,6 @@ def simulate_data_set(seed: int = DATA_SEED) -> tuple[np.ndarray, np.ndarray]:
 
 def _data_dir(directory=None):
     """``directory`` as a Path; None: the project's data folder (``pset4.paths.DATA_DIR``)."""
-    from pathlib import Path
-
     from pset4 import paths
 
     return Path(paths.DATA_DIR if directory is None else directory)
@@ -171,7 +171,7 @@ def generate_data(force: bool = False, fast: bool = False, directory=None) -> No
             print(f"  wrote {path} {array.shape}", flush=True)
 
 
-def missing_inputs(fast: bool = False, directory=None) -> list[str]:
+def missing_inputs(fast: bool = False, directory=None) -> list[tuple[Path, str]]:
     """(path, command that makes it) of each input of ``make_figures`` that is missing."""
     paths = (_data_dir(directory) / STATE_FILE, _data_dir(directory) / MEASUREMENT_FILE)
     return [(path, "pset4 data") for path in paths if not path.exists()]

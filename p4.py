@@ -246,8 +246,9 @@ def with_initial_state(result, mu_0, sigma_0):
 def generate_data(force: bool = False, fast: bool = False) -> None:
     """Render data/Q4A_data, Q4B_data, Q4D_data (~2100 PNGs; kept when present).
 
-    ``fast`` renders the same files: the layout of CONVENTIONS.md is fixed and the
-    data are byte-identical either way, so a later full run never sees a smaller set.
+    ``fast`` renders the same files: the course's layout (``ball.render.dataset_layout``)
+    is fixed and the data are byte-identical either way, so a later full run never sees a
+    smaller set.
     """
     from ball.render import generate_datasets
 

@@ -1,6 +1,6 @@
 """Rendering the red-ball images of problem 4 and writing its data sets in the course's layout.
 
-The images copy what was measured on the course's own files (CONVENTIONS.md): 640 x 480
+The images copy what was measured on the course's own files (``ball.stats.COURSE``): 640 x 480
 RGB PNG, background exactly (255, 255, 255) with no pixel noise, a red ball of radius
 ``BALL_RADIUS`` = 0.2 m shaded darker toward its limb, about 200 distinct colours per
 image and a *clearly red* radius of about 90 / z px (the geometric radius is
@@ -106,7 +106,7 @@ PNG_COMPRESS_LEVEL = 6
 #: Base seed of every data set, and the data set numbers in the seeds.
 SEED = 2024
 SET_TRAIN, SET_TEST, SET_TRAJECTORY = 0, 1, 2
-#: Data set sizes (CONVENTIONS.md).
+#: Data set sizes, the course's: training and test images (Q4A), trajectory frames.
 TRAIN_SIZE, TEST_SIZE, TRAJECTORY_LENGTH = 1000, 100, 1000
 #: Q4D's blank frames: this many, in this many runs, each of length in BLANK_RUN_LENGTHS.
 BLANK_FRAME_COUNT, BLANK_RUN_COUNT, BLANK_RUN_LENGTHS = 223, 33, (1, 14)
@@ -535,7 +535,8 @@ def old_layout(data_dir: Path = DATA_DIR) -> dict:
 
 
 def dataset_layout(data_dir: Path = DATA_DIR) -> dict:
-    """The files of problem 4 (CONVENTIONS.md): name -> (image paths, positions path, cache).
+    """The files of problem 4, in the course's layout: name -> (image paths, positions path,
+    cache).
 
     Names: "train", "test" (Q4A_data/training_set, testing_set), "B" (Q4B_data), "D"
     (Q4D_data). Positions files are inside the image folders, as in the course

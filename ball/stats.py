@@ -1,6 +1,6 @@
 """Measure a folder of problem-4 ball images against the course's measured facts.
 
-The facts (CONVENTIONS.md, measured on the course's own files) are in ``COURSE``:
+The facts (measured on the course's own files) are in ``COURSE``:
 background exactly (255, 255, 255), about 200 distinct colours per image, a clearly red
 radius of about 90 / z px (the geometric radius is f r / z = 100 / z), and labels with
 u = 320 + 500 x / z, v = 240 - 500 y / z (fx = +500, fy = -500).
@@ -22,7 +22,7 @@ from ball.render import BALL_RADIUS, CLEARLY_RED_EXCESS, read_png
 from common.camera import HEIGHT, WIDTH, fit_pinhole
 from common.checks import check_shape
 
-#: The course's measured facts (CONVENTIONS.md).
+#: The course's facts, measured on its own files.
 COURSE = {"background": (255, 255, 255), "distinct_colours": 200, "clearly_red_k": 90.0,
           "geometric_k": 100.0, "fx": 500.0, "fy": -500.0, "cx": 320.0, "cy": 240.0}
 #: ``clearly_red`` thresholds R - max(G, B) at ``ball_render.CLEARLY_RED_EXCESS`` = 128 of 255.

@@ -192,7 +192,7 @@ STUDY_KEYS = (("seed",), ("lr_weight",), ("plain", "abs_rel"), ("post_processed"
               ("edge_px", "right_plain", "edge"))
 
 
-def missing_inputs(fast: bool = False) -> list[tuple]:
+def missing_inputs(fast: bool = False) -> list[tuple[Path, str]]:
     """(path, command that makes it) of each required input of ``make_figures`` that is
     missing: the shipped checkpoint (the ablation and the seed study are optional)."""
     return [] if SHIPPED_CHECKPOINT.exists() else [(SHIPPED_CHECKPOINT,

@@ -238,7 +238,7 @@ def figure_rebuilt_disparities(pair, rebuilt, metrics):
     return fig
 
 
-def missing_inputs(fast: bool = False) -> list[tuple]:
+def missing_inputs(fast: bool = False) -> list[tuple[Path, str]]:
     """(path, command that makes it) of each input of ``make_figures`` that is missing."""
     return [] if DATA_PATH.exists() else [(DATA_PATH, "pset4 data")]
 

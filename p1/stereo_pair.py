@@ -8,7 +8,7 @@ size (data.npz is about 4 MB compressed). A disparity as a fraction of the width
 invariant to such a down-sampling only because both axes, the disparity (in pixels) and W
 are scaled by the same factor: d / W = (d / 4) / (W / 4).
 
-File format (``shared/CONVENTIONS.md``): ``left_image``, ``right_image`` (1, 3, H, W)
+File format of ``p1/data.npz``: ``left_image``, ``right_image`` (1, 3, H, W)
 float32 in [0, 1]; ``disparities`` (1, 2, H, W) float32, channel 0 the left disparity,
 channel 1 the right one, as fractions of W (d = x_left - x_right >= 0), NaN where unknown.
 """

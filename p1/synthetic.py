@@ -8,7 +8,7 @@ of view-independent quantities only), so the left and the right camera see the s
 for the same point: warping the right view with the true left disparity rebuilds the left
 view exactly wherever the point is visible in both views.
 
-Frames and units follow CONVENTIONS.md: camera frame x right, y down, z forward, metres;
+Frames and units (the project's, as in the README): camera frame x right, y down, z forward, metres;
 pixel centres at integer coordinates; the right camera sits at +baseline along x; disparity
 d = u_L - u_R = f b / z > 0, stored as a fraction of the image width W (pixel shift d * W),
 so ``generate_image_left(right_image, disparity_left)`` rebuilds the left view. The rig is
@@ -314,7 +314,7 @@ def scene_for(seed: int, index: int, rig: StereoRig) -> Scene:
 
 def make_dataset(count: int, seed: int = TRAIN_SEED, rig: StereoRig | None = None,
                  progress: bool = False) -> dict:
-    """``count`` stereo pairs in the format of ``p1/data.npz`` (CONVENTIONS.md).
+    """``count`` stereo pairs in the format of ``p1/data.npz`` (``p1.stereo_pair``).
 
     Returns {'left_image': (N, 3, H, W), 'right_image': (N, 3, H, W), 'disparities':
     (N, 2, H, W)}, float32; disparities are fractions of W, channel 0 left, channel 1 right.

@@ -48,3 +48,12 @@ def test_import_p4_loads_neither_torch_nor_matplotlib():
     result = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True,
                             text=True, check=True)
     assert result.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("module", ["p1.pipeline", "p1.depth_pipeline", "p2", "p3", "p4"])
+def test_missing_inputs_is_annotated_as_what_it_returns(module):
+    import importlib
+    import typing
+
+    hints = typing.get_type_hints(importlib.import_module(module).missing_inputs)
+    assert hints["return"] == list[tuple[Path, str]]

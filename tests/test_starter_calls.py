@@ -1,5 +1,5 @@
-"""The course's starter scripts and notebooks, replayed call by call (CONVENTIONS, "Public
-interface" and "Simulation"), and ``pset4 data`` writing the course's own Q2E and Q3D files.
+"""The course's starter scripts and notebooks, replayed call by call (their public
+interface and simulation recipe), and ``pset4 data`` writing the course's own Q2E and Q3D files.
 
 The references here are written out independently: a plain loop of the starter's recipe
 with ``np.random.seed`` and ``np.random.multivariate_normal`` and its own projection
