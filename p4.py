@@ -600,7 +600,7 @@ def checked_checkpoint(fast: bool = False) -> dict:
 
     for path, command in missing_inputs(fast):
         raise MissingInputError("is missing", path=path, command=command)
-    for name in ("B", "D"):
+    for name in TRAJECTORIES:
         load_trajectory_inputs(name)
     layout = dataset_layout(data_dir())
     load_array(layout["test"][1], (len(layout["test"][0]), 3), command="pset4 data",

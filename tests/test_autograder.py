@@ -26,10 +26,15 @@ def test_zip_content_is_exactly_the_code_the_problems_import(tmp_path):
 
 
 STARTER_CALLS = """
-import importlib, pathlib, sys, warnings
+import importlib, importlib.util, pathlib, sys, warnings
 import numpy as np
 root = pathlib.Path(sys.argv[1]).resolve()
 sys.path.insert(0, str(root))
+# The project's editable install maps its packages to the repository through a finder on
+# sys.meta_path, which -I keeps: without it only the archive and site-packages remain.
+sys.meta_path[:] = [f for f in sys.meta_path
+                    if not getattr(f, "__module__", "").startswith("__editable__")]
+assert importlib.util.find_spec("ball") is None and importlib.util.find_spec("pset4") is None
 for name in ["p1.problems", "p2", "p3", "p4", "common"]:
     module = importlib.import_module(name)
     assert root in pathlib.Path(module.__file__).resolve().parents, module.__file__
@@ -53,6 +58,7 @@ with warnings.catch_warnings(record=True):  # no detector trained here: the defa
     kf = Q4_solution().KF(rng.normal(size=(30, 3)) + [0, 0, 5], np.r_[0, 0, 5, 0, 0, 0],
                           np.eye(6), True)
 assert kf[0].shape == (31, 6) and np.all(np.isfinite(kf[0]))
+assert not [m for m in ("ball", "pset4") if m in sys.modules]
 import torch
 disparity = torch.zeros(1, 1, 4, 5)
 image = torch.rand(1, 3, 4, 5)
