@@ -1,6 +1,6 @@
 """Problem 1: stereo flip augmentation, the disparity sampler and view synthesis (Monodepth).
 
-Conventions (``shared/CONVENTIONS.md``): images are (B, C, H, W) tensors, pixel centres
+Conventions: images are (B, C, H, W) tensors, pixel centres
 at integer columns x = 0 .. W-1; a disparity is a fraction of the image width W, so it
 shifts by ``disp * W`` pixels, and disparities are >= 0 with d = x_left - x_right.
 A left pixel x therefore sees the same scene point as the right pixel x - d W:
