@@ -35,7 +35,7 @@ def outlier_code() -> str:
     import p4
     from common import kalman
 
-    parts = (p4.calibrate_gate, p4.Q4_solution.filter, kalman.update)
+    parts = (p4.measurements_for_filter, p4.calibrate_gate, p4.Q4_solution.filter, kalman.update)
     return "\n\n".join(textwrap.dedent(inspect.getsource(part)).rstrip() for part in parts)
 
 

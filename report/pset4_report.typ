@@ -450,8 +450,10 @@ m, where the filter only predicts (its own predicted standard deviation there is
 visible frames reaches #num(p4.D_bound_exact_detections_rmse) m, and ours is
 #num(p4.D_with_rejection_to_bound_ratio, d: 2) times that bound.
 
-#fig("4d_with_rejection", caption: [4d: the same with `remove_outliers=True`; rejected detections marked ×.])
+#fig("4d_with_rejection", caption: [4d: the same with `remove_outliers=True`: the estimate on the
+  frames where no ball is seen is marked; those frames' detections lie far outside the axes.])
 
-The code (`p4.py` and the shared loop `common/kalman.py`):
+The code (`p4.py`: visibility to missing rows, the gate's calibration, the filter call; and
+the update of the shared loop `common/kalman.py`):
 
 #text(size: 7.5pt, raw(sys.inputs.at("outlier_code", default: "(built by pset4 report)"), lang: "python", block: true))
