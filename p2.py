@@ -151,15 +151,15 @@ def load_data(state_path=None, measurement_path=None):
     default_states, default_measurements = data_paths()
     state_path = state_path or default_states
     measurement_path = measurement_path or default_measurements
-    states = load_array(state_path, (None, 6), command="pset4 data --force",
+    states = load_array(state_path, (None, 6), command="pset4 data --force --only p2",
                         what="Q2E state file")
-    measurements = load_array(measurement_path, (len(states), 2), command="pset4 data --force",
-                              what="Q2E measurement file")
+    measurements = load_array(measurement_path, (len(states), 2),
+                              command="pset4 data --force --only p2", what="Q2E measurement file")
     if len(states) == 0:
         from pset4.errors import BadInputError
 
         raise BadInputError("expected at least one row (t = 1..N), got 0", path=state_path,
-                            command="pset4 data --force")
+                            command="pset4 data --force --only p2")
     return states, measurements
 
 

@@ -188,7 +188,7 @@ def load_data(directory=None) -> tuple[np.ndarray, np.ndarray]:
     from pset4.io import load_array
 
     paths = (_data_dir(directory) / STATE_FILE, _data_dir(directory) / MEASUREMENT_FILE)
-    command = "pset4 data --force"
+    command = "pset4 data --force --only p3"
     states = load_array(paths[0], (None, 6), command=command, what="Q3D state file")
     measurements = load_array(paths[1], (len(states), 3), command=command,
                               what="Q3D measurement file")

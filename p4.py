@@ -450,7 +450,7 @@ def write_detections(model, force: bool = False) -> dict:
 
 def validate_training_inputs(fast: bool = False) -> None:
     """Check what ``train`` needs before it trains (minutes): the outputs can be written
-    (``UnwritableError``), the Q4A positions files are (N, 3) and finite and every image
+    (``UnwritableError``), every positions file (Q4A, Q4B, Q4D) is (N, 3) and finite and every image
     of Q4A, Q4B and Q4D exists (``MissingInputError`` / ``BadInputError``, naming
     ``pset4 data``). ``pset4 train`` calls it first."""
     from ball.render import dataset_layout
@@ -459,9 +459,9 @@ def validate_training_inputs(fast: bool = False) -> None:
 
     check_writable(train_outputs(fast))
     layout = dataset_layout(data_dir())
-    for name in ("train", "test"):
+    for name in ("train", "test", *TRAJECTORIES):  # every positions file train reads
         paths, positions_path, _ = layout[name]
-        load_array(positions_path, (len(paths), 3), command="pset4 data",
+        load_array(positions_path, (len(paths), 3), command="pset4 data --force --only p4",
                    what=f"{name} positions")
     for name, (paths, _, _) in layout.items():
         missing = next((p for p in paths if not p.exists()), None)
@@ -565,18 +565,20 @@ def load_trajectory_inputs(name: str):
     from pset4.io import load_array
 
     positions_path = dataset_layout(data_dir())[name][1]
-    truth = load_array(positions_path, (TRAJECTORY_FRAMES, 3), command="pset4 data",
+    truth = load_array(positions_path, (TRAJECTORY_FRAMES, 3),
+                       command="pset4 data --force --only p4",
                        what="ground-truth positions")
     detections = load_array(prediction_path(name), (TRAJECTORY_FRAMES, 3),
-                            command="pset4 train", allow_nan_rows=True, what="detections")
+                            command="pset4 train --force", allow_nan_rows=True,
+                            what="detections")
     visible = None
     if visibility_path(name).exists():
         visible = load_array(visibility_path(name), (TRAJECTORY_FRAMES,),
-                             command="pset4 train", what="visibility")
+                             command="pset4 train --force", what="visibility")
         if visible.min() < 0 or visible.max() > 1:
             raise BadInputError(f"expected probabilities in [0, 1], got values in "
                                 f"[{visible.min():.3g}, {visible.max():.3g}]",
-                                path=visibility_path(name), command="pset4 train")
+                                path=visibility_path(name), command="pset4 train --force")
     return truth, detections, visible
 
 

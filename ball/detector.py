@@ -100,11 +100,11 @@ def load_small_images(paths, cache: Path | None = None, size=DETECTOR_SIZE,
             image = read_png(path)
         except OSError as error:
             raise BadInputError(f"not a readable image ({error})", path=path,
-                                command="pset4 data --force") from None
+                                command="pset4 data --force --only p4") from None
         if image.shape != (HEIGHT, WIDTH, 3):
             raise BadInputError(f"expected a {WIDTH} x {HEIGHT} RGB image "
                                 f"(shape ({HEIGHT}, {WIDTH}, 3)), got shape {image.shape}",
-                                path=path, command="pset4 data --force")
+                                path=path, command="pset4 data --force --only p4")
         out[i] = downsample(image, size)
     return out
 

@@ -87,7 +87,7 @@ def read_noise_file(path: Path) -> dict | None:
 
 
 def _parse_noise(path: Path) -> dict:
-    value = load_json(path, command="pset4 train", what="observation noise file")
+    value = load_json(path, command="pset4 train --force", what="observation noise file")
     diagonal = value.get("R_diagonal_m2")
     try:
         diagonal = np.asarray(diagonal, dtype=float)
@@ -95,7 +95,8 @@ def _parse_noise(path: Path) -> dict:
         diagonal = np.array([np.nan])
     if diagonal.shape != (3,) or not np.all(np.isfinite(diagonal)) or not np.all(diagonal > 0):
         raise BadInputError(f"R_diagonal_m2: expected 3 finite positive variances (m²), got "
-                            f"{value.get('R_diagonal_m2')!r}", path=path, command="pset4 train")
+                            f"{value.get('R_diagonal_m2')!r}", path=path,
+                            command="pset4 train --force")
     gate_info = value.get("gate")
     gate = None
     if gate_info is not None:
@@ -103,11 +104,11 @@ def _parse_noise(path: Path) -> dict:
         if (isinstance(nis, bool) or not isinstance(nis, (int, float))
                 or not np.isfinite(nis) or nis < 1):
             raise BadInputError(f"gate.nis: expected a finite NIS threshold >= 1, got {nis!r}",
-                                path=path, command="pset4 train")
+                                path=path, command="pset4 train --force")
         gate = float(nis)
     model = value.get("model", "")
     if not isinstance(model, str):
         raise BadInputError(f"model: expected a checkpoint name, got {model!r}", path=path,
-                            command="pset4 train")
+                            command="pset4 train --force")
     return {"R": np.diag(diagonal), "gate": gate, "gate_info": gate_info, "model": model,
             "raw": value}

@@ -564,6 +564,15 @@ def blank_mask_path(data_dir: Path = DATA_DIR) -> Path:
     return Path(data_dir) / "Q4D_data" / "Q4D_blank.npy"
 
 
+def _same_array(first: Path, second: Path) -> bool:
+    """Whether two .npy files hold equal arrays (False when either cannot be read)."""
+    try:
+        return bool(np.array_equal(np.load(first, allow_pickle=False),
+                                   np.load(second, allow_pickle=False)))
+    except (OSError, ValueError, EOFError):
+        return False
+
+
 def migrate_old_layout(data_dir: Path = DATA_DIR) -> list[str]:
     """Move an old-layout data folder to the course's layout, without re-rendering.
 
@@ -584,10 +593,10 @@ def migrate_old_layout(data_dir: Path = DATA_DIR) -> list[str]:
             target.parent.mkdir(parents=True, exist_ok=True)
             os.replace(source, target)
             done.append(f"moved {source} -> {target} (the course's layout)")
-        elif np.array_equal(np.load(source), np.load(target)):
+        elif _same_array(source, target):
             source.unlink()
             done.append(f"removed {source} (a copy of {target})")
-        else:
+        else:  # different, or one of them unreadable: keep both, the user decides
             done.append(f"left {source}: it differs from {target}, which is used")
     for name, source in old["caches"].items():
         if not source.exists():
@@ -744,7 +753,7 @@ def _not_ours(name: str, folder: Path, what: str, path: Path, count: int, missin
     return error(f"{count} {what} image(s) of {name} ({folder}); this data set was not made by "
                  "this version of `pset4 data` (its positions differ), so they are not "
                  "re-rendered alone: restore them, or re-render every data set, replacing "
-                 "these files", path=path, command="pset4 data --force")
+                 "these files", path=path, command="pset4 data --force --only p4")
 
 
 def _images_are_ours(paths, positions, blank) -> bool:
@@ -805,7 +814,7 @@ def generate_datasets(force: bool = False, data_dir: Path = DATA_DIR,
                         f"positions file is missing beside images of {name} that this version of "
                         "`pset4 data` did not make, so it cannot write it: restore it, or "
                         "re-render every data set, replacing these files", path=positions_path,
-                        command="pset4 data --force")
+                        command="pset4 data --force --only p4")
             broken = [i for i, p in enumerate(paths) if p.exists() and not png_is_sound(p)]
             if not ours and missing:
                 raise _not_ours(name, folder, "missing", paths[missing[0]], len(missing), True)

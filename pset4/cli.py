@@ -330,16 +330,15 @@ HEADLINES = {
 
 
 def summary(stage: str | None = None) -> str:
-    """Where everything is, and the headline numbers of this run's metrics (of problem
-    ``stage`` alone when given: "p1" .. "p4")."""
+    """Where everything this run made is (what exists), and the headline numbers of its
+    metrics (of problem ``stage`` alone when given: "p1" .. "p4")."""
     from pset4.io import load_metrics
     from pset4.paths import DATA_DIR, FIGURE_DIR, METRICS_PATH, OUTPUT_DIR
 
-    lines = [f"  report      {OUTPUT_DIR / 'pset4_report.pdf'}",
-             f"  autograder  {OUTPUT_DIR / 'autograder.zip'}",
-             f"  figures     {FIGURE_DIR}",
-             f"  metrics     {METRICS_PATH}",
-             f"  data        {DATA_DIR}"]
+    places = [("report", OUTPUT_DIR / "pset4_report.pdf"),
+              ("autograder", OUTPUT_DIR / "autograder.zip"), ("figures", FIGURE_DIR),
+              ("metrics", METRICS_PATH), ("data", DATA_DIR)]
+    lines = [f"  {label:11s} {path}" for label, path in places if path.exists()]
     metrics = load_metrics()
     for label, text in HEADLINES.items():
         if stage is not None and label[0] != stage[-1]:

@@ -41,6 +41,11 @@
   Monocular depth by view synthesis · EKF with one and two cameras · KF with a learned detector
 ]
 
+#if m.at("p4", default: (:)).at("fast", default: false) [
+  #block(fill: rgb("#fde2e2"), inset: 6pt, width: 100%)[*Fast configuration.* This report
+  was built from `pset4 all --fast` (the models trained briefly, fewer Monte Carlo runs): its
+  numbers are not the reference ones. Run `pset4 all` for those.]
+]
 #let pc2 = m.at("p2").prior_comparison
 #let pc3 = m.at("p3").prior_comparison
 *Data.* The course's own files, dropped into `data/`, are used unchanged. Without them the
@@ -368,8 +373,9 @@ axis. Over all #p4.test_images test images, the out-of-view ones included, the M
 meaningless, and its visibility head says so (visibility correct on
 #pct(p4.test_visibility_accuracy, d: 0) of the test images). The baseline (red-pixel
 segmentation, centroid and apparent radius, back-projected through the same fitted
-mapping) reaches #xyz(p4.baseline_test_rmse_xyz) m, an MSE
-#ratio(p4.baseline_test_mse, p4.test_mse, d: 1) times the CNN's. In the image both find the
+mapping) reaches #xyz(p4.baseline_test_rmse_xyz) m, #if p4.baseline_test_mse > p4.test_mse [an MSE
+#ratio(p4.baseline_test_mse, p4.test_mse, d: 1) times the CNN's.] else [the CNN's MSE being
+#ratio(p4.test_mse, p4.baseline_test_mse, d: 1) times the baseline's.] In the image both find the
 ball to a fraction of a pixel (RMS error in u, v: CNN
 #num(p4.detector_test_pixel_rmse_uv.at(0), d: 2), #num(p4.detector_test_pixel_rmse_uv.at(1), d: 2)
 px; baseline #num(p4.baseline_test_pixel_rmse_uv.at(0), d: 2),

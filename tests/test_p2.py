@@ -331,5 +331,5 @@ def test_python_p2_refuses_a_bad_input_before_writing(tmp_path):
     said = [line for line in result.stdout.splitlines() if "error" in line]
     assert said == [  # the same line as `pset4 figures --only p2` prints
         f"[pset4] error: {tmp_path / 'data' / 'Q2E_state.npy'}: expected shape (N, 6), got "
-        "(99, 3) (run `pset4 data --force`)"]
+        "(99, 3) (run `pset4 data --force --only p2`)"]
     assert not result.stderr and not (tmp_path / "outputs").exists()
