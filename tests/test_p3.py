@@ -268,7 +268,8 @@ def test_validate_inputs_checks_the_files_and_writes_nothing(tmp_path):
     np.save(tmp_path / "Q3D_state.npy", np.zeros((99, 6)))
     np.save(tmp_path / "Q3D_measurement.npy", np.zeros((99, 2)))
     with pytest.raises(BadInputError, match=r"Q3D_measurement.npy: expected shape \(99, 3\), "
-                                            r"got \(99, 2\) \(run `pset4 data --force --only p3`\)"):
+                                            r"got \(99, 2\) "
+                                            r"\(run `pset4 data --force --only p3`\)"):
         p3.validate_inputs(directory=tmp_path)
     np.save(tmp_path / "Q3D_measurement.npy", np.array([["a"] * 3] * 99))
     with pytest.raises(BadInputError, match="expected a real-valued"):

@@ -365,3 +365,36 @@ def test_workers_exit_when_the_renderer_is_killed(tmp_path, mode):
     for pid in survivors:  # do not leave them behind even when the test fails
         os.kill(pid, signal.SIGKILL)
     assert not survivors, f"workers {survivors} outlived their parent"
+
+
+def test_migration_keeps_an_unreadable_old_positions_file(tmp_path):
+    """A truncated old-layout positions file beside a good new one: no traceback, both kept."""
+    from ball.render import migrate_old_layout
+
+    good = np.zeros((100, 3))
+    new = tmp_path / "Q4A_data" / "testing_set" / "Q4A_positions_test.npy"
+    new.parent.mkdir(parents=True)
+    np.save(new, good)
+    old = tmp_path / "Q4A_data" / "Q4A_positions_test.npy"
+    np.save(old, good)
+    old.write_bytes(old.read_bytes()[:60])  # truncated: np.load raises
+    migrate_old_layout(tmp_path)
+    assert old.exists() and np.array_equal(np.load(new), good)
+
+
+def test_train_checks_every_positions_file_before_writing(tmp_path, monkeypatch):
+    """A truncated Q4D positions file stops `pset4 train` before it trains or writes."""
+    import p4
+    from ball.render import dataset_layout
+    from pset4 import paths
+    from pset4.errors import BadInputError
+
+    monkeypatch.setattr(paths, "DATA_DIR", tmp_path)
+    for images, positions, _ in dataset_layout(tmp_path).values():
+        positions.parent.mkdir(parents=True, exist_ok=True)
+        np.save(positions, np.zeros((len(images), 3)))
+    broken = dataset_layout(tmp_path)["D"][1]
+    broken.write_bytes(broken.read_bytes()[:60])
+    with pytest.raises(BadInputError, match="Q4D_positions_gt.npy"):
+        p4.validate_training_inputs(fast=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["Q4A_data", "Q4B_data", "Q4D_data"]
