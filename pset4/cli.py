@@ -184,6 +184,12 @@ def cmd_train(args) -> None:
         update_metrics(name, train(force=args.force, fast=args.fast))
 
 
+def configuration(fast: bool) -> str:
+    """The name stored with every stage's figure metrics: "fast" or "full" (the report
+    refuses to mix them)."""
+    return "fast" if fast else "full"
+
+
 def cmd_figures(args) -> None:
     from pset4.io import update_metrics
 
@@ -198,7 +204,7 @@ def cmd_figures(args) -> None:
     _raise_all("pset4 figures", problems)
     for name, make in _stage_functions("make_figures", args.only):
         _say(f"figures and metrics: {name}")
-        update_metrics(name, make(fast=args.fast))
+        update_metrics(name, make(fast=args.fast) | {"configuration": configuration(args.fast)})
     _say(f"figures in {paths.FIGURE_DIR}, metrics in {paths.METRICS_PATH}")
 
 

@@ -41,7 +41,10 @@ def print_metrics(metrics: dict, digits: int = 4) -> None:
 
 
 def record(section: str, metrics: dict) -> dict:
-    """Store ``metrics`` under ``section`` of outputs/metrics.json (as ``pset4`` does); return them.
-    """
-    update_metrics(section, metrics)
+    """Store ``metrics`` under ``section`` of outputs/metrics.json (as ``pset4`` does, with the
+    configuration of ``PSET4_FAST``); return them."""
+    from pset4.cli import configuration
+    from pset4.paths import fast_mode
+
+    update_metrics(section, metrics | {"configuration": configuration(fast_mode())})
     return metrics

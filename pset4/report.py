@@ -48,7 +48,7 @@ def check_inputs(template: Path = TEMPLATE) -> None:
     of an earlier version), and ``MissingInputError`` for a template that is gone.
     """
     from pset4 import paths
-    from pset4.errors import MissingInputError
+    from pset4.errors import BadInputError, MissingInputError
 
     if not Path(template).exists():
         raise MissingInputError("report template is missing (restore it from the repository)",
@@ -70,6 +70,12 @@ def check_inputs(template: Path = TEMPLATE) -> None:
         missing += [f"{figure_dir / name}.png (run `pset4 figures`)" for name in figures]
     if missing:
         raise MissingInputError("the report needs: " + "; ".join(missing))
+    made = {section: metrics[section].get("configuration") for section in SECTIONS}
+    if len(set(made.values()) - {None}) > 1:
+        listing = ", ".join(f"{section} {value}" for section, value in made.items() if value)
+        raise BadInputError(f"expected the metrics of one configuration, got a mix ({listing}); "
+                            "rerun every stage in one", path=paths.METRICS_PATH,
+                            command="pset4 figures [--fast]")
     for name in names:
         check_png(figure_dir / f"{name}.png", command="pset4 figures")
 

@@ -41,7 +41,7 @@
   Monocular depth by view synthesis · EKF with one and two cameras · KF with a learned detector
 ]
 
-#if m.at("p4", default: (:)).at("fast", default: false) [
+#if m.values().any(s => type(s) == dictionary and s.at("configuration", default: "") == "fast") [
   #block(fill: rgb("#fde2e2"), inset: 6pt, width: 100%)[*Fast configuration.* This report
   was built from `pset4 all --fast` (the models trained briefly, fewer Monte Carlo runs): its
   numbers are not the reference ones. Run `pset4 all` for those.]

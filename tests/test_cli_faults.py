@@ -585,3 +585,26 @@ def test_user_errors_and_bugs_are_told_apart():
     assert user_error_text(ValueError("shapes (3,) and (2,) not aligned")) is None
     assert user_error_text(OSError(errno.EACCES, "Permission denied")) is None
     assert user_error_text(KeyError("p4")) is None
+
+
+def test_report_refuses_metrics_of_mixed_configurations(tmp_path, monkeypatch):
+    """`pset4 figures --only p2` after a fast run leaves p2 full and p3 fast: no silent mix."""
+    import json
+
+    from pset4 import paths, report
+    from pset4.errors import BadInputError
+
+    monkeypatch.setattr(paths, "METRICS_PATH", tmp_path / "metrics.json")
+    monkeypatch.setattr(paths, "FIGURE_DIR", tmp_path / "figures")
+    sections = {name: {"configuration": "fast"} for name in report.SECTIONS}
+    sections["p2"]["configuration"] = "full"
+    (tmp_path / "metrics.json").write_text(json.dumps(sections))
+    (tmp_path / "figures").mkdir()
+    for name in report.figures_in_template():
+        (tmp_path / "figures" / f"{name}.png").write_bytes(b"")
+    with pytest.raises(BadInputError, match=r"a mix \(p1 fast, p1_depth fast, p2 full"):
+        report.check_inputs()
+    sections["p2"]["configuration"] = "fast"
+    (tmp_path / "metrics.json").write_text(json.dumps(sections))
+    with pytest.raises(BadInputError, match="PNG"):  # past the configuration check
+        report.check_inputs()
