@@ -190,6 +190,12 @@ def profile(fast: bool = False, threads: int = 1, repeats: int = 5):
 
 
 if __name__ == "__main__":
-    import sys
+    import argparse
 
-    print(profile()[0] if "--profile" in sys.argv[1:] else run()[0])
+    parser = argparse.ArgumentParser(description="bilinear_sampler against a bare grid_sample "
+                                     "at (8, 3, 256, 512): ratios measured side by side")
+    parser.add_argument("--profile", action="store_true",
+                        help="per-op CPU time of both at one thread instead of the ratios")
+    parser.add_argument("--fast", action="store_true", help="a small, quick configuration")
+    args = parser.parse_args()
+    print(profile(fast=args.fast)[0] if args.profile else run(fast=args.fast)[0])
