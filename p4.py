@@ -37,7 +37,6 @@ images with the predictions.
 from __future__ import annotations
 
 import os
-import tempfile
 import time
 import warnings
 from dataclasses import asdict
@@ -266,23 +265,17 @@ def train_outputs(fast: bool = False) -> list[Path]:
 
 
 def check_writable(paths) -> None:
-    """Raise ``UnwritableError`` unless a file can be created beside each of ``paths``
-    (and none of them is a folder); creates missing parent folders."""
+    """Raise ``UnwritableError`` unless each file of ``paths`` can be written: none of them
+    is a folder, and their folders take a file (``pset4.io.check_writable``)."""
     from pset4.errors import UnwritableError
+    from pset4.io import check_writable as check_folder
 
-    for path in paths:
-        path = Path(path)
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            if path.is_dir():
-                raise IsADirectoryError(f"{path} is a folder")
-            fd, probe = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".probe")
-            os.close(fd)
-            os.unlink(probe)
-        except OSError as error:
-            raise UnwritableError(f"cannot write here ({error.strerror or error}); pset4 train "
-                                  "writes the detector and its detections into this folder",
-                                  path=path) from None
+    for path in map(Path, paths):
+        if path.is_dir():
+            raise UnwritableError("is a folder where pset4 train writes a file: move it away",
+                                  path=path, command="pset4 train")
+    for folder in dict.fromkeys(Path(path).parent for path in paths):
+        check_folder(folder, command="pset4 train")
 
 
 def _checkpoint_matches(path: Path, config: DetectorConfig) -> bool:

@@ -49,7 +49,7 @@ import torch
 from scipy import ndimage
 from torch import nn
 
-from ball.render import DETECTOR_SIZE, dataset_layout, downsample, read_png
+from ball.render import DETECTOR_SIZE, dataset_layout, downsample, read_checked, valid_cache
 from common.camera import HEIGHT, WIDTH, PinholeCamera, fit_pinhole, robust_line
 from common.checks import check_shape
 from common.progress import progress_bar
@@ -83,29 +83,13 @@ def load_small_images(paths, cache: Path | None = None, size=DETECTOR_SIZE,
     if missing:
         raise MissingInputError(f"{len(missing)} image(s) missing, first {missing[0].name}",
                                 path=missing[0].parent, command="pset4 data")
-    if cache is not None and Path(cache).exists():
-        newest = max(p.stat().st_mtime for p in paths)
-        if Path(cache).stat().st_mtime >= newest:
-            try:
-                small = np.load(cache, mmap_mode="r", allow_pickle=False)
-            except (OSError, ValueError, EOFError):
-                small = None
-            if (small is not None and small.dtype == np.uint8
-                    and small.shape == (len(paths), size[1], size[0], 3)):
-                return np.asarray(small)
+    small = None if cache is None else valid_cache(paths, cache, size)
+    if small is not None:
+        return np.asarray(small)
     out = np.empty((len(paths), size[1], size[0], 3), dtype=np.uint8)
     for i, path in enumerate(progress_bar(paths, desc=f"reading {paths[0].parent.name}",
                                           unit="img", enabled=progress)):
-        try:
-            image = read_png(path)
-        except OSError as error:
-            raise BadInputError(f"not a readable image ({error})", path=path,
-                                command="pset4 data --force --only p4") from None
-        if image.shape != (HEIGHT, WIDTH, 3):
-            raise BadInputError(f"expected a {WIDTH} x {HEIGHT} RGB image "
-                                f"(shape ({HEIGHT}, {WIDTH}, 3)), got shape {image.shape}",
-                                path=path, command="pset4 data --force --only p4")
-        out[i] = downsample(image, size)
+        out[i] = downsample(read_checked(path), size)
     return out
 
 

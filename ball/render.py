@@ -614,7 +614,7 @@ def migrate_old_layout(data_dir: Path = DATA_DIR) -> list[str]:
     return done
 
 
-def _valid_cache(paths, cache: Path, size=DETECTOR_SIZE) -> np.ndarray | None:
+def valid_cache(paths, cache: Path, size=DETECTOR_SIZE) -> np.ndarray | None:
     """The cache's images (N, h, w, 3) uint8 when it exists, holds one copy per image in
     ``paths`` and is no older than any of them; else None."""
     try:
@@ -632,18 +632,20 @@ def _valid_cache(paths, cache: Path, size=DETECTOR_SIZE) -> np.ndarray | None:
     return small
 
 
-def _read_checked(path: Path) -> np.ndarray:
-    """``read_png`` turning a missing or unreadable file into a user error naming ``pset4 data``."""
+def read_checked(path: Path) -> np.ndarray:
+    """``read_png`` of a 640 x 480 RGB image; a missing file is a ``MissingInputError``
+    naming ``pset4 data``, an unreadable or wrong-sized one a ``BadInputError`` naming
+    ``pset4 data --force --only p4``."""
     if not Path(path).exists():
         raise MissingInputError("image is missing", path=path, command="pset4 data")
     try:
         image = read_png(path)
     except Exception as error:  # PIL: OSError, SyntaxError, ValueError, ...
         raise BadInputError(f"not a readable PNG ({error})", path=path,
-                            command="pset4 data") from None
+                            command="pset4 data --force --only p4") from None
     if image.shape != (HEIGHT, WIDTH, 3):
         raise BadInputError(f"expected a {WIDTH} x {HEIGHT} RGB image, got shape {image.shape}",
-                            path=path, command="pset4 data")
+                            path=path, command="pset4 data --force --only p4")
     return image
 
 
@@ -661,12 +663,12 @@ def blank_frames(data_dir: Path = DATA_DIR) -> np.ndarray:
     if missing:
         raise MissingInputError(f"{len(missing)} of the {len(paths)} Q4D images are missing",
                                 path=missing[0], command="pset4 data")
-    small = _valid_cache(paths, cache)
+    small = valid_cache(paths, cache)
     candidates = (range(len(paths)) if small is None
                   else np.flatnonzero((np.asarray(small) == 255).all(axis=(1, 2, 3))))
     blank = np.zeros(len(paths), dtype=bool)
     for i in candidates:
-        blank[i] = is_blank(_read_checked(paths[i]))
+        blank[i] = is_blank(read_checked(paths[i]))
     return blank
 
 
@@ -833,8 +835,8 @@ def generate_datasets(force: bool = False, data_dir: Path = DATA_DIR,
                  None if sources[i] is None else str(sources[i])) for i in todo]
         rendered = dict(zip(todo, _run_jobs(jobs, f"rendering {folder.name} ({name})", workers)
                             if jobs else []))
-        if rendered or _valid_cache(paths, cache) is None:
-            small = np.stack([rendered[i] if i in rendered else downsample(_read_checked(p))
+        if rendered or valid_cache(paths, cache) is None:
+            small = np.stack([rendered[i] if i in rendered else downsample(read_checked(p))
                               for i, p in enumerate(paths)])
             save_npy(cache_path(_folders(data_dir)[name][0], name), small, force=True)
         course_positions = _folders(data_dir)[name][1] / POSITIONS_NAMES[name]

@@ -251,7 +251,7 @@ def validate_inputs(fast: bool = False) -> None:
     import json
 
     from p1.depth_seed_study import STUDY_PATH
-    from pset4.errors import UserErrors
+    from pset4.errors import raise_all
 
     problems = []
     rigs = {}
@@ -275,10 +275,7 @@ def validate_inputs(fast: bool = False) -> None:
                                           path=STUDY_PATH, command=STUDY_COMMAND))
         except UserError as error:
             problems.append(error)
-    if len(problems) == 1:
-        raise problems[0]
-    if problems:
-        raise UserErrors("the problem-1e inputs are unusable", problems)
+    raise_all("the problem-1e inputs are unusable", problems)
 
 
 def make_figures(fast: bool) -> dict:

@@ -79,13 +79,10 @@ def _p1_writes(args) -> list:
 
 def _raise_all(command: str, problems: list) -> None:
     """Raise the one problem, or a ``UserErrors`` of all of them; nothing if none."""
-    from pset4.errors import UserErrors
+    from pset4.errors import raise_all
 
     unique = list({str(p): p for p in problems}.values())
-    if len(unique) == 1:
-        raise unique[0]
-    if unique:
-        raise UserErrors(f"{command} cannot start, {len(unique)} problems", unique)
+    raise_all(f"{command} cannot start, {len(unique)} problems", unique)
 
 
 def preflight_problems(writes=(), metrics: bool = True) -> list:

@@ -42,6 +42,16 @@ class BadEnvironmentError(UserError, ValueError):
     ``PSET4_FAST``) set to a value that cannot be used; the message says which values can."""
 
 
+def raise_all(summary: str, problems) -> None:
+    """Raise the one problem of ``problems``, or a :class:`UserErrors` of all of them
+    (``summary`` first); nothing when there is none."""
+    problems = list(problems)
+    if len(problems) == 1:
+        raise problems[0]
+    if problems:
+        raise UserErrors(summary, problems)
+
+
 class UserErrors(UserError):
     """Several user errors found together (every input is checked before one is reported).
 

@@ -74,7 +74,7 @@ def check_environment(environ=None) -> None:
     """Check ``PSET4_ROOT``, ``PSET4_FAST`` and ``PSET4_THREADS`` of ``environ`` (default
     ``os.environ``) together; raise one ``UserErrors`` listing every bad value."""
     from pset4.device import threads_value
-    from pset4.errors import UserError, UserErrors
+    from pset4.errors import UserError, raise_all
 
     environ = os.environ if environ is None else environ
     problems = []
@@ -84,10 +84,7 @@ def check_environment(environ=None) -> None:
             check(environ.get(name))
         except UserError as error:
             problems.append(error)
-    if len(problems) == 1:
-        raise problems[0]
-    if problems:
-        raise UserErrors("bad environment values", problems)
+    raise_all("bad environment values", problems)
 
 
 #: Where data/ and outputs/ live: the repository, unless ``PSET4_ROOT`` names another folder.

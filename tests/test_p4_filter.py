@@ -30,6 +30,14 @@ class FixedR(p4.Q4_solution):
         return GATE_TEST
 
 
+@pytest.fixture
+def known_noise(monkeypatch):
+    """Q4_solution with the tests' R and gate instead of a trained detector's files."""
+    monkeypatch.setattr(p4.Q4_solution, "observation_noise_covariance",
+                        staticmethod(lambda: R_TEST.copy()))
+    monkeypatch.setattr(p4.Q4_solution, "outlier_gate", staticmethod(lambda: GATE_TEST))
+
+
 def simulate(rng, runs, steps):
     x0 = process.sample_initial_states(rng, runs)
     return process.simulate(FixedR(), rng, steps + 1, x0, batch=(runs,))
@@ -117,10 +125,7 @@ def test_default_r_with_a_warning_when_no_detector(monkeypatch, tmp_path):
     assert np.array_equal(R, p4.DEFAULT_R)
 
 
-def test_tracking_metrics_score_the_rejection_against_blank_frames(monkeypatch):
-    monkeypatch.setattr(p4.Q4_solution, "observation_noise_covariance",
-                        staticmethod(lambda: R_TEST.copy()))
-    monkeypatch.setattr(p4.Q4_solution, "outlier_gate", staticmethod(lambda: GATE_TEST))
+def test_tracking_metrics_score_the_rejection_against_blank_frames(known_noise):
     rng = np.random.default_rng(5)
     states, z = process.simulate(FixedR(), rng, 400, process.INITIAL_MEAN)
     truth = states[:, :3]
@@ -199,10 +204,7 @@ def test_frames_without_a_ball_become_missing_measurements():
     assert np.array_equal(p4.measurements_for_filter(detections, None, True), detections)
 
 
-def test_visibility_and_gate_together_find_the_blank_frames(monkeypatch):
-    monkeypatch.setattr(p4.Q4_solution, "observation_noise_covariance",
-                        staticmethod(lambda: R_TEST.copy()))
-    monkeypatch.setattr(p4.Q4_solution, "outlier_gate", staticmethod(lambda: GATE_TEST))
+def test_visibility_and_gate_together_find_the_blank_frames(known_noise):
     rng = np.random.default_rng(11)
     states, z = process.simulate(FixedR(), rng, 400, process.INITIAL_MEAN)
     truth = states[:, :3]
@@ -403,9 +405,7 @@ class _Hook:
         return (pytest.fail, ("the planted checkpoint ran",))
 
 
-def test_occlusion_bound_is_filterpy_fed_exact_positions(monkeypatch):
-    monkeypatch.setattr(p4.Q4_solution, "observation_noise_covariance",
-                        staticmethod(lambda: R_TEST.copy()))
+def test_occlusion_bound_is_filterpy_fed_exact_positions(known_noise):
     rng = np.random.default_rng(12)
     states, _ = process.simulate(FixedR(), rng, 120, process.INITIAL_MEAN)
     truth = states[:, :3]
