@@ -15,15 +15,21 @@ def as_real_array(name: str, array) -> np.ndarray:
 
     Integers and floats of any width are real numbers; booleans, complex numbers (numpy
     would drop their imaginary part with a mere warning), strings and other objects are not.
+    A masked entry of a ``numpy.ma.MaskedArray`` becomes NaN, the project's "no value": a
+    wholly masked row of observations is a missing measurement (the filters predict only),
+    and every other boundary treats it as it treats any NaN (most refuse it). Without this,
+    ``np.asarray`` would drop the mask and the masked values would be used.
     """
     if type(array) is np.ndarray and array.dtype == np.float64:
         return array  # the common case, checked cheaply
     try:
         arr = np.asarray(array)
-    except (TypeError, ValueError) as error:
+    except (TypeError, ValueError, RuntimeError) as error:  # RuntimeError: a grad tensor
         raise ValueError(f"{name}: expected an array of real numbers, got "
                          f"{type(array).__name__} ({error})") from None
     if arr.dtype.kind in "fiu":
+        if isinstance(array, np.ma.MaskedArray):
+            return np.ma.filled(array.astype(np.float64), np.nan)
         return arr.astype(np.float64, copy=False)
     kind = {"b": "booleans", "c": "complex numbers"}.get(arr.dtype.kind, f"dtype {arr.dtype}")
     raise ValueError(f"{name}: expected an array of real numbers, got "

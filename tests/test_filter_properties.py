@@ -330,6 +330,82 @@ def test_observations_that_are_not_numbers_are_refused():
         Q2().EKF(np.array([["a", "b"]] * 4))
 
 
+def filterpy_reference_with_gaps(model, observations, cov0, missing):
+    """filterpy's EKF that only predicts at the steps flagged in ``missing``."""
+    ekf = ExtendedKalmanFilter(dim_x=6, dim_z=observations.shape[1])
+    ekf.x, ekf.P = X0.copy(), cov0.copy()
+    ekf.F, ekf.Q = model.system_matrix(), model.process_noise_covariance()
+    ekf.R = model.observation_noise_covariance()
+    means = []
+    for z, gap in zip(observations, missing):
+        ekf.predict()
+        if not gap:
+            ekf.update(z, model.observation_state_jacobian, model.observation)
+        means.append(ekf.x.copy())
+    return np.array(means)
+
+
+@pytest.mark.parametrize("model", [Q2, Q3])
+def test_masked_rows_of_a_masked_array_are_missing_measurements(model):
+    _, observations = model(np.random.default_rng(4)).simulation(25)
+    z = observations[1:].copy()
+    missing = np.zeros(len(z), bool)
+    missing[[3, 10, 11, 20]] = True
+    z[missing] = z[missing] + 400.0  # wild values under the mask: never to be used
+    masked = np.ma.masked_array(z, mask=np.repeat(missing[:, None], z.shape[1], axis=1))
+    means = model().EKF(masked)[0]
+    np.testing.assert_allclose(means, filterpy_reference_with_gaps(model, z, STARTER_P0, missing),
+                               rtol=1e-9, atol=1e-9)
+    # A masked array with nothing masked is its data.
+    np.testing.assert_allclose(model().EKF(np.ma.masked_array(z))[0],
+                               filterpy_reference(model, z, STARTER_P0)[0], rtol=1e-9, atol=1e-9)
+
+
+def test_masked_rows_are_missing_detections_of_the_q4_kf(monkeypatch):
+    from filterpy.kalman import KalmanFilter
+
+    import p4
+
+    R = np.diag([0.01, 0.02, 0.04])
+    monkeypatch.setattr(p4.Q4_solution, "observation_noise_covariance", staticmethod(lambda: R))
+    rng = np.random.default_rng(11)
+    z = X0[:3] + np.cumsum(rng.normal(0.0, 0.1, (20, 3)), axis=0)
+    missing = np.zeros(20, bool)
+    missing[[0, 7, 11]] = True
+    z[missing] = 559.0  # wild values under the mask
+    masked = np.ma.masked_array(z, mask=np.repeat(missing[:, None], 3, axis=1))
+    means = p4.Q4_solution().KF(masked, X0, STARTER_P0, False)[0]
+    kf = KalmanFilter(dim_x=6, dim_z=3)
+    kf.x, kf.P, kf.H = X0.copy(), STARTER_P0.copy(), np.eye(3, 6)
+    kf.F, kf.Q, kf.R = Q2.system_matrix(), Q2.process_noise_covariance(), R
+    for t, (row, gap) in enumerate(zip(z, missing)):
+        kf.predict()
+        if not gap:
+            kf.update(row)
+        np.testing.assert_allclose(means[t + 1], kf.x, rtol=1e-9, atol=1e-10)
+
+
+def test_a_partly_masked_row_is_refused_naming_it():
+    _, observations = Q2(np.random.default_rng(5)).simulation(6)
+    mask = np.zeros(observations[1:].shape, bool)
+    mask[2, 0] = True
+    with pytest.raises(ValueError, match=r"observations: expected finite values or a whole row "
+                                         r"of NaN \(missing\), got \[ *nan .*\] at index \(2,\)"):
+        Q2().EKF(np.ma.masked_array(observations[1:], mask=mask))
+
+
+def test_a_tensor_that_requires_grad_gets_an_error_naming_the_argument():
+    import torch
+
+    x = torch.tensor(X0, requires_grad=True)
+    with pytest.raises(ValueError, match=r"^x: expected an array of real numbers, got Tensor "
+                                         r"\(.*requires grad"):
+        Q2.observation(x)
+    _, observations = Q2(np.random.default_rng(6)).simulation(4)
+    with pytest.raises(ValueError, match=r"^observations: expected an array of real numbers"):
+        Q2().EKF(torch.tensor(observations[1:], requires_grad=True))
+
+
 # --------------------------------------------------------------------------- divergence
 
 
