@@ -32,11 +32,17 @@ class Q2_solution:
         """``rng`` of :meth:`simulation`: None (the default) draws from numpy's global
         generator, as the course's starter does after ``np.random.seed``; a
         ``numpy.random.Generator`` or ``RandomState`` is used as given; an int seeds a
-        new ``numpy.random.default_rng``."""
+        new ``numpy.random.default_rng`` (a ``SeedSequence`` or ``BitGenerator`` too).
+        Anything else (a bool, a negative or non-integer number, a string, a
+        ``torch.Generator``) raises ``ValueError`` naming ``rng``."""
         if rng is None or isinstance(rng, (np.random.Generator, np.random.RandomState)):
             self.rng = rng
-        else:
+        elif (isinstance(rng, (np.random.SeedSequence, np.random.BitGenerator))
+              or (isinstance(rng, (int, np.integer)) and not isinstance(rng, bool) and rng >= 0)):
             self.rng = np.random.default_rng(rng)
+        else:
+            raise ValueError(f"rng: expected None, a numpy Generator or RandomState, or a seed "
+                             f"(an int >= 0), got {type(rng).__name__} {rng!r}")
 
     #: A (6, 6) = [[I3, dt I3], [0, 0.8 I3]], dt = 0.1 s.
     system_matrix = staticmethod(process.system_matrix)

@@ -135,6 +135,32 @@ def test_simulation_refuses_a_bad_number_of_steps(T):
         Q2(0).simulation(T)
 
 
+@pytest.mark.parametrize("model", [Q2, Q3])
+@pytest.mark.parametrize("rng", [True, False, "abc", 1.5, -1, np.float64(3.0), [1, 2]])
+def test_a_bad_rng_is_refused_naming_rng(model, rng):
+    with pytest.raises(ValueError, match=r"^rng: expected None, a numpy Generator or "
+                                         r"RandomState, or a seed \(an int >= 0\), got "):
+        model(rng)
+
+
+def test_a_torch_generator_is_refused_naming_rng():
+    import torch
+
+    with pytest.raises(ValueError, match=r"^rng: expected .* got Generator"):
+        Q2(torch.Generator())
+
+
+@pytest.mark.parametrize("seed", [0, 7, np.int64(7), np.uint8(3)])
+def test_every_kind_of_seed_draws_what_default_rng_draws(seed):
+    states = Q2(seed).simulation(5)[0]
+    for rng in (np.random.default_rng(int(seed)), np.random.SeedSequence(int(seed))):
+        np.testing.assert_array_equal(Q2(rng).simulation(5)[0], states)
+    reference = np.random.default_rng(int(seed))
+    reference.multivariate_normal(np.zeros(2), Q2.observation_noise_covariance())  # v_0
+    w_1 = reference.multivariate_normal(np.zeros(6), Q2.process_noise_covariance())
+    np.testing.assert_allclose(states[1], Q2.system_matrix() @ states[0] + w_1)
+
+
 # --------------------------------------------------------------------------- the EKF
 
 
