@@ -43,8 +43,30 @@ def _centre(mean, dim: int) -> np.ndarray:
     return check_finite("mean", mean[:dim])
 
 
+def _check_axes(ax, dim: int) -> None:
+    """ValueError unless ``ax`` is a matplotlib Axes of ``dim`` (2 or 3) dimensions.
+
+    An ellipse patch added to 3-D axes is drawn flat in the wrong place without an error,
+    and 2-D axes have no ``plot_wireframe``, so both are refused here, naming ``ax``.
+    """
+    from matplotlib.axes import Axes
+
+    if not isinstance(ax, Axes):
+        raise ValueError(f"ax: expected a matplotlib Axes, got {type(ax).__name__}")
+    got = 3 if ax.name == "3d" else 2
+    if got != dim:
+        other = {2: "draw_2d", 3: "draw_3d"}[got]
+        made = "plt.subplots()" if dim == 2 else "fig.add_subplot(projection='3d')"
+        raise ValueError(f"ax: expected {dim}-D axes (as {made} makes), got {got}-D axes "
+                         f"({type(ax).__name__}; {other} draws on those)")
+
+
 def draw_2d(ax, covariance, mean, **style):
-    """Draw the 95 % error ellipse of N(mean (2,), covariance (2, 2)) on ``ax``; return it."""
+    """Draw the 95 % error ellipse of N(mean (2,), covariance (2, 2)) on ``ax``; return it.
+
+    ``ax`` is a 2-D matplotlib Axes; 3-D axes raise ``ValueError`` (see :func:`draw_3d`).
+    """
+    _check_axes(ax, 2)
     radii, vectors = ellipse_axes(covariance, 2)
     angle = np.degrees(np.arctan2(vectors[1, 1], vectors[0, 1]))
     style = {"fill": False, "edgecolor": "tab:red", "linewidth": 0.8, "alpha": 0.7} | style
@@ -54,7 +76,12 @@ def draw_2d(ax, covariance, mean, **style):
 
 
 def draw_3d(ax, covariance, mean, resolution: int = 16, **style):
-    """Draw the 95 % error ellipsoid of N(mean (3,), covariance (3, 3)) as a 3D wireframe."""
+    """Draw the 95 % error ellipsoid of N(mean (3,), covariance (3, 3)) as a 3D wireframe.
+
+    ``ax`` is a 3-D matplotlib Axes (``fig.add_subplot(projection="3d")``); 2-D axes raise
+    ``ValueError``. Returns the wireframe.
+    """
+    _check_axes(ax, 3)
     radii, vectors = ellipse_axes(covariance, 3)
     u, v = np.meshgrid(np.linspace(0, 2 * np.pi, resolution),
                        np.linspace(0, np.pi, resolution // 2))

@@ -193,3 +193,22 @@ def test_check_in_front_refuses_non_finite_coordinates():
             with pytest.raises(ValueError, match=rf"x: expected finite positions \(x, y, z\), "
                                                  rf"got {bad} at index \(1, {index}\)"):
                 check_in_front("x", points)
+
+
+def test_draw_2d_refuses_3d_axes_and_draw_3d_refuses_2d_axes():
+    fig = plt.figure()
+    flat, deep = fig.add_subplot(121), new_3d_axes(fig, 122)
+    cov2, cov3 = np.eye(2), np.eye(3)
+    with pytest.raises(ValueError, match=r"^ax: expected 2-D axes .* got 3-D axes \(Axes3D; "
+                                         r"draw_3d draws on those\)"):
+        draw_2d(deep, cov2, np.zeros(2))
+    with pytest.raises(ValueError, match=r"^ax: expected 3-D axes .* got 2-D axes \(Axes; "
+                                         r"draw_2d draws on those\)"):
+        draw_3d(flat, cov3, np.zeros(3))
+    for draw, cov in ((draw_2d, cov2), (draw_3d, cov3)):
+        with pytest.raises(ValueError, match=r"^ax: expected a matplotlib Axes, got Figure"):
+            draw(fig, cov, np.zeros(len(cov)))
+    assert not deep.patches and not flat.collections  # nothing drawn on the wrong axes
+    assert draw_2d(flat, cov2, np.zeros(2)) in flat.patches
+    assert draw_3d(deep, cov3, np.zeros(3)) in deep.collections
+    plt.close(fig)
