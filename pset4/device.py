@@ -17,11 +17,18 @@ def choose_device(preferred: str | None = None):
     return torch.device("cpu")
 
 
-def threads_value(value: str | None) -> int | None:
-    """``PSET4_THREADS`` as a thread count >= 1, or None when unset or blank (choose freely).
+#: The most threads ``PSET4_THREADS`` may ask for: more than any CPU this runs on has cores
+#: (torch itself takes up to 2**31 - 1 and then starts them all).
+MAX_THREADS = 1024
 
-    Raises ``BadEnvironmentError`` for anything else (``abc``, ``0``, ``-1``, ``1.5``):
-    silently running with another count than the one asked for would hide the mistake.
+
+def threads_value(value: str | None) -> int | None:
+    """``PSET4_THREADS`` as a thread count in 1 .. :data:`MAX_THREADS`, or None when unset or
+    blank (choose freely).
+
+    Raises ``BadEnvironmentError`` for anything else (``abc``, ``0``, ``-1``, ``1.5``,
+    ``99999999999999999999``): silently running with another count than the one asked for
+    would hide the mistake.
     """
     from pset4.errors import BadEnvironmentError
 
@@ -31,9 +38,10 @@ def threads_value(value: str | None) -> int | None:
         threads = int(value.strip())
     except ValueError:
         threads = 0
-    if threads < 1:
+    if not 1 <= threads <= MAX_THREADS:
         raise BadEnvironmentError(f"PSET4_THREADS={value!r} is not a whole number of threads "
-                                  ">= 1: set it to 1, 2, ... or unset it to use the free cores")
+                                  f"from 1 to {MAX_THREADS}: set it to 1, 2, ... or unset it "
+                                  "to use the free cores")
     return threads
 
 

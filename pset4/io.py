@@ -1,11 +1,12 @@
 """Safe file output and validated input.
 
 Every write goes through :func:`atomic_path`: the data goes to a temporary file beside the
-target, named ``.<name>.<pid>-<start>.<random>.tmp`` after the writing process (its pid
-and its start time, so that a reused pid is not mistaken for it), and is renamed onto the
-target when complete. A crash leaves the old file or none, never a half-written one; a
-``kill -9`` leaves the temporary, which :func:`sweep_stale_temporaries` removes once its
-writer is gone (never while it runs: concurrent runs in one root keep their files).
+target, named ``.<name>.pset4-<pid>-<start>.<random>.tmp`` after the writing process (its
+pid and its start time, so that a reused pid is not mistaken for it; ``pset4-`` so that no
+user's file is mistaken for one), and is renamed onto the target when complete. A crash
+leaves the old file or none, never a half-written one; a ``kill -9`` leaves the temporary,
+which :func:`sweep_stale_temporaries` removes once its writer is gone (never while it runs:
+concurrent runs in one root keep their files).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import json
 import os
 import re
 import secrets
-import time
+import shutil
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -35,12 +36,11 @@ def refuse_overwrite(path: Path, force: bool) -> None:
         raise ExistsError(f"{path} exists; not overwriting it (pass --force to regenerate)")
 
 
-#: A temporary of :func:`atomic_path`: ``.<name>.<pid>-<start ticks>.<8 hex>.tmp``.
-TEMP_PATTERN = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)-(?P<start>\d+)\.[0-9a-f]{8}\.tmp$")
-#: A temporary of the earlier ``tempfile.mkstemp`` naming, which does not say its writer.
-LEGACY_TEMP_PATTERN = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp$")
-#: Age (s) after which a temporary of the earlier naming counts as stale.
-LEGACY_TEMP_AGE = 3600.0
+#: A temporary of :func:`atomic_path`: ``.<name>.pset4-<pid>-<start ticks>.<8 hex>.tmp``.
+#: The sweep removes nothing else: a name without the ``pset4-`` marker and a writer (a
+#: user's ``.backup.20240101.tmp``, say) is never the project's.
+TEMP_PATTERN = re.compile(
+    r"^\.(?P<name>.+)\.pset4-(?P<pid>\d+)-(?P<start>\d+)\.[0-9a-f]{8}\.tmp$")
 
 
 def process_start_ticks(pid: int) -> int | None:
@@ -88,13 +88,16 @@ def writer_is_alive(pid: int, start: int) -> bool:
 def _temp_name(name: str) -> str:
     """A fresh temporary name for ``name`` that says which process writes it."""
     pid = os.getpid()
-    return f".{name}.{pid}-{process_start_ticks(pid) or 0}.{secrets.token_hex(4)}.tmp"
+    return f".{name}.pset4-{pid}-{process_start_ticks(pid) or 0}.{secrets.token_hex(4)}.tmp"
 
 
 def _unwritable(path: Path, error: OSError, what: str) -> UnwritableError:
     reason = error.strerror or str(error)
     if isinstance(error, (FileExistsError, NotADirectoryError)):
         reason = "a file is in the way of a folder"
+    if error.errno in (errno.ENOSPC, errno.EDQUOT) or error.errno is None:
+        return UnwritableError(f"cannot {what} (no space left on the disk: {reason}); free "
+                               "space, or point PSET4_ROOT at another disk", path=path)
     return UnwritableError(f"cannot {what} ({reason}); make it a writable folder or point "
                            "PSET4_ROOT at one", path=path)
 
@@ -132,11 +135,34 @@ def atomic_path(path: Path, force: bool = False):
     path = Path(path)
     refuse_overwrite(path, force)
     with scratch_path(path) as tmp:
-        yield tmp
-        if force:
-            os.replace(tmp, path)
-        else:
-            _link_without_overwriting(tmp, path)
+        try:
+            yield tmp
+            if force:
+                os.replace(tmp, path)
+            else:
+                _link_without_overwriting(tmp, path)
+        except OSError as error:
+            if isinstance(error, UserError) or not _is_full_or_refused(error, path.parent):
+                raise
+            raise _unwritable(path, error, "write this file") from None
+
+
+#: errno values of a write that fails because of the disk or the folder, not of the code.
+WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM}
+#: Free bytes under which a file system counts as full (numpy's short write gives no errno).
+FULL_BELOW = 1 << 20
+
+
+def _is_full_or_refused(error: OSError, folder: Path) -> bool:
+    """Whether ``error``, raised while writing in ``folder``, is the disk's or the folder's
+    fault: an errno of :data:`WRITE_ERRNOS`, or no errno (numpy's "N requested and M
+    written") while the file system has less than :data:`FULL_BELOW` bytes free."""
+    if error.errno is not None:
+        return error.errno in WRITE_ERRNOS
+    try:
+        return shutil.disk_usage(folder).free < FULL_BELOW
+    except OSError:
+        return False
 
 
 @contextmanager
@@ -167,17 +193,15 @@ def _link_without_overwriting(tmp: Path, path: Path) -> None:
         os.replace(tmp, path)
 
 
-def sweep_stale_temporaries(*folders: Path, legacy_age: float = LEGACY_TEMP_AGE) -> list[Path]:
+def sweep_stale_temporaries(*folders: Path) -> list[Path]:
     """Remove the temporaries of :func:`atomic_path` whose writer is gone; return them.
 
     Looks in ``folders`` and their subfolders (a missing folder is skipped, nothing is
-    created, links are not followed). A temporary is stale when the process named in it
-    no longer runs (or its pid now belongs to a process started later). One of the earlier
-    naming (``.<name>.XXXXXXXX.tmp``, no writer recorded) is stale once ``legacy_age``
-    seconds old. Live writers' temporaries, e.g. of a concurrent run, are kept.
+    created, links are not followed). Only names of :data:`TEMP_PATTERN` are considered;
+    one is stale when the process named in it no longer runs (or its pid now belongs to a
+    process started later). Live writers' temporaries, e.g. of a concurrent run, are kept.
     """
     removed = []
-    now = time.time()
     for folder in folders:
         for directory, _, names in os.walk(folder):
             for name in names:
@@ -185,12 +209,10 @@ def sweep_stale_temporaries(*folders: Path, legacy_age: float = LEGACY_TEMP_AGE)
                     continue
                 path = Path(directory) / name
                 match = TEMP_PATTERN.match(name)
+                if match is None:
+                    continue
                 try:
-                    if match:
-                        stale = not writer_is_alive(int(match["pid"]), int(match["start"]))
-                    else:
-                        stale = (LEGACY_TEMP_PATTERN.match(name) is not None
-                                 and now - path.lstat().st_mtime > legacy_age)
+                    stale = not writer_is_alive(int(match["pid"]), int(match["start"]))
                     if stale and path.is_file() and not path.is_symlink():
                         path.unlink()
                         removed.append(path)
@@ -274,16 +296,45 @@ def _metrics_path() -> Path:
     return paths.METRICS_PATH
 
 
+def lock_path(path: Path) -> Path:
+    """The lock file beside ``path`` (``.<name>.lock``) that its writers take in turn."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.lock")
+
+
+@contextmanager
+def locked(path: Path):
+    """Hold an exclusive ``fcntl.flock`` on :func:`lock_path` of ``path`` (made if missing)
+    while the block runs: a read-modify-write of ``path`` inside it loses no concurrent
+    update. The lock goes with the process, so a killed writer leaves none behind."""
+    import fcntl
+
+    lock = lock_path(path)
+    try:
+        lock.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError as error:
+        raise _unwritable(lock, error, "create this lock file") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
 def update_metrics(section: str, values: dict, path: Path | None = None) -> dict:
     """Merge ``values`` into ``metrics[section]`` and rewrite the file atomically.
 
-    Raises ``BadInputError`` (and writes nothing) when the existing file is corrupt.
+    The read, merge and write happen under :func:`locked`, so that concurrent updates (two
+    runs in one root) all survive. Raises ``BadInputError`` (and writes nothing) when the
+    existing file is corrupt.
     """
     path = Path(path) if path is not None else _metrics_path()
-    metrics = load_metrics(path)
-    metrics.setdefault(section, {}).update(jsonable(values))
-    with atomic_path(path, force=True) as tmp:
-        tmp.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    with locked(path):
+        metrics = load_metrics(path)
+        metrics.setdefault(section, {}).update(jsonable(values))
+        with atomic_path(path, force=True) as tmp:
+            tmp.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     return metrics
 
 

@@ -2,9 +2,9 @@
 
 Three environment variables configure a run, and each is checked here (a bad value is a
 :class:`~pset4.errors.BadEnvironmentError`, which the ``pset4`` command prints as one
-line): ``PSET4_ROOT`` (the folder holding data/ and outputs/; ``~`` and ``$VARS`` are
-expanded), ``PSET4_FAST`` (the small configuration) and ``PSET4_THREADS`` (torch's CPU
-threads, read by :func:`pset4.device.free_cpu_threads`).
+line): ``PSET4_ROOT`` (the folder holding data/ and outputs/; a leading ``~`` is expanded,
+nothing else: a ``$`` is part of the name), ``PSET4_FAST`` (the small configuration) and
+``PSET4_THREADS`` (torch's CPU threads, read by :func:`pset4.device.free_cpu_threads`).
 """
 
 from __future__ import annotations
@@ -25,8 +25,9 @@ FAST_OFF = {"", "0", "false", "no", "off"}
 def work_root(value: str | None) -> Path:
     """The folder of data/ and outputs/ named by a ``PSET4_ROOT`` value (None: unset).
 
-    Unset means the repository. ``~`` and environment variables are expanded and a relative
-    path is made absolute (against the current folder). Raises ``BadEnvironmentError`` for
+    Unset means the repository. A leading ``~`` (or ``~user``) is expanded, as the README
+    says, and nothing else (``$HOME`` is a folder named so); a relative path is made
+    absolute (against the current folder). Raises ``BadEnvironmentError`` for
     an empty value (it would silently mean the current folder) and for a path that is, or
     lies inside, a file; a folder that does not exist yet is fine (it is created on write).
     """
@@ -36,7 +37,7 @@ def work_root(value: str | None) -> Path:
     if not text:
         raise BadEnvironmentError("PSET4_ROOT is set but empty: unset it (data/ and outputs/ "
                                   "then live in the repository) or name a folder")
-    root = Path(os.path.abspath(os.path.expandvars(os.path.expanduser(text))))
+    root = Path(os.path.abspath(os.path.expanduser(text)))
     existing = root
     while not existing.exists() and existing.parent != existing:
         existing = existing.parent

@@ -349,7 +349,7 @@ def test_concurrent_runs_keep_each_others_live_temporaries(world):
     data.mkdir(parents=True)
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
-    leftover = data / f".fake.bin.{dead.pid}-1.0123abcd.tmp"
+    leftover = data / f".fake.bin.pset4-{dead.pid}-1.0123abcd.tmp"
     leftover.write_bytes(b"a" * 10)
     go = world["tmp"] / "go"
     slow = start(world, FAKE, "data", FAKE_WAIT_FOR=str(go))

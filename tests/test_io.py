@@ -18,7 +18,7 @@ from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from pset4 import io  # noqa: E402
-from pset4.device import threads_value  # noqa: E402
+from pset4.device import MAX_THREADS, threads_value  # noqa: E402
 from pset4.errors import (  # noqa: E402
     BadEnvironmentError,
     BadInputError,
@@ -74,17 +74,17 @@ def test_sweep_removes_only_temporaries_of_gone_writers(tmp_path):
     me, my_start = os.getpid(), io.process_start_ticks(os.getpid()) or 0
     sub = tmp_path / "Q4A_data" / "training_set"
     sub.mkdir(parents=True)
-    stale = [tmp_path / f".Q2E_state.npy.{gone}-123.0123abcd.tmp",
-             sub / f".img_001_train.png.{gone}-5.deadbeef.tmp",
+    stale = [tmp_path / f".Q2E_state.npy.pset4-{gone}-123.0123abcd.tmp",
+             sub / f".img_001_train.png.pset4-{gone}-5.deadbeef.tmp",
              # our pid, but another start time: a reused pid, its writer is gone
-             tmp_path / f".m.json.{me}-{my_start + 1}.00000000.tmp"]
-    live = [tmp_path / f".metrics.json.{me}-{my_start}.abcdef01.tmp"]
+             tmp_path / f".m.json.pset4-{me}-{my_start + 1}.00000000.tmp"]
+    live = [tmp_path / f".metrics.json.pset4-{me}-{my_start}.abcdef01.tmp"]
     others = [tmp_path / "user.tmp", tmp_path / f".notes.{gone}.tmp", tmp_path / "a.npy"]
     for path in stale + live + others:
         path.write_bytes(b"")
     if not io.process_start_ticks(me):
-        stale.remove(tmp_path / f".m.json.{me}-{my_start + 1}.00000000.tmp")
-        live.append(tmp_path / f".m.json.{me}-{my_start + 1}.00000000.tmp")
+        stale.remove(tmp_path / f".m.json.pset4-{me}-{my_start + 1}.00000000.tmp")
+        live.append(tmp_path / f".m.json.pset4-{me}-{my_start + 1}.00000000.tmp")
     removed = io.sweep_stale_temporaries(tmp_path, tmp_path / "missing")
     assert sorted(removed) == sorted(stale)
     assert all(p.exists() for p in live + others)
@@ -98,7 +98,7 @@ def test_sweep_treats_a_zombie_writer_as_gone(tmp_path):
         assert time.time() < deadline
         time.sleep(0.02)
     start = io.process_start_ticks(child.pid) or 0
-    path = tmp_path / f".a.npy.{child.pid}-{start}.01234567.tmp"
+    path = tmp_path / f".a.npy.pset4-{child.pid}-{start}.01234567.tmp"
     path.write_bytes(b"")
     try:
         assert io.sweep_stale_temporaries(tmp_path) == [path]  # exited, not yet reaped
@@ -106,20 +106,27 @@ def test_sweep_treats_a_zombie_writer_as_gone(tmp_path):
         child.wait()
 
 
-def test_sweep_of_the_earlier_naming_waits_for_age(tmp_path):
-    old, new = tmp_path / ".Q2E_state.npy.k3j_x9qa.tmp", tmp_path / ".a.npy.abcdefgh.tmp"
-    for path in (old, new):
-        path.write_bytes(b"")
-    past = time.time() - 2 * io.LEGACY_TEMP_AGE
-    os.utime(old, (past, past))
-    assert io.sweep_stale_temporaries(tmp_path) == [old]
-    assert new.exists()
+def test_sweep_never_removes_a_users_hidden_tmp_files(tmp_path):
+    """Issue 17.1: ordinary hidden files, however old, and names of the earlier mkstemp
+    naming or of a pid without the project's marker, are the user's: the sweep keeps them."""
+    files = [tmp_path / "data" / ".backup.20240101.tmp",
+             tmp_path / "outputs" / ".draft.20240101.tmp",
+             tmp_path / "p1" / ".notes.20240101.tmp",
+             tmp_path / "data" / ".Q2E_state.npy.k3j_x9qa.tmp",
+             tmp_path / "data" / f".log.{dead_pid()}-1.0123abcd.tmp"]
+    past = time.time() - 30 * 86400
+    for path in files:
+        path.parent.mkdir(exist_ok=True)
+        path.write_bytes(b"mine")
+        os.utime(path, (past, past))
+    assert io.sweep_stale_temporaries(*(tmp_path / d for d in ("data", "outputs", "p1"))) == []
+    assert all(path.read_bytes() == b"mine" for path in files)
 
 
 def test_sweep_never_follows_or_removes_links(tmp_path):
     target = tmp_path / "keep.npy"
     target.write_bytes(b"data")
-    link = tmp_path / f".x.npy.{dead_pid()}-1.01234567.tmp"
+    link = tmp_path / f".x.npy.pset4-{dead_pid()}-1.01234567.tmp"
     link.symlink_to(target)
     assert io.sweep_stale_temporaries(tmp_path) == []
     assert link.is_symlink() and target.read_bytes() == b"data"
@@ -164,6 +171,61 @@ def test_a_file_in_the_way_of_a_folder_is_unwritable(tmp_path):
             io.check_writable(folder)
         errors.append(str(info.value))
     assert errors[0] == errors[1]  # one blocking file, one message (listed once by the CLI)
+
+
+def _mount_tmpfs(folder: Path, size: str) -> bool:
+    """Mount a tmpfs of ``size`` on ``folder``; False where this user may not."""
+    folder.mkdir()
+    try:
+        done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs",
+                               str(folder)], capture_output=True, timeout=20)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return done.returncode == 0
+
+
+def test_a_full_disk_is_a_user_error_and_keeps_the_old_file(tmp_path):
+    """Issue 17.5: a full disk ended in a traceback ("OSError: 500000 requested and 121840
+    written" from numpy, no errno). On a real 256 KiB tmpfs: one user error naming the
+    file, the old file kept whole, no temporary left."""
+    disk = tmp_path / "disk"
+    if not _mount_tmpfs(disk, "256k"):
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    try:
+        old = io.save_npy(disk / "a.npy", np.arange(10.0))
+        before = old.read_bytes()
+        for write in (lambda: io.save_npy(disk / "a.npy", np.zeros(100_000), force=True),
+                      lambda: io.update_metrics("p2", {"x": "y" * 400_000}, disk / "m.json")):
+            with pytest.raises(UnwritableError, match="no space left") as info:
+                write()
+            assert str(disk) in str(info.value) and "\n" not in str(info.value)
+        assert old.read_bytes() == before
+        assert sorted(p.name for p in disk.iterdir()) == [".m.json.lock", "a.npy"]
+    finally:
+        subprocess.run(["umount", str(disk)], capture_output=True, timeout=20)
+
+
+@pytest.mark.parametrize("error, user", [
+    (OSError(28, "No space left on device"), True),  # what file.write raises: no filename
+    (OSError(122, "Disk quota exceeded"), True),
+    (OSError(30, "Read-only file system"), True),
+    (OSError(2, "No such file or directory"), False),  # a bug: kept as it is
+    (OSError("500000 requested and 121840 written"), None),  # numpy: full disk, or not
+])
+def test_write_errors_of_the_disk_are_user_errors_and_others_are_not(tmp_path, monkeypatch,
+                                                                    error, user):
+    def fail(tmp):
+        raise error
+
+    for full in (True, False):
+        monkeypatch.setattr(io.shutil, "disk_usage",
+                            lambda folder, full=full: type("U", (), {"free": 0 if full else 1e9}))
+        expected = UnwritableError if (user if user is not None else full) else type(error)
+        with pytest.raises(expected) as info:
+            with io.atomic_path(tmp_path / "a.npy", force=True) as tmp:
+                fail(tmp)
+        assert type(info.value) is expected
+        assert list(tmp_path.iterdir()) == []
 
 
 # ---------------------------------------------------------------- figures
@@ -217,7 +279,34 @@ def test_corrupt_metrics_are_refused_and_kept(tmp_path, text):
         with pytest.raises(BadInputError, match="mv .*metrics.json.bad"):
             call()
     assert path.read_bytes() == text.encode("latin-1")  # the user's numbers are not dropped
-    assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".metrics.json.lock", "metrics.json"]
+
+
+METRICS_WRITER = """
+import sys, time
+from pathlib import Path
+from pset4.io import update_metrics
+path, section, go = Path(sys.argv[1]), sys.argv[2], Path(sys.argv[3])
+while not go.exists():
+    time.sleep(0.005)
+for i in range(300):
+    update_metrics(section, {f"k{i}": i}, path)
+"""
+
+
+def test_concurrent_metrics_updates_are_all_kept(tmp_path):
+    """Issue 17.7: two processes, 300 updates each to their own section; before the lock
+    only 176 and 142 keys survived."""
+    path, go = tmp_path / "metrics.json", tmp_path / "go"
+    writers = [subprocess.Popen([sys.executable, "-c", METRICS_WRITER, str(path), section,
+                                 str(go)]) for section in ("a", "b")]
+    time.sleep(0.5)  # both importing; the go file starts them together
+    go.write_text("")
+    for writer in writers:
+        assert writer.wait(timeout=120) == 0
+    metrics = json.loads(path.read_text())
+    expected = {f"k{i}": i for i in range(300)}
+    assert metrics == {"a": expected, "b": expected}
 
 
 def test_metrics_default_path_is_read_at_call_time(tmp_path, monkeypatch):
@@ -247,10 +336,28 @@ def test_work_root_expands_home_and_refuses_empty_and_files(tmp_path, monkeypatc
         work_root(str(tmp_path / "f" / "deeper"))
 
 
+def test_work_root_expands_no_environment_variables(tmp_path, monkeypatch):
+    """Issue 17.9: a folder literally named "... $HOME" led to writes under the home folder."""
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("PSET4_TEST_VAR", str(tmp_path / "elsewhere"))
+    monkeypatch.chdir(tmp_path)
+    assert work_root("runs $HOME") == tmp_path / "runs $HOME"
+    assert work_root("$PSET4_TEST_VAR/x") == tmp_path / "$PSET4_TEST_VAR" / "x"
+    assert work_root(str(tmp_path / "${HOME}")) == tmp_path / "${HOME}"
+    assert work_root("~/$HOME") == tmp_path / "home" / "$HOME"  # ~ alone is expanded
+
+
 @SMALL
-@given(st.integers(min_value=1, max_value=10**6), st.sampled_from(["", " ", "\t"]))
+@given(st.integers(min_value=1, max_value=MAX_THREADS), st.sampled_from(["", " ", "\t"]))
 def test_threads_value_accepts_positive_whole_numbers(n, pad):
     assert threads_value(f"{pad}{n}{pad}") == n
+
+
+@pytest.mark.parametrize("text", [str(MAX_THREADS + 1), "99999999999999999999", "9" * 5000])
+def test_threads_value_refuses_counts_no_machine_has(text):
+    """Issue 17.5: 99999999999999999999 passed the check, then overflowed in torch."""
+    with pytest.raises(BadEnvironmentError, match=f"from 1 to {MAX_THREADS}"):
+        threads_value(text)
 
 
 @SMALL
@@ -262,7 +369,7 @@ def test_threads_value_refuses_anything_else(text):
         value = int(text.strip())
     except ValueError:
         value = None
-    if value is not None and value >= 1:  # e.g. "+3" or "٣" are whole numbers to int()
+    if value is not None and 1 <= value <= MAX_THREADS:  # "+3" or "٣" are whole numbers
         assert threads_value(text) == value
         return
     with pytest.raises(BadEnvironmentError, match="PSET4_THREADS"):
@@ -304,9 +411,9 @@ def test_sweep_removes_exactly_the_temporaries_of_gone_writers(entries):
 
     me = os.getpid()
     start = io.process_start_ticks(me) or 0
-    names = {"live": lambda n: f".{n}.{me}-{start}.0123abcd.tmp",
-             "dead": lambda n: f".{n}.{_DEAD_PID}-{start}.0123abcd.tmp",
-             "reused": lambda n: f".{n}.{me}-{start + 7}.0123abcd.tmp",
+    names = {"live": lambda n: f".{n}.pset4-{me}-{start}.0123abcd.tmp",
+             "dead": lambda n: f".{n}.pset4-{_DEAD_PID}-{start}.0123abcd.tmp",
+             "reused": lambda n: f".{n}.pset4-{me}-{start + 7}.0123abcd.tmp",
              "other": lambda n: f"{n}.npy",
              "young": lambda n: f".{n}.abcd_123.tmp"}
     with tempfile.TemporaryDirectory() as folder:
