@@ -300,8 +300,26 @@ def check_model(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return A, Q, R
 
 
+@dataclass(frozen=True)
+class FilterSteps:
+    """The two steps of the filter loop: ``predict(mean, cov, A, Q) -> (mean, cov)`` and
+    ``update(model, mean, cov, z, missing, R, threshold) -> (mean, cov, z_hat, S, nis, used)``,
+    with the signatures, layouts (one trajectory, or batch-last) and returns of
+    :func:`predict` and :func:`update`. Other filters (iterated, unscented, another state
+    parametrisation: :mod:`common.filters`) supply their own and share the loop.
+    """
+
+    predict: object
+    update: object
+
+
+#: The extended (for a linear model: the ordinary) Kalman filter's steps, the default.
+EKF_STEPS = FilterSteps(predict, update)
+
+
 def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = None,
-               prior_names: tuple[str, str] = ("mean0", "cov0")):
+               prior_names: tuple[str, str] = ("mean0", "cov0"),
+               filter_steps: FilterSteps | None = None):
     """Filter ``observations`` (N, m) or (B, N, m) from the prior N(mean0, cov0).
 
     ``mean0`` (n,) or (B, n) and ``cov0`` (n, n) or (B, n, n) describe the state at
@@ -315,9 +333,14 @@ def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = Non
     ``cov0``, Q and R finite, symmetric and positive semi-definite (:func:`check_covariance`).
     ``prior_names`` are the names of mean0 and cov0 in those messages (a caller's own
     argument names, such as ``("mu_0", "sigma_0")``).
+    ``filter_steps``: a :class:`FilterSteps` (default ``EKF_STEPS``: the extended Kalman filter).
     A filter that cannot go on raises :class:`FilterDivergenceError` naming the step t,
     the trajectory and what went wrong.
     """
+    steps_of = EKF_STEPS if filter_steps is None else filter_steps
+    if not isinstance(steps_of, FilterSteps):
+        raise ValueError(f"filter_steps: expected a FilterSteps (such as EKF_STEPS) or None, "
+                         f"got {type(filter_steps).__name__}")
     A, Q, R = check_model(model)
     n, m = A.shape[0], R.shape[0]
     z, missing = check_observations(observations, m)
@@ -364,10 +387,10 @@ def run_filter(model, observations, mean0, cov0, *, nis_gate: float | None = Non
     last_prior = None  # x̂⁻ of the previous step, for the message of a divergence
     for t in range(steps):
         last_posterior = mean
-        mean, cov = predict(mean, cov, A, Q)
-        prior = mean
-        try:
-            mean, cov, z_hat, S, nis[t], accepted[t] = update(
+        try:  # a predict of another parametrisation may leave the model's domain too
+            mean, cov = steps_of.predict(mean, cov, A, Q)
+            prior = mean
+            mean, cov, z_hat, S, nis[t], accepted[t] = steps_of.update(
                 model, mean, cov, z[t], None if missing is None else missing[t], R, threshold)
         except FilterDivergenceError as error:
             raise _diverged(error, t, steps, last_prior, last_posterior, nis, batch,
