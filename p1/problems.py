@@ -15,7 +15,10 @@ from __future__ import annotations
 
 from functools import lru_cache
 
+import numpy as np
 import torch
+from PIL import Image
+from torchvision import transforms
 
 # Only torch (and, for PIL images, pillow): the course's notebook imports this file as
 # ``from problems import ...`` from inside p1/, without the package and without ``common``.
@@ -45,82 +48,97 @@ def _check_tensor_shape(name: str, tensor, expected: tuple) -> None:
 
 
 def _image_kind(name: str, image) -> tuple:
-    """``("tensor", shape)`` for a (C, H, W) / (B, C, H, W) tensor, ``("PIL", (W, H))`` for
-    a PIL image; ValueError naming ``name`` for anything else."""
+    """``("tensor", shape, dtype and device)`` for a (C, H, W) / (B, C, H, W) tensor,
+    ``("PIL", (W, H), mode)`` for a PIL image; ValueError naming ``name`` for anything else."""
     if isinstance(image, torch.Tensor):
         if image.dim() not in (3, 4):
             raise ValueError(f"{name}: expected a tensor of shape (C, H, W) or (B, C, H, W), "
                              f"got shape {tuple(image.shape)}")
-        return "tensor", tuple(image.shape)
-    try:
-        from PIL import Image
-    except ImportError:  # pragma: no cover - pillow is a dependency
-        Image = None
-    if Image is not None and isinstance(image, Image.Image):
-        return "PIL", image.size
+        return "tensor", tuple(image.shape), f"{image.dtype} on {image.device}"
+    if isinstance(image, Image.Image):
+        return "PIL", image.size, f"mode {image.mode}"
     raise ValueError(f"{name}: expected a torch.Tensor (C, H, W) / (B, C, H, W) or a PIL image, "
                      f"got {type(image).__name__}")
 
 
 def _check_pair(left_name: str, left, right_name: str, right) -> tuple:
-    """Check that ``left`` and ``right`` are images of the same kind and size; return the
-    kind of ``left`` (see :func:`_image_kind`)."""
+    """Check that ``left`` and ``right`` are images of one kind, size and dtype (tensors:
+    also one device) or mode (PIL); return the kind of ``left`` (see :func:`_image_kind`)."""
     left_kind, right_kind = _image_kind(left_name, left), _image_kind(right_name, right)
     if left_kind != right_kind:
-        raise ValueError(f"{left_name}, {right_name}: expected the same kind and size, got "
-                         f"{left_kind[0]} {left_kind[1]} and {right_kind[0]} {right_kind[1]}")
+        raise ValueError(f"{left_name}, {right_name}: expected the same kind, size and "
+                         f"dtype or mode, got {' '.join(map(str, left_kind))} and "
+                         f"{' '.join(map(str, right_kind))}")
     return left_kind
 
 
-def _horizontal_flip(image):
-    """Mirror an image left-right: a tensor (..., H, W) along its last dim, or a PIL image."""
-    if isinstance(image, torch.Tensor):
-        return torch.flip(image, dims=(-1,))
-    from PIL import Image  # _image_kind has checked that it is a PIL image
-
-    return image.transpose(Image.Transpose.FLIP_LEFT_RIGHT)
+def _check_disparity_pair(datum: dict, image_kind: tuple) -> None:
+    """ValueError unless the datum's two disparities are one-channel maps matching the images:
+    tensors (1, H, W) or (B, 1, H, W) with the images' batch (PIL images: (1, H, W)), or
+    single-band PIL images, of the images' height and width."""
+    kind, size, _ = _check_pair("left_disparity", datum["left_disparity"],
+                                "right_disparity", datum["right_disparity"])
+    images_hw = image_kind[1][-2:] if image_kind[0] == "tensor" else image_kind[1][::-1]
+    disparity_hw = size[-2:] if kind == "tensor" else size[::-1]
+    if disparity_hw != images_hw:
+        raise ValueError(f"left_disparity: expected height and width {images_hw} "
+                         f"(those of left_image), got {disparity_hw}")
+    if kind == "PIL":
+        bands = datum["left_disparity"].getbands()
+        if len(bands) != 1:
+            raise ValueError(f"left_disparity: expected a single-band PIL image, got mode "
+                             f"{datum['left_disparity'].mode} with {len(bands)} bands")
+        return
+    batch = image_kind[1][:-3] if image_kind[0] == "tensor" else ()
+    wanted = batch + (1,) + images_hw
+    if size != wanted:
+        raise ValueError(f"left_disparity: expected shape {wanted} (one channel, the batch, "
+                         f"height and width of left_image), got {size}")
 
 
 class StereoRandomFlip:
     """Random horizontal flip of a rectified stereo pair that keeps it a valid stereo pair.
 
-    Mirroring both views turns the left camera into the right one: the flipped left
-    image sees the scene as a right camera would. So the flip mirrors both images AND
-    swaps them (new left = mirrored old right, new right = mirrored old left); then
-    d = x_left - x_right stays >= 0. Disparity maps, when present, follow the same rule
-    (new left disparity = mirrored old right disparity), so a datum must hold both of
-    them or neither: a lone left disparity has no flipped counterpart (the new left
-    disparity would be the mirrored old RIGHT one), and it is refused with ValueError.
+    Mirroring both views turns the left camera into the right one, so the flip mirrors
+    both images AND swaps them (new left = mirrored old right); d = x_left - x_right then
+    stays >= 0. Disparities, when present, follow the same rule, so a datum holds both or
+    neither. Images: tensors (C, H, W) or (B, C, H, W), or PIL images, the two of one kind,
+    size and dtype (mode); disparities one-channel, of the images' batch, height and width.
 
-    Every call checks the datum, flip or not: both images present, both tensors (C, H, W)
-    or (B, C, H, W) of one shape, or both PIL images of one size; disparities likewise,
-    of the images' height and width.
+    As in the starter, ``self.transform`` is ``transforms.RandomHorizontalFlip(p=1)`` and
+    the coin is ``np.random.rand() < probability`` on numpy's global generator, so
+    ``np.random.seed`` fixes the flips; a ``torch.Generator`` may be given instead.
     """
 
     #: Keys flipped and swapped together; other keys of a datum are copied unchanged.
     PAIRS = (("left_image", "right_image"), ("left_disparity", "right_disparity"))
 
     def __init__(self, probability: float = 0.5, generator: torch.Generator | None = None):
-        """``probability`` of flipping per call; ``generator`` makes the draws reproducible."""
-        try:
-            in_range = 0.0 <= float(probability) <= 1.0
-        except (TypeError, ValueError):
-            in_range = False
-        if not in_range:
-            raise ValueError(f"probability: expected a value in [0, 1], got {probability!r}")
+        """``probability`` of a flip per call, a number in [0, 1]; ``generator`` a
+        ``torch.Generator`` to draw from instead of numpy's global generator."""
+        number = isinstance(probability, (int, float, np.integer, np.floating))
+        if isinstance(probability, (bool, np.bool_)) or not number or not 0 <= probability <= 1:
+            raise ValueError(f"probability: expected a number in [0, 1], got "
+                             f"{type(probability).__name__} {probability!r}")
         if generator is not None and not isinstance(generator, torch.Generator):
             raise ValueError(
                 f"generator: expected a torch.Generator or None, got {type(generator).__name__}"
             )
         self.probability = float(probability)
         self.generator = generator
+        self.transform = transforms.RandomHorizontalFlip(p=1)
 
     @staticmethod
     def _flip(left_image, right_image):
-        """Return ``(mirror(right_image), mirror(left_image))``: tensors (C, H, W), (B, C, H, W)
-        (flipped along the width, the last dim) or PIL images, both of one kind and size."""
+        """Return ``(mirror(right_image), mirror(left_image))``, tensors mirrored along the
+        width (the last dim) or PIL images.
+
+        The mirror is ``transforms.functional.hflip``, what ``self.transform`` applies,
+        without the transform's draw from torch's global generator (static, so
+        ``StereoRandomFlip._flip(left, right)`` works without an instance).
+        """
         _check_pair("left_image", left_image, "right_image", right_image)
-        return _horizontal_flip(right_image), _horizontal_flip(left_image)
+        return transforms.functional.hflip(right_image), transforms.functional.hflip(left_image)
 
     @classmethod
     def _check_datum(cls, datum) -> None:
@@ -131,13 +149,11 @@ class StereoRandomFlip:
             raise ValueError(
                 f"datum: expected keys 'left_image' and 'right_image', got {list(datum)}"
             )
-        kind, size = _check_pair("left_image", datum["left_image"],
-                                 "right_image", datum["right_image"])
-        height_width = size[-2:] if kind == "tensor" else size[::-1]
+        kind = _check_pair("left_image", datum["left_image"], "right_image", datum["right_image"])
         present = [key in datum for key in ("left_disparity", "right_disparity")]
-        if present == [False, False]:
-            return
-        if present != [True, True]:
+        if present == [True, True]:
+            _check_disparity_pair(datum, kind)
+        elif present != [False, False]:
             lone, missing = (("left_disparity", "right_disparity") if present[0]
                              else ("right_disparity", "left_disparity"))
             raise ValueError(
@@ -145,18 +161,18 @@ class StereoRandomFlip:
                 f"'{lone}' without '{missing}' (a flip makes the new left disparity the "
                 "mirrored old right one, so a lone disparity cannot be flipped)"
             )
-        disp_kind, disp_size = _check_pair("left_disparity", datum["left_disparity"],
-                                           "right_disparity", datum["right_disparity"])
-        disp_hw = disp_size[-2:] if disp_kind == "tensor" else disp_size[::-1]
-        if disp_hw != height_width:
-            raise ValueError(f"left_disparity: expected height and width {height_width} "
-                             f"(those of left_image), got {disp_hw}")
+
+    def _coin(self) -> float:
+        """A uniform draw in [0, 1): numpy's global generator, or ``self.generator``."""
+        if self.generator is None:
+            return np.random.rand()  # noqa: NPY002 (the starter's own call)
+        return torch.rand((), generator=self.generator).item()
 
     def __call__(self, datum: dict) -> dict:
         """With probability ``probability`` a new dict holding the flipped pair (and the
         flipped and swapped disparities), else ``datum`` itself; ``datum`` is never modified."""
         self._check_datum(datum)
-        if torch.rand((), generator=self.generator).item() >= self.probability:
+        if not self._coin() < self.probability:
             return datum
         flipped = dict(datum)
         for left_key, right_key in self.PAIRS:

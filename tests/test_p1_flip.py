@@ -5,6 +5,7 @@ References: numpy's [..., ::-1] mirror, PIL pixel arrays, the real Middlebury pa
 
 from __future__ import annotations
 
+import re
 from functools import lru_cache
 
 import numpy as np
@@ -189,9 +190,12 @@ def test_bad_disparities_are_refused_whether_or_not_they_flip(probability):
 
 
 def test_bad_probability_or_generator():
-    for probability in (-0.1, 1.5, float("nan"), "half", None):
-        with pytest.raises(ValueError, match="probability: expected a value in"):
+    for probability in (-0.1, 1.5, float("nan"), "half", None, "0.5", True, np.True_, [0.5]):
+        with pytest.raises(ValueError, match=r"^probability: expected a number in \[0, 1\], "
+                                             rf"got {type(probability).__name__} "):
             StereoRandomFlip(probability=probability)
+    for probability in (0, 1, 0.25, np.float32(0.5), np.int64(1)):
+        assert StereoRandomFlip(probability).probability == float(probability)
     with pytest.raises(ValueError, match="generator: expected a torch.Generator"):
         StereoRandomFlip(generator=3)
 
@@ -203,3 +207,61 @@ def test_valid_input_that_does_not_flip_is_returned_itself():
     assert StereoRandomFlip(probability=0.0)(datum) is datum
     pil = {"left_image": _PIL, "right_image": _PIL.copy()}
     assert StereoRandomFlip(probability=0.0)(pil) is pil
+
+
+@pytest.mark.parametrize("probability", [0.0, 1.0])
+@pytest.mark.parametrize("left, right, names", [
+    (torch.zeros(3, 4, 6), torch.zeros(3, 4, 6, dtype=torch.float64),
+     ["left_image, right_image", "torch.float32", "torch.float64"]),
+    (torch.zeros(3, 4, 6), torch.zeros(3, 4, 6, dtype=torch.uint8),
+     ["left_image, right_image", "torch.float32", "torch.uint8"]),
+    (_PIL, _PIL.convert("L"), ["left_image, right_image", "mode RGB", "mode L"]),
+    (_PIL, _PIL.convert("RGBA"), ["left_image, right_image", "mode RGB", "mode RGBA"]),
+])
+def test_a_pair_of_mixed_dtypes_or_modes_is_refused(probability, left, right, names):
+    with pytest.raises(ValueError) as info:
+        StereoRandomFlip(probability)({"left_image": left, "right_image": right})
+    assert all(name in str(info.value) for name in names), str(info.value)
+
+
+@pytest.mark.parametrize("probability", [0.0, 1.0])
+@pytest.mark.parametrize("images, disparity, wanted", [
+    ((3, 4, 6), (2, 4, 6), "(1, 4, 6)"),  # two channels
+    ((2, 3, 4, 6), (2, 2, 4, 6), "(2, 1, 4, 6)"),
+    ((2, 3, 4, 6), (3, 1, 4, 6), "(2, 1, 4, 6)"),  # a batch unlike the images'
+    ((2, 3, 4, 6), (1, 4, 6), "(2, 1, 4, 6)"),
+    ((3, 4, 6), (1, 1, 4, 6), "(1, 4, 6)"),
+])
+def test_disparities_must_have_one_channel_and_the_images_batch(probability, images, disparity,
+                                                                wanted):
+    left, right = _images(images)
+    datum = {"left_image": left, "right_image": right,
+             "left_disparity": torch.zeros(disparity), "right_disparity": torch.zeros(disparity)}
+    with pytest.raises(ValueError, match=rf"^left_disparity: expected shape {re.escape(wanted)} "
+                                         rf".* got {re.escape(str(disparity))}"):
+        StereoRandomFlip(probability)(datum)
+
+
+def test_pil_disparities_must_have_one_band():
+    datum = {"left_image": _PIL, "right_image": _PIL, "left_disparity": _PIL,
+             "right_disparity": _PIL}
+    with pytest.raises(ValueError, match=r"^left_disparity: expected a single-band PIL image, "
+                                         r"got mode RGB with 3 bands"):
+        StereoRandomFlip(1.0)(datum)
+    band = Image.fromarray(np.arange(24, dtype=np.float32).reshape(4, 6), mode="F")
+    out = StereoRandomFlip(1.0)({"left_image": _PIL, "right_image": _PIL,
+                                 "left_disparity": band, "right_disparity": band.copy()})
+    np.testing.assert_array_equal(np.asarray(out["left_disparity"]), np.asarray(band)[:, ::-1])
+    # Tensor disparities (1, H, W) go with PIL images too.
+    disparity = torch.rand(1, 4, 6)
+    out = StereoRandomFlip(1.0)({"left_image": _PIL, "right_image": _PIL,
+                                 "left_disparity": disparity, "right_disparity": disparity})
+    assert torch.equal(out["left_disparity"], disparity.flip(-1))
+
+
+def test_tensors_that_require_grad_flip_and_keep_their_gradient():
+    left, right = (t.requires_grad_() for t in _images((3, 4, 6)))
+    out = StereoRandomFlip(1.0)({"left_image": left, "right_image": right})
+    (out["left_image"] * torch.arange(6.0)).sum().backward()
+    assert torch.equal(right.grad, torch.arange(5.0, -1.0, -1.0).expand(3, 4, 6))
+    assert left.grad is None

@@ -215,13 +215,14 @@ def stereo_data(draw):
     datum = {"left_image": left, "right_image": right}
     disparities = draw(st.sampled_from(["none", "both"])) if defect in ("none", "size",
                                                                         "kind") else "both"
+    batch = (2,) if kind == "tensor4" else ()  # disparities (1, H, W) or (B, 1, H, W)
     if defect == "lone":
         datum[draw(st.sampled_from(["left_disparity", "right_disparity"]))] = \
-            torch.rand(1, height, width, generator=generator)
+            torch.rand(batch + (1, height, width), generator=generator)
     elif disparities == "both" or defect == "disp_size":
         extra = 1 if defect == "disp_size" else 0
-        datum["left_disparity"] = torch.rand(1, height + extra, width, generator=generator)
-        datum["right_disparity"] = torch.rand(1, height + extra, width, generator=generator)
+        for key in ("left_disparity", "right_disparity"):
+            datum[key] = torch.rand(batch + (1, height + extra, width), generator=generator)
     valid = defect == "none"
     return datum, valid, defect
 

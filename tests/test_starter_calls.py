@@ -258,6 +258,46 @@ def test_bilinear_sampler_takes_one_disparity_per_channel():
     torch.testing.assert_close(out[:, 1, :, :9], img[:, 1, :, 1:])
 
 
+class StarterFlip:
+    """The starter's StereoRandomFlip, written out: numpy's global coin, torchvision's mirror."""
+
+    def __init__(self):
+        from torchvision import transforms
+
+        self.transform = transforms.RandomHorizontalFlip(p=1)
+
+    def __call__(self, datum):
+        if np.random.rand() < 0.5:  # noqa: NPY002 (the starter's own call)
+            return {"left_image": self.transform(datum["right_image"]),
+                    "right_image": self.transform(datum["left_image"])}
+        return datum
+
+
+def test_stereo_random_flip_follows_numpys_seed_as_the_starter_does(global_rng):
+    import torch
+    from torchvision import transforms
+
+    from p1.problems import StereoRandomFlip
+
+    left, right = torch.rand(3, 4, 6), torch.rand(3, 4, 6)
+    datum = {"left_image": left, "right_image": right}
+    flip = StereoRandomFlip()
+    assert isinstance(flip.transform, transforms.RandomHorizontalFlip) and flip.transform.p == 1
+    np.random.seed(0)  # noqa: NPY002
+    torch.manual_seed(123)  # torch's seed must not matter
+    flipped = [k for k in range(1, 11) if flip(datum) is not datum]
+    assert flipped == [5, 7, 10]
+    starter = StarterFlip()
+    for seed in (0, 1, 2):
+        np.random.seed(seed)  # noqa: NPY002
+        ours = [flip(datum) for _ in range(30)]
+        np.random.seed(seed)  # noqa: NPY002
+        theirs = [starter(datum) for _ in range(30)]
+        for a, b in zip(ours, theirs):
+            assert torch.equal(a["left_image"], b["left_image"])
+            assert torch.equal(a["right_image"], b["right_image"])
+
+
 # --------------------------------------------------------------------------- pset4 data
 
 
