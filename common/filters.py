@@ -186,7 +186,7 @@ def merwe_weights(n: int, alpha: float = 1.0, beta: float = 2.0, kappa: float = 
 
 
 def sigma_points(mean, cov, scale: float) -> np.ndarray:
-    """Sigma points (n, 2n + 1, B) of N(mean (n, B), cov (n, n, B)): x, x + √scale L_j, x - √scale L_j."""
+    """Sigma points (n, 2n + 1, B) of N(mean (n, B), cov (n, n, B)): x, x ± √scale L_j."""
     L = cholesky_lower(cov)
     if not np.isfinite(L).all():
         first = int(np.flatnonzero(~np.isfinite(L).reshape(-1, L.shape[-1]).all(axis=0))[0])

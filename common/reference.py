@@ -97,7 +97,8 @@ def affine_observation(model, sampled_values, sampled, linear, n):
         x[:, j] = 1.0
         columns.append(np.asarray(model.observation(x), dtype=float) - c)
         x[:, j] = 0.0
-    return np.ascontiguousarray(c.T), np.ascontiguousarray(np.stack(columns, axis=-1).transpose(1, 2, 0))
+    C = np.stack(columns, axis=-1).transpose(1, 2, 0)
+    return np.ascontiguousarray(c.T), np.ascontiguousarray(C)
 
 
 def cholesky_lower(S: np.ndarray) -> np.ndarray:
