@@ -2,39 +2,105 @@
 
 from __future__ import annotations
 
+import ast
 import zipfile
 from pathlib import Path
 
+from pset4.errors import BadInputError, MissingInputError
 from pset4.io import atomic_path
 from pset4.paths import CODE_ROOT, OUTPUT_DIR
 
-#: The modules the problems are graded through and the packages whose Python files go in
-#: the archive: what the problems import (``common/``, the shared mathematics), none of
-#: the tooling (``pset4/``) or of problem 4's renderer and detector (``ball/``), which the
-#: problems import only inside their stage functions. ``plot_helper`` is what the
-#: starter's scripts import the plot helpers from; of ``p1/`` the course grades
-#: ``problems.py`` alone.
+#: The modules the problems are graded through. ``plot_helper`` is what the starter's
+#: scripts import the plot helpers from; of ``p1/`` the course grades ``problems.py`` alone.
 MODULES = ("p1/problems.py", "p2.py", "p3.py", "p4.py", "plot_helper.py")
+#: The packages of the shared mathematics whose modules go in when the archive's code imports
+#: them: ``common/``. None of the tooling (``pset4/``) or of problem 4's renderer and
+#: detector (``ball/``), which the problems import only inside their stage functions.
 PACKAGES = ("common",)
 
 
-def autograder_files(root: Path = CODE_ROOT) -> list[str]:
-    """Archive names (relative paths) of the autograder's files: code only, no data or caches."""
-    names = [name for name in MODULES if (root / name).is_file()]
-    for package in PACKAGES:
-        names += sorted(p.relative_to(root).as_posix() for p in (root / package).glob("*.py"))
+def _imported_modules(source: str, package: str | None) -> set[str]:
+    """Dotted names that the Python ``source`` imports anywhere (also inside functions);
+    ``from a import b`` gives ``a`` and ``a.b`` (b may be a module). ``package``: the
+    source's own package, for relative imports."""
+    names = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parent = (package or "").split(".")[: max(0, len((package or "").split("."))
+                                                          - node.level + 1)]
+                base = ".".join(filter(None, [*parent, base]))
+            names.add(base)
+            names.update(f"{base}.{alias.name}" for alias in node.names)
     return names
 
 
-def build_zip(path: Path = OUTPUT_DIR / "autograder.zip", root: Path = CODE_ROOT) -> Path:
-    """Write the autograder archive atomically (replacing an earlier one) and return its path."""
-    names = autograder_files(root)
-    missing = [m for m in MODULES if m not in names]
+def _module_files(root: Path, name: str) -> list[str]:
+    """The archive names that importing module ``name`` of :data:`PACKAGES` reads
+    (``common.kalman`` -> ``common/__init__.py``, ``common/kalman.py``), those that exist;
+    [] when ``name`` is not one of those packages' modules (another package, or a function
+    imported from the package)."""
+    parts = name.split(".")
+    if parts[0] not in PACKAGES or len(parts) > 2:
+        return []
+    files = [f"{parts[0]}/__init__.py"] + ([f"{parts[0]}/{parts[1]}.py"] if parts[1:] else [])
+    return [f for f in files if (root / f).exists() or (root / f).is_symlink()]
+
+
+def _check_plain_file(root: Path, name: str) -> None:
+    """Raise ``BadInputError`` unless ``root/name`` is a regular file, not a link, inside
+    ``root`` (a link's target, e.g. /etc/hostname, must not go into the archive)."""
+    path = root / name
+    for part in [path, *path.parents]:
+        if part == root:
+            break
+        if part.is_symlink():
+            raise BadInputError(f"is a symbolic link (to {part.readlink()}); the autograder "
+                                "archive takes only the project's own files: replace it by "
+                                "the file itself", path=part)
+    if not path.is_file():
+        raise BadInputError("is not a regular file; the autograder archive takes only the "
+                            "project's own files", path=path)
+
+
+def autograder_files(root: Path = CODE_ROOT) -> list[str]:
+    """Archive names (relative paths) of the autograder's files: :data:`MODULES` and every
+    module of :data:`PACKAGES` that they import, directly or through each other.
+
+    Only modules that the code names go in: a file merely lying in ``common/`` (an untracked
+    ``creds_local.py``, a hidden ``.secret.py``) stays out. A module that is missing raises
+    ``MissingInputError``; one that is a symbolic link, ``BadInputError``.
+    """
+    root = Path(root)
+    missing = [n for n in MODULES if not ((root / n).exists() or (root / n).is_symlink())]
     if missing:
-        raise FileNotFoundError(f"autograder zip: expected {', '.join(MODULES)}, missing {missing}")
+        raise MissingInputError(f"the autograder archive needs {', '.join(MODULES)}; missing "
+                                f"{', '.join(missing)}", path=root)
+    names, queue = [], list(MODULES)
+    while queue:
+        name = queue.pop(0)
+        if name in names:
+            continue
+        _check_plain_file(root, name)
+        names.append(name)
+        package = ".".join(Path(name).parent.parts) or None
+        for module in sorted(_imported_modules((root / name).read_text(encoding="utf-8"),
+                                               package)):
+            queue += _module_files(root, module)
+    return list(MODULES) + sorted(n for n in names if n not in MODULES)
+
+
+def build_zip(path: Path = OUTPUT_DIR / "autograder.zip", root: Path = CODE_ROOT) -> Path:
+    """Write the autograder archive atomically (replacing an earlier one) and return its path.
+
+    Its files are :func:`autograder_files`, read once each, checked before anything is written.
+    """
+    names = autograder_files(root)
     with atomic_path(path, force=True) as tmp:
         with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as archive:
             for name in names:
-                archive.write(root / name, name)
+                archive.writestr(name, (Path(root) / name).read_bytes())
     return Path(path)
-

@@ -6,23 +6,90 @@ detector), nothing else of p1/. Unpacked into an empty folder and run with only 
 folder on the path (``python -I``), every module imports and the starter's calls run.
 """
 
+import shutil
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
 
+import pytest
+
 from pset4.autograder import build_zip
+from pset4.errors import BadInputError
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def imported_common_modules(files) -> set[str]:
+    """An independent reference: the ``common`` modules that python itself loads when it
+    runs every import statement of ``files`` that names ``common`` (those inside functions
+    too), in a fresh interpreter with the repository on the path."""
+    script = ("import ast, sys\n"
+              "for f in sys.argv[1:]:\n"
+              "    for node in ast.walk(ast.parse(open(f).read())):\n"
+              "        named = [a.name for a in getattr(node, 'names', [])]\n"
+              "        if isinstance(node, ast.ImportFrom):\n"
+              "            named = [node.module or '']\n"
+              "        if isinstance(node, (ast.Import, ast.ImportFrom)) and \\\n"
+              "                any(n.split('.')[0] == 'common' for n in named):\n"
+              "            try:\n"
+              "                exec(compile(ast.Module([node], []), f, 'exec'), {})\n"
+              "            except ImportError:\n"
+              "                pass\n"
+              "print(' '.join(m for m in sys.modules if m.split('.')[0] == 'common'))\n")
+    out = subprocess.run([sys.executable, "-c", script, *map(str, files)], cwd=ROOT,
+                         capture_output=True, text=True, check=True).stdout
+    return set(out.split())
+
+
 def test_zip_content_is_exactly_the_code_the_problems_import(tmp_path):
     names = zipfile.ZipFile(build_zip(tmp_path / "a.zip")).namelist()
-    common = {f"common/{p.name}" for p in (ROOT / "common").glob("*.py")}
-    expected = {"p1/problems.py", "p2.py", "p3.py", "p4.py", "plot_helper.py"} | common
+    modules = {"p1/problems.py", "p2.py", "p3.py", "p4.py", "plot_helper.py"}
+    loaded = imported_common_modules([ROOT / m for m in modules])
+    expected = modules | {"common/__init__.py" if m == "common" else
+                          m.replace(".", "/") + ".py" for m in loaded}
     assert sorted(names) == sorted(expected)
     assert "common/kalman.py" in names and "common/camera.py" in names
     assert len(names) == len(set(names))
+
+
+def project_copy(tmp_path) -> Path:
+    """The archive's files copied into a scratch tree (the real ones, not links)."""
+    root = tmp_path / "tree"
+    for name in zipfile.ZipFile(build_zip(tmp_path / "real.zip")).namelist():
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(ROOT / name, root / name)
+    return root
+
+
+def test_zip_takes_no_stray_hidden_or_linked_file(tmp_path):
+    """Issue 17.2: an untracked common/creds_local.py, a hidden common/.secret.py and a link
+    common/zz_link.py -> /etc/hostname (followed) went into the archive."""
+    root = project_copy(tmp_path)
+    secret = tmp_path / "outside.txt"
+    secret.write_text("SECRET-CONTENT\n")
+    (root / "common" / "creds_local.py").write_text("TOKEN = 'SECRET-CONTENT'\n")
+    (root / "common" / ".secret.py").write_text("TOKEN = 'SECRET-CONTENT'\n")
+    (root / "common" / "zz_link.py").symlink_to(secret)
+    archive = zipfile.ZipFile(build_zip(tmp_path / "a.zip", root=root))
+    names = archive.namelist()
+    assert not [n for n in names if "creds" in n or "secret" in n or "zz_link" in n], names
+    assert not [n for n in names if b"SECRET-CONTENT" in archive.read(n)]
+
+
+def test_zip_refuses_a_module_that_is_a_link(tmp_path):
+    root = project_copy(tmp_path)
+    (root / "common" / "camera.py").unlink()
+    (root / "common" / "camera.py").symlink_to(ROOT / "common" / "camera.py")
+    with pytest.raises(BadInputError, match=r"camera.py: is a symbolic link"):
+        build_zip(tmp_path / "a.zip", root=root)
+    (root / "common" / "camera.py").unlink()
+    shutil.copy(ROOT / "common" / "camera.py", root / "common" / "camera.py")
+    (root / "p2.py").unlink()
+    (root / "p2.py").symlink_to("/etc/hostname")
+    with pytest.raises(BadInputError, match=r"p2.py: is a symbolic link"):
+        build_zip(tmp_path / "a.zip", root=root)
+    assert not (tmp_path / "a.zip").exists()  # refused before anything was written
 
 
 STARTER_CALLS = """

@@ -304,10 +304,18 @@ def test_root_with_a_tilde_is_the_home_folder(world):
 # ---------------------------------------------------------------- kills and concurrent runs
 
 
+def _default_sigint() -> None:
+    """In the child before exec: SIGINT back to its default, so that Python installs its
+    KeyboardInterrupt handler. A suite run as a background job (``pytest ... &`` from a
+    script, nohup) has SIGINT ignored, the child inherits that, and a Ctrl-C is lost."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start(world, stages, *args, **env):
+    """The command running in the background, with Ctrl-C (SIGINT) as on a terminal."""
     argv, full = command(world, stages, *args, **env)
     return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=full, cwd=world["cwd"])
+                            env=full, cwd=world["cwd"], preexec_fn=_default_sigint)
 
 
 def wait_for(predicate, what: str, seconds: float = 60.0):
