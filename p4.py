@@ -121,19 +121,29 @@ def config_for(fast: bool = False) -> DetectorConfig:
     return DetectorConfig(**TRAINING[bool(fast)])
 
 
-def _noise() -> dict | None:
-    """The checked noise file (parsed once per file version), or None.
+def _noise(command: str = "pset4 train --force") -> dict | None:
+    """The checked noise file (``common.noise_file``: every field; parsed once per content),
+    or None when (and only when) there is none.
 
-    None too where the tooling is absent: the autograder's archive holds the problems
-    and ``common/`` only, no ``ball/``, ``pset4/`` or data folder.
+    A file that cannot be used is a ``BadInputError`` naming ``command``, the one that
+    rewrites it. In the autograder's archive (the problems and ``common/``, no ``ball/``
+    or ``pset4/``) the file is data/Q4_observation_noise.json beside this module, and a
+    bad one is a ``common.noise_file.NoiseFileError`` (a ``ValueError``).
     """
+    from common.noise_file import NoiseFileError, read_noise_file
+
     try:
-        from ball.noise import read_noise_file
-    except ModuleNotFoundError as error:
-        if error.name not in ("ball", "pset4"):
+        path = noise_path()
+    except ModuleNotFoundError as error:  # no pset4: the autograder's archive
+        if error.name != "pset4":
             raise
-        return None
-    return read_noise_file(noise_path())
+        return read_noise_file(Path(__file__).resolve().parent / "data" / NOISE_FILE)
+    try:
+        return read_noise_file(path)
+    except NoiseFileError as error:
+        from pset4.errors import BadInputError
+
+        raise BadInputError(error.message, path=path, command=command) from None
 
 
 def observation_noise_from_detector() -> np.ndarray:
@@ -442,11 +452,14 @@ def write_detections(model, force: bool = False) -> dict:
 
 
 def validate_training_inputs(fast: bool = False) -> None:
-    """Check what ``train`` needs before it trains (minutes): the outputs can be written
-    (``UnwritableError``), every positions file (Q4A, Q4B, Q4D) is (N, 3) and finite and every image
-    of Q4A, Q4B and Q4D exists (``MissingInputError`` / ``BadInputError``, naming
-    ``pset4 data``). ``pset4 train`` calls it first."""
-    from ball.render import dataset_layout
+    """Check what ``train`` needs before it trains (minutes) or writes anything: the outputs
+    can be written (``UnwritableError``), every positions file (Q4A, Q4B, Q4D) is (N, 3)
+    and finite, and every image of Q4A, Q4B and Q4D exists and is an 8-bit RGB PNG of
+    640 x 480 by its header (``ball.render.check_image_formats``). A missing file is a
+    ``MissingInputError`` naming the command that makes it (``ball.render.data_command``),
+    a bad one a ``BadInputError`` naming ``pset4 data --force --only p4``. ``pset4 train``
+    calls it first."""
+    from ball.render import RERENDER, check_image_formats, data_command, dataset_layout
     from pset4.errors import MissingInputError
     from pset4.io import load_array
 
@@ -454,13 +467,16 @@ def validate_training_inputs(fast: bool = False) -> None:
     layout = dataset_layout(data_dir())
     for name in ("train", "test", *TRAJECTORIES):  # every positions file train reads
         paths, positions_path, _ = layout[name]
-        load_array(positions_path, (len(paths), 3), command="pset4 data --force --only p4",
-                   what=f"{name} positions")
+        if not positions_path.exists():
+            raise MissingInputError(f"{name} positions file is missing", path=positions_path,
+                                    command=data_command(data_dir()))
+        load_array(positions_path, (len(paths), 3), command=RERENDER, what=f"{name} positions")
     for name, (paths, _, _) in layout.items():
         missing = next((p for p in paths if not p.exists()), None)
         if missing is not None:
             raise MissingInputError(f"image of the {name} set is missing", path=missing,
-                                    command="pset4 data")
+                                    command=data_command(data_dir()))
+        check_image_formats(paths, name)
 
 
 def train(force: bool = False, fast: bool = False) -> dict:
@@ -533,45 +549,50 @@ def _images_of(name: str) -> list[Path]:
 def missing_inputs(fast: bool = False) -> list[tuple[Path, str]]:
     """(path, command that makes it) of each input of ``make_figures`` that is missing.
 
-    The visibility files are optional (the course's own predictions come without one).
+    The data files are made by ``ball.render.data_command`` (``pset4 data``, or with
+    ``--force`` where a plain run would refuse), the rest by ``pset4 train`` of the
+    configuration. The visibility files are optional (the course's own predictions come
+    without one).
     """
-    from ball.render import dataset_layout
+    from ball.render import data_command, dataset_layout
 
     train_command = f"pset4 train{' --fast' if fast else ''}"
     layout = dataset_layout(data_dir())
-    needed = [(layout[name][1], "pset4 data") for name in ("test", "B", "D")]
-    needed += [(next((p for p in layout[name][0] if not p.exists()), layout[name][0][0]),
-                "pset4 data") for name in ("test", "D")]
-    needed += [(checkpoint_path(fast), train_command), (noise_path(), train_command)]
-    needed += [(prediction_path(name), train_command) for name in TRAJECTORIES]
-    return [(path, command) for path, command in needed if not path.exists()]
+    data = [layout[name][1] for name in ("test", "B", "D")]
+    data += [next((p for p in layout[name][0] if not p.exists()), layout[name][0][0])
+             for name in ("test", "D")]
+    data = [path for path in data if not path.exists()]
+    trained = [checkpoint_path(fast), noise_path(), *map(prediction_path, TRAJECTORIES)]
+    missing = [(path, data_command(data_dir())) for path in data[:1]]
+    missing += [(path, missing[0][1]) for path in data[1:]]
+    return missing + [(path, train_command) for path in trained if not path.exists()]
 
 
-def load_trajectory_inputs(name: str):
+def load_trajectory_inputs(name: str, fast: bool = False):
     """(truth (1000, 3) m, detections (1000, 3) m, visibility (1000,) or None) of "B" or "D".
 
     Row 0 is t = 0. Every file is checked (shape, dtype, finiteness; visibility in
-    [0, 1]); the visibility file is optional.
+    [0, 1]); the visibility file is optional. A bad detections or visibility file names
+    ``pset4 train [--fast] --force`` (a plain train keeps predictions it did not write).
     """
-    from ball.render import dataset_layout
+    from ball.render import RERENDER, dataset_layout
     from pset4.errors import BadInputError
     from pset4.io import load_array
 
+    retrain = f"pset4 train{' --fast' if fast else ''} --force"
     positions_path = dataset_layout(data_dir())[name][1]
-    truth = load_array(positions_path, (TRAJECTORY_FRAMES, 3),
-                       command="pset4 data --force --only p4",
+    truth = load_array(positions_path, (TRAJECTORY_FRAMES, 3), command=RERENDER,
                        what="ground-truth positions")
     detections = load_array(prediction_path(name), (TRAJECTORY_FRAMES, 3),
-                            command="pset4 train --force", allow_nan_rows=True,
-                            what="detections")
+                            command=retrain, allow_nan_rows=True, what="detections")
     visible = None
     if visibility_path(name).exists():
         visible = load_array(visibility_path(name), (TRAJECTORY_FRAMES,),
-                             command="pset4 train --force", what="visibility")
+                             command=retrain, what="visibility")
         if visible.min() < 0 or visible.max() > 1:
             raise BadInputError(f"expected probabilities in [0, 1], got values in "
                                 f"[{visible.min():.3g}, {visible.max():.3g}]",
-                                path=visibility_path(name), command="pset4 train --force")
+                                path=visibility_path(name), command=retrain)
     return truth, detections, visible
 
 
@@ -587,22 +608,30 @@ def validate_inputs(fast: bool = False) -> None:
 
 def checked_checkpoint(fast: bool = False) -> dict:
     """Check every input of ``make_figures`` as ``validate_inputs`` says and return the
-    checkpoint's contents (``read_checkpoint``), so that the caller reads it once."""
+    checkpoint's contents (``read_checkpoint``), so that the caller reads it once.
+
+    The images it reads (Q4A test, Q4D) are checked by their headers (8-bit RGB PNG of
+    640 x 480: ``ball.render.check_image_formats``). Each error names the command that
+    mends it: ``pset4 data --force --only p4`` for a bad data file, ``pset4 train
+    [--fast]`` for a noise file of another detector, ``... --force`` for a corrupt one.
+    """
     from ball.detector import read_checkpoint
-    from ball.render import dataset_layout
+    from ball.render import RERENDER, check_image_formats, dataset_layout
     from pset4.errors import BadInputError, MissingInputError
     from pset4.io import load_array
 
     for path, command in missing_inputs(fast):
         raise MissingInputError("is missing", path=path, command=command)
     for name in TRAJECTORIES:
-        load_trajectory_inputs(name)
+        load_trajectory_inputs(name, fast)
     layout = dataset_layout(data_dir())
-    load_array(layout["test"][1], (len(layout["test"][0]), 3), command="pset4 data",
+    load_array(layout["test"][1], (len(layout["test"][0]), 3), command=RERENDER,
                what="test positions")
-    noise = _noise()
-    expected = checkpoint_path(fast).name
+    for name in ("test", "D"):  # the images make_figures reads
+        check_image_formats(layout[name][0], name)
     train_command = f"pset4 train{' --fast' if fast else ''}"
+    noise = _noise(command=f"{train_command} --force")
+    expected = checkpoint_path(fast).name
     if noise["model"] != expected:
         raise BadInputError(f"the detections in data/ are those of {noise['model'] or 'another'}"
                             f" detector, not of {expected}", path=noise_path(),

@@ -2,21 +2,22 @@
 
 ``pset4 train`` estimates R (3, 3) m² (``residual_covariance``) and the NIS gate from
 the detector's errors on the in-view Q4A test images and stores them with
-``save_noise``; the filter reads them back through ``read_noise_file`` (parsed once per
-file version). numpy only: reading R never loads torch.
+``save_noise``; the filter reads them back through ``read_noise_file``, whose checks live in
+``common.noise_file`` (the autograder's archive holds that module, not this one). numpy
+only: reading R never loads torch.
 """
 
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
+from common import noise_file
 from common.checks import check_shape
 from pset4.errors import BadInputError
-from pset4.io import atomic_path, load_json
+from pset4.io import atomic_path
 
 
 def residual_covariance(predictions, truth) -> np.ndarray:
@@ -55,60 +56,23 @@ def save_noise(R: np.ndarray, path: Path, note: str = "", model: str = "",
                "model": model}
     if gate is not None:
         payload["gate"] = gate
+    text = json.dumps(payload, indent=2) + "\n"
+    noise_file.parse_noise(text, path)  # never write what the reader would refuse
     with atomic_path(path, force=True) as tmp:
-        tmp.write_text(json.dumps(payload, indent=2) + "\n")
+        tmp.write_text(text)
     return Path(path)
 
 
-_NOISE_CACHE: dict = {}
-
-
 def read_noise_file(path: Path) -> dict | None:
-    """The checked contents of ``save_noise``'s file, parsed once per file version.
+    """The checked contents of ``save_noise``'s file (``common.noise_file.read_noise_file``:
+    every field checked, parsed once per content); None only when there is no file.
 
-    Returns None when there is no file, else ``{"R": (3, 3) m² (a copy), "gate": NIS
-    threshold or None, "gate_info": the stored dict or None, "model": checkpoint name,
-    "raw": the whole parsed object}``.
-    R's diagonal must be 3 finite positive numbers and the gate finite and >= 1, else
-    ``BadInputError`` naming ``pset4 train``. The parse is cached on (path, size,
-    modification time), so a rewritten file is read again.
+    Returns ``{"R": (3, 3) m² (a copy), "gate": NIS threshold or None, "gate_info": the
+    stored dict or None, "model": checkpoint name, "raw": the whole parsed object}``.
+    A file that exists but cannot be used is a ``BadInputError`` naming the file, the bad
+    field and ``pset4 train --force``.
     """
-    path = Path(path)
     try:
-        stat = os.stat(path)
-    except FileNotFoundError:
-        return None
-    key = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
-    if key not in _NOISE_CACHE:
-        _NOISE_CACHE.clear()
-        _NOISE_CACHE[key] = _parse_noise(path)
-    cached = _NOISE_CACHE[key]
-    return {**cached, "R": cached["R"].copy()}
-
-
-def _parse_noise(path: Path) -> dict:
-    value = load_json(path, command="pset4 train --force", what="observation noise file")
-    diagonal = value.get("R_diagonal_m2")
-    try:
-        diagonal = np.asarray(diagonal, dtype=float)
-    except (TypeError, ValueError):
-        diagonal = np.array([np.nan])
-    if diagonal.shape != (3,) or not np.all(np.isfinite(diagonal)) or not np.all(diagonal > 0):
-        raise BadInputError(f"R_diagonal_m2: expected 3 finite positive variances (m²), got "
-                            f"{value.get('R_diagonal_m2')!r}", path=path,
-                            command="pset4 train --force")
-    gate_info = value.get("gate")
-    gate = None
-    if gate_info is not None:
-        nis = gate_info.get("nis") if isinstance(gate_info, dict) else None
-        if (isinstance(nis, bool) or not isinstance(nis, (int, float))
-                or not np.isfinite(nis) or nis < 1):
-            raise BadInputError(f"gate.nis: expected a finite NIS threshold >= 1, got {nis!r}",
-                                path=path, command="pset4 train --force")
-        gate = float(nis)
-    model = value.get("model", "")
-    if not isinstance(model, str):
-        raise BadInputError(f"model: expected a checkpoint name, got {model!r}", path=path,
-                            command="pset4 train --force")
-    return {"R": np.diag(diagonal), "gate": gate, "gate_info": gate_info, "model": model,
-            "raw": value}
+        return noise_file.read_noise_file(path)
+    except noise_file.NoiseFileError as error:
+        raise BadInputError(error.message, path=error.path, command=noise_file.REWRITE) from None

@@ -56,12 +56,14 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import hashlib
 import os
 import signal
 import struct
 import sys
 import threading
 import time
+import zipfile
 import zlib
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -75,7 +77,7 @@ from common.camera import silhouette_ellipse as sphere_ellipse
 from common.checks import check_shape
 from common.progress import progress_bar
 from pset4.errors import BadInputError, MissingInputError
-from pset4.io import atomic_path, load_array, save_npy
+from pset4.io import PNG_SIGNATURE, atomic_path, load_array, save_npy
 from pset4.paths import DATA_DIR
 
 #: Radius of the ball (m).
@@ -475,19 +477,92 @@ def write_png(path: Path, image: np.ndarray, force: bool = False) -> None:
         Path(tmp).write_bytes(encode_png(image))
 
 
+#: The command that re-renders every problem-4 data set, replacing what is there.
+RERENDER = "pset4 data --force --only p4"
+#: PNG colour types (IHDR byte 25, ISO/IEC 15948) by name; problem 4's images are 2 (RGB).
+PNG_COLOUR_TYPES = {0: "greyscale", 2: "RGB", 3: "palette", 4: "greyscale+alpha", 6: "RGBA"}
+#: What every problem-4 image must be, as the errors say it.
+IMAGE_FORMAT = f"an 8-bit RGB PNG of {WIDTH} x {HEIGHT}"
+
+
+def image_format_problem(path: Path) -> str | None:
+    """None when the header of ``path`` says 8-bit RGB PNG of 640 x 480, else what it is.
+
+    Reads the first 33 bytes only (signature and IHDR: width, height, bit depth, colour
+    type), so it is cheap enough for every image before a command writes anything. Says
+    e.g. "a 16-bit greyscale PNG of 640 x 480", "a JPEG image, not a PNG", "an empty
+    file"; a missing file is "missing". PIL would convert any of them to RGB silently
+    (and read a 16-bit RGB PNG as 8-bit RGB).
+    """
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(33)
+    except FileNotFoundError:
+        return "missing"
+    except OSError as error:
+        return f"unreadable ({error.strerror or error})"
+    if head[:8] == PNG_SIGNATURE and head[12:16] == b"IHDR" and len(head) == 33:
+        width, height, depth, colour = struct.unpack(">IIBB", head[16:26])
+        if (width, height, depth, colour) == (WIDTH, HEIGHT, 8, 2):
+            return None
+        kind = PNG_COLOUR_TYPES.get(colour, f"colour type {colour}")
+        article = "an" if depth == 8 else "a"  # PNG bit depths: 1, 2, 4, 8, 16
+        return f"{article} {depth}-bit {kind} PNG of {width} x {height}"
+    if not head:
+        return "an empty file"
+    try:
+        with Image.open(path) as img:
+            return f"a {img.format} image ({img.mode}, {img.size[0]} x {img.size[1]}), not a PNG"
+    except Exception:  # PIL raises many kinds (UnidentifiedImageError, OSError, ...)
+        return "not an image (no PNG signature)"
+
+
+def format_error(path: Path, problem: str, also: str = "") -> BadInputError:
+    """The one-line refusal of an image of another format (``image_format_problem``)."""
+    return BadInputError(f"is {problem}; expected {IMAGE_FORMAT}{also}: replace it, or "
+                         "re-render every data set, replacing these files", path=path,
+                         command=RERENDER)
+
+
+def check_image_formats(paths, what: str) -> None:
+    """``BadInputError`` for the first existing image of ``paths`` that is not 8-bit RGB
+    640 x 480 PNG (``image_format_problem``; missing ones are left to the caller), with
+    how many of the ``what`` images are not."""
+    problems = [(p, problem) for p in paths
+                if (problem := image_format_problem(p)) not in (None, "missing")]
+    if problems:
+        path, problem = problems[0]
+        raise format_error(path, problem, f" ({len(problems)} of the {len(paths)} {what} "
+                                          "images are not)")
+
+
 def read_png(path: Path) -> np.ndarray:
-    """Read an RGB PNG as uint8 (H, W, 3)."""
+    """Read a problem-4 image, an 8-bit RGB PNG of 640 x 480, as uint8 (480, 640, 3).
+
+    Anything else (another size, bit depth or colour type, or not a PNG) is a
+    ``BadInputError`` naming the file, what it is and what is expected: never converted.
+    A missing file is ``FileNotFoundError``; a corrupt one PIL's own error.
+    """
+    problem = image_format_problem(path)
+    if problem == "missing":
+        raise FileNotFoundError(f"{path}: no such image")
+    if problem is not None:
+        raise format_error(path, problem)
     with Image.open(path) as img:
-        return np.asarray(img.convert("RGB"))
+        image = np.asarray(img)
+    if image.shape != (HEIGHT, WIDTH, 3) or image.dtype != np.uint8:  # the header lied
+        raise format_error(path, f"decoded as {image.dtype} {image.shape}")
+    return image
 
 
 def png_is_sound(path: Path) -> bool:
-    """Whether ``path`` is a complete, uncorrupted 640 x 480 PNG (PIL ``verify``: every
-    chunk's CRC through IEND, without decoding the pixels; a truncated file fails)."""
+    """Whether ``path`` is a complete, uncorrupted 8-bit RGB PNG of 640 x 480 (its header,
+    then PIL ``verify``: every chunk's CRC through IEND, without decoding the pixels; a
+    truncated file fails)."""
+    if image_format_problem(path) is not None:
+        return False
     try:
         with Image.open(path) as img:
-            if img.format != "PNG" or img.size != (WIDTH, HEIGHT):
-                return False
             img.verify()
         return True
     except Exception:  # PIL raises many kinds (SyntaxError, OSError, struct.error, ...)
@@ -502,10 +577,11 @@ def cache_path(folder: Path, name: str, size: tuple[int, int] = DETECTOR_SIZE) -
 
     ``folder`` is the data set's folder under the data folder (data/Q4A_data,
     data/Q4B_data, data/Q4D_data); the copy lives beside those folders, in
-    data/.cache/<folder>_<name>_<w>x<h>.npy, never inside an image folder.
+    data/.cache/<folder>_<name>_<w>x<h>.npz, never inside an image folder. The .npz holds
+    the images and the key of the PNGs they were made from (``source_key``).
     """
     folder = Path(folder)
-    return folder.parent / CACHE_FOLDER / f"{folder.name}_{name}_{size[0]}x{size[1]}.npy"
+    return folder.parent / CACHE_FOLDER / f"{folder.name}_{name}_{size[0]}x{size[1]}.npz"
 
 
 def _folders(data_dir: Path) -> dict:
@@ -614,18 +690,46 @@ def migrate_old_layout(data_dir: Path = DATA_DIR) -> list[str]:
     return done
 
 
+def source_key(paths) -> dict:
+    """What a downsampled cache is keyed on: each source file's name and the sha256 of its
+    bytes, as arrays (N,) "names" and "sha256" (hex).
+
+    The content itself, compared for equality: images replaced by copies that keep older
+    times (unzip, ``cp -p``, ``rsync -t``) change the key, and the cache's own bytes do
+    not depend on when the PNGs were written (reruns stay byte-identical). About 0.1 s
+    per 1000 of our PNGs (5 kB each). ``OSError`` for a file that cannot be read.
+    """
+    return {"names": np.array([Path(p).name for p in paths], dtype=str),
+            "sha256": np.array([hashlib.sha256(Path(p).read_bytes()).hexdigest()
+                                for p in paths], dtype=str)}
+
+
+def save_cache(cache: Path, images: np.ndarray, key: dict) -> Path:
+    """Write the downsampled ``images`` (N, h, w, 3) uint8 and their ``source_key`` to the
+    .npz ``cache`` atomically (one file: the copy and its key cannot part). ``key`` must
+    be taken before the images were read, so that a PNG changed meanwhile mismatches."""
+    with atomic_path(Path(cache), force=True) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, images=np.asarray(images, dtype=np.uint8), **key)
+    return Path(cache)
+
+
 def valid_cache(paths, cache: Path, size=DETECTOR_SIZE) -> np.ndarray | None:
-    """The cache's images (N, h, w, 3) uint8 when it exists, holds one copy per image in
-    ``paths`` and is no older than any of them; else None."""
+    """The cache's images (N, h, w, 3) uint8 when it was made from exactly the PNGs
+    ``paths`` as they are now (its ``source_key`` equals theirs: names and the sha256 of
+    the bytes) at ``size``; else None (absent, unreadable, of the old key-less format,
+    or stale)."""
     try:
-        cache = Path(cache)
-        if not cache.exists():
-            return None
-        newest = max(Path(p).stat().st_mtime for p in paths)
-        if cache.stat().st_mtime < newest:
-            return None
-        small = np.load(cache, mmap_mode="r", allow_pickle=False)
-    except (OSError, ValueError, EOFError):
+        key = source_key(paths)
+        archive = np.load(Path(cache), mmap_mode="r", allow_pickle=False)
+        if not isinstance(archive, np.lib.npyio.NpzFile):
+            return None  # a key-less .npy of an earlier version (memory-mapped, not read)
+        with archive:
+            if set(archive.files) != {"images", *key}:
+                return None
+            if not all(np.array_equal(archive[name], value) for name, value in key.items()):
+                return None
+            small = archive["images"]
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
         return None
     if small.dtype != np.uint8 or small.shape != (len(paths), size[1], size[0], 3):
         return None
@@ -633,30 +737,28 @@ def valid_cache(paths, cache: Path, size=DETECTOR_SIZE) -> np.ndarray | None:
 
 
 def read_checked(path: Path) -> np.ndarray:
-    """``read_png`` of a 640 x 480 RGB image; a missing file is a ``MissingInputError``
-    naming ``pset4 data``, an unreadable or wrong-sized one a ``BadInputError`` naming
-    ``pset4 data --force --only p4``."""
+    """``read_png`` with user errors: a missing file is a ``MissingInputError`` naming
+    ``pset4 data``, one of another format (``image_format_problem``) or a corrupt one a
+    ``BadInputError`` naming ``pset4 data --force --only p4``."""
     if not Path(path).exists():
         raise MissingInputError("image is missing", path=path, command="pset4 data")
     try:
-        image = read_png(path)
+        return read_png(path)
+    except BadInputError:
+        raise
     except Exception as error:  # PIL: OSError, SyntaxError, ValueError, ...
         raise BadInputError(f"not a readable PNG ({error})", path=path,
-                            command="pset4 data --force --only p4") from None
-    if image.shape != (HEIGHT, WIDTH, 3):
-        raise BadInputError(f"expected a {WIDTH} x {HEIGHT} RGB image, got shape {image.shape}",
-                            path=path, command="pset4 data --force --only p4")
-    return image
+                            command=RERENDER) from None
 
 
 def blank_frames(data_dir: Path = DATA_DIR) -> np.ndarray:
     """Which frames (1000,) bool of Q4D_data are pure white, read from the images.
 
     A frame is blank when its PNG is all 255 (``is_blank``). With a valid downsampled
-    cache (``dataset_layout``; no older than any PNG) only frames whose copy is all 255
-    are decoded to confirm it; otherwise every PNG is read. Works on any course-format
-    Q4D_data. Raises ``MissingInputError`` / ``BadInputError`` naming ``pset4 data``
-    for a missing or unreadable image.
+    cache (``dataset_layout``; made from these very PNGs: ``valid_cache``) only frames
+    whose copy is all 255 are decoded to confirm it; otherwise every PNG is read. Works
+    on any course-format Q4D_data. Raises ``MissingInputError`` / ``BadInputError`` for
+    a missing, unreadable or other-format image (``read_checked``).
     """
     paths, _, cache = dataset_layout(data_dir)["D"]
     missing = [p for p in paths if not p.exists()]
@@ -772,20 +874,77 @@ def _images_are_ours(paths, positions, blank) -> bool:
     return True
 
 
+def _plan(name: str, paths, positions_path: Path, expected: np.ndarray, blank: np.ndarray,
+          force: bool) -> tuple[list[int], list[int], bool]:
+    """What ``generate_datasets`` does to one data set, decided before anything is written:
+    (indices to render, indices of broken images among them, whether the set is ours).
+
+    Without ``force``: a positions file that cannot be read, an image of another format
+    (``image_format_problem``: a user's file, never replaced) and, in a set that is not
+    ours, a missing or broken image are each a ``UserError`` naming ``--force``.
+    """
+    if force:
+        return list(range(len(paths))), [], True
+    folder = Path(paths[0]).parent
+    if positions_path.exists():
+        labels = load_array(positions_path, (len(paths), 3), command=RERENDER,
+                            what="positions file")
+        ours = np.array_equal(labels, expected)
+    else:
+        ours = _images_are_ours(paths, expected, blank)
+        if not ours:
+            raise MissingInputError(
+                f"positions file is missing beside images of {name} that this version of "
+                "`pset4 data` did not make, so it cannot write it: restore it, or "
+                "re-render every data set, replacing these files", path=positions_path,
+                command=RERENDER)
+    missing = [i for i, p in enumerate(paths) if not Path(p).exists()]
+    check_image_formats([p for p in paths if Path(p).exists()], f"existing {name}")
+    broken = [i for i, p in enumerate(paths) if Path(p).exists() and not png_is_sound(p)]
+    if not ours and missing:
+        raise _not_ours(name, folder, "missing", paths[missing[0]], len(missing), True)
+    if not ours and broken:
+        raise _not_ours(name, folder, "broken", paths[broken[0]], len(broken), False)
+    return sorted(missing + broken), broken, ours
+
+
+def data_command(data_dir: Path = DATA_DIR) -> str:
+    """The command that makes problem 4's missing data files and works: ``pset4 data``
+    when a plain run would complete (every set passes ``_plan`` without ``force``), else
+    ``pset4 data --force --only p4`` (which replaces the sets that are not ours). For
+    error messages only: it computes ``expected_positions`` (about 2 s)."""
+    from pset4.errors import UserError
+
+    layout = dataset_layout(data_dir)
+    expected = expected_positions()
+    planned = planned_blank_frames(TRAJECTORY_LENGTH)
+    try:
+        for name, (paths, positions_path, _) in layout.items():
+            blank = planned if name == "D" else np.zeros(len(paths), dtype=bool)
+            _plan(name, paths, positions_path, expected[name], blank, force=False)
+    except UserError:
+        return RERENDER
+    return "pset4 data"
+
+
 def generate_datasets(force: bool = False, data_dir: Path = DATA_DIR,
                       workers: int | None = None) -> dict:
     """Render Q4A_data (train, test), Q4B_data and Q4D_data under ``data_dir``.
 
     Course layout (``dataset_layout``); an old-layout folder is migrated first without
-    re-rendering (``migrate_old_layout``). Without ``force`` a complete data set is kept
-    whoever made it: its images are verified (``png_is_sound``, cheap) and a missing or
-    broken image is re-rendered when the set is ours (its positions file equals
-    ``expected_positions``: the renders are deterministic) and refused with a
-    ``UserError`` otherwise; a positions file is never overwritten. The downsampled copies
-    go to data/.cache (``cache_path``), rewritten when stale. ``workers``: rendering
-    processes, by default the free cores (the bytes do not depend on it).
-    Returns name -> {"rendered": n, "broken": n, "kept": n}.
+    re-rendering (``migrate_old_layout``). Every data set is checked before any file is
+    written (``_plan``). Without ``force`` a complete data set is kept whoever made it:
+    its images are verified (header and ``png_is_sound``, cheap); an image of another
+    format than 8-bit RGB 640 x 480 PNG is refused (a user's file); a missing or broken
+    image is re-rendered when the set is ours (its positions file equals
+    ``expected_positions``: the renders are deterministic) and refused otherwise; a
+    positions file is never overwritten. The downsampled copies go to data/.cache
+    (``cache_path``), rewritten unless their key matches the PNGs (``valid_cache``).
+    ``workers``: rendering processes, by default the free cores (the bytes do not
+    depend on it). Returns name -> {"rendered": n, "broken": n, "kept": n}.
     """
+    from pset4.errors import UserError, raise_all
+
     data_dir = Path(data_dir)
     for line in migrate_old_layout(data_dir):
         print(f"  {line}", flush=True)
@@ -796,33 +955,18 @@ def generate_datasets(force: bool = False, data_dir: Path = DATA_DIR,
     layout = dataset_layout(data_dir)
     expected = expected_positions()
     planned_blank = planned_blank_frames(TRAJECTORY_LENGTH)
-    copy_from_b = False
+    blanks, plans, problems = {}, {}, []
+    for name, (paths, positions_path, _) in layout.items():
+        blanks[name] = planned_blank if name == "D" else np.zeros(len(paths), dtype=bool)
+        try:
+            plans[name] = _plan(name, paths, positions_path, expected[name], blanks[name], force)
+        except UserError as error:
+            problems.append(error)
+    raise_all("pset4 data", problems)
     summary = {}
     for name, (paths, positions_path, cache) in layout.items():
+        todo, broken, _ = plans[name]
         folder = paths[0].parent
-        blank = planned_blank if name == "D" else np.zeros(len(paths), dtype=bool)
-        missing = [i for i, p in enumerate(paths) if not p.exists()]
-        if force:
-            ours, todo, broken = True, list(range(len(paths))), []
-        else:
-            if positions_path.exists():
-                labels = load_array(positions_path, (len(paths), 3), command="pset4 data --force",
-                                    what="positions file")
-                ours = np.array_equal(labels, expected[name])
-            else:
-                ours = _images_are_ours(paths, expected[name], blank)
-                if not ours:
-                    raise MissingInputError(
-                        f"positions file is missing beside images of {name} that this version of "
-                        "`pset4 data` did not make, so it cannot write it: restore it, or "
-                        "re-render every data set, replacing these files", path=positions_path,
-                        command="pset4 data --force --only p4")
-            broken = [i for i, p in enumerate(paths) if p.exists() and not png_is_sound(p)]
-            if not ours and missing:
-                raise _not_ours(name, folder, "missing", paths[missing[0]], len(missing), True)
-            if not ours and broken:
-                raise _not_ours(name, folder, "broken", paths[broken[0]], len(broken), False)
-            todo = sorted(missing + broken)
         if broken:
             print(f"  {folder}: {len(broken)} broken image(s) (first {paths[broken[0]].name}, "
                   "PIL verify failed): re-rendering them (the renders are deterministic)",
@@ -830,20 +974,28 @@ def generate_datasets(force: bool = False, data_dir: Path = DATA_DIR,
         if todo and len(todo) < len(paths):
             print(f"  {folder} ({name}): keeping {len(paths) - len(todo)} existing images "
                   "(pass --force to re-render them)", flush=True)
-        sources = layout["B"][0] if name == "D" and copy_from_b else [None] * len(paths)
-        jobs = [(str(paths[i]), label_to_camera(expected[name][i]), bool(blank[i]),
-                 None if sources[i] is None else str(sources[i])) for i in todo]
+        # D's visible frames are B's: copied when B is ours (rendered or verified above).
+        copy = name == "D" and plans["B"][2]
+        jobs = [(str(paths[i]), label_to_camera(expected[name][i]), bool(blanks[name][i]),
+                 str(layout["B"][0][i]) if copy else None) for i in todo]
         rendered = dict(zip(todo, _run_jobs(jobs, f"rendering {folder.name} ({name})", workers)
                             if jobs else []))
-        if rendered or valid_cache(paths, cache) is None:
-            small = np.stack([rendered[i] if i in rendered else downsample(read_checked(p))
-                              for i, p in enumerate(paths)])
-            save_npy(cache_path(_folders(data_dir)[name][0], name), small, force=True)
-        course_positions = _folders(data_dir)[name][1] / POSITIONS_NAMES[name]
+        _refresh_cache(paths, cache, cache_path(_folders(data_dir)[name][0], name), rendered)
         if force or not positions_path.exists():
+            course_positions = _folders(data_dir)[name][1] / POSITIONS_NAMES[name]
             save_npy(course_positions, expected[name].astype(np.float64), force=True)
-        if name == "B":
-            copy_from_b = ours
         summary[name] = {"rendered": len(rendered), "broken": len(broken),
                          "kept": len(paths) - len(rendered)}
     return summary
+
+
+def _refresh_cache(paths, cache: Path, target: Path, rendered: dict) -> None:
+    """Rewrite the downsampled copy at ``target`` unless ``cache`` is valid and nothing was
+    ``rendered`` ({index: small copy}); the others are read from their PNGs. A key-less
+    .npy of an earlier version at the same place is removed (it is ours, and stale)."""
+    if rendered or valid_cache(paths, cache) is None:
+        key = source_key(paths)  # before reading: a PNG changed meanwhile will mismatch
+        small = np.stack([rendered[i] if i in rendered else downsample(read_checked(p))
+                          for i, p in enumerate(paths)])
+        save_cache(target, small, key)
+    target.with_suffix(".npy").unlink(missing_ok=True)

@@ -134,6 +134,9 @@ def test_a_truncated_png_of_ours_is_rerendered(tiny, tmp_path, capsys):
         assert after[key][0] == content  # the broken ones are back, byte for byte
         if not key.endswith(tuple(p.name for p in broken)) and ".cache" not in key:
             assert after[key][1] == mtime  # nothing else was rewritten
+    for paths, _, cache in br.dataset_layout(data).values():  # and each cache is current
+        expected = np.stack([br.downsample(br.read_png(p)) for p in paths])
+        assert np.array_equal(br.valid_cache(paths, cache), expected)
 
 
 def test_missing_images_of_ours_are_rendered_alone(tiny, tmp_path):
@@ -223,7 +226,7 @@ def test_course_format_data_is_used_unchanged(tiny, tmp_path, monkeypatch):
     after = snapshot(data)
     assert all(after[k] == v for k, v in before.items())  # not one byte, not one mtime
     assert {k for k in after if k not in before} == {
-        f".cache/{f}_{n}_160x120.npy" for f, n in [("Q4A_data", "train"), ("Q4A_data", "test"),
+        f".cache/{f}_{n}_160x120.npz" for f, n in [("Q4A_data", "train"), ("Q4A_data", "test"),
                                                    ("Q4B_data", "B"), ("Q4D_data", "D")]}
     assert np.array_equal(br.blank_frames(data), truth["D"])
     # Without any cache too: every PNG is read.
@@ -241,7 +244,7 @@ def test_blank_frames_confirms_the_cache_on_the_png(tiny, tmp_path):
     image[10, 10] = 250  # a 4 x 4 block mean of 254.7 rounds to 255
     path.write_bytes(course_png(image))
     br.generate_datasets(data_dir=data, workers=1)
-    small = np.load(br.dataset_layout(data)["D"][2])
+    small = np.load(br.dataset_layout(data)["D"][2])["images"]
     assert br.is_blank(small[3]) and not br.blank_frames(data)[3]
 
 
