@@ -350,51 +350,60 @@ def _pixel_rmse(camera: dict, predictions, truth) -> np.ndarray:
 
 
 def detector_metrics(model, test_set: BallImageDataset, train_set: BallImageDataset) -> dict:
-    """Part a's numbers of ``model`` (MSE in m², averaged over x, y, z) and R, the gate.
+    """Part a's numbers of ``model`` on every image (``ball.detector.locate``), R and the gate.
 
-    The test MSE is over the test images whose ball is wholly in view (``label_masks``);
-    ``test_excluded`` counts the others and ``test_mse_all`` includes them.
+    ``train_mse`` and ``test_mse`` are the handout's: the MSE (m², mean over x, y, z) over
+    the whole set; beside them ``mse_breakdown``'s parts with their counts (in view,
+    partly in view, not in view, the white images' floor). R and the gate come from the
+    test images whose ball is wholly in view (the measurements the filter will get); the
+    classical baseline and the silhouette fit are measured on those too.
     """
     from ball.detector import (
         VISIBLE_THRESHOLD,
         blob_measurements,
         classical_estimate,
-        detect,
         label_masks,
+        locate,
+        mse_breakdown,
+        visible_fraction,
     )
     from ball.noise import residual_covariance
 
-    camera = model.camera
-    truth = test_set.positions.numpy().astype(float)
-    in_view, visible = label_masks(test_set.images, truth, camera)
-    train_truth = train_set.positions.numpy().astype(float)
-    train_in_view, train_visible = label_masks(train_set.images, train_truth, camera)
-    test_pred, test_vis = detect(model, test_set.images)
-    train_pred, train_vis = detect(model, train_set.images)
-    error = test_pred - truth
-    R = residual_covariance(test_pred[in_view], truth[in_view])
-    gate = calibrate_gate(test_pred[in_view], truth[in_view], R)
+    camera, guess = model.camera, model.locator["white_guess"]
+    out = {}
+    for name, data in (("train", train_set), ("test", test_set)):
+        truth = data.positions.numpy().astype(float)
+        predicted, visibility = locate(model, data.images)
+        _, visible = label_masks(data.images, truth, camera)
+        out.update(mse_breakdown(name, predicted, truth, data.images, camera, guess))
+        out[f"{name}_visibility_accuracy"] = float(np.mean((visibility > VISIBLE_THRESHOLD)
+                                                           == visible))
+        if name == "test":
+            test_pred, truth_test = predicted, truth
+    in_view, _ = label_masks(test_set.images, truth_test, camera)
+    error = test_pred - truth_test
+    R = residual_covariance(test_pred[in_view], truth_test[in_view])
+    gate = calibrate_gate(test_pred[in_view], truth_test[in_view], R)
     baseline = classical_estimate(blob_measurements(test_set.images), camera)
-    baseline_error = (baseline - truth)[in_view]
+    baseline_error = (baseline - truth_test)[in_view]
+    partly = ~in_view & (test_set.images.reshape(len(truth_test), -1).amin(dim=1) < 255).numpy()
     return {
-        "train_mse": float(np.mean((train_pred - train_truth)[train_in_view] ** 2)),
-        "test_mse": float(np.mean(error[in_view] ** 2)),
-        "test_mse_all": float(np.mean(error**2)),
-        "test_images": len(truth),
-        "test_excluded": int((~in_view).sum()),
-        "train_excluded": int((~train_in_view).sum()),
+        **out,
+        "test_partly_visible_fraction": visible_fraction(camera, truth_test[partly]),
+        "test_partly_squared_error": np.mean(error[partly] ** 2, axis=1),
         "detector_test_rmse_xyz": rmse(error[in_view]),
         "detector_test_bias_xyz": np.mean(error[in_view], axis=0),
-        "detector_test_pixel_rmse_uv": _pixel_rmse(camera, test_pred[in_view], truth[in_view]),
-        "test_visibility_accuracy": float(np.mean((test_vis > VISIBLE_THRESHOLD) == visible)),
-        "train_visibility_accuracy": float(np.mean((train_vis > VISIBLE_THRESHOLD)
-                                                   == train_visible)),
+        "detector_test_pixel_rmse_uv": _pixel_rmse(camera, test_pred[in_view],
+                                                   truth_test[in_view]),
         "baseline_test_mse": float(np.nanmean(baseline_error**2)),
         "baseline_test_rmse_xyz": rmse(baseline_error),  # missed rows left out
         "baseline_test_missed": int(np.isnan(baseline[in_view]).any(axis=1).sum()),
-        "baseline_test_pixel_rmse_uv": _pixel_rmse(camera, baseline[in_view], truth[in_view]),
+        "baseline_test_pixel_rmse_uv": _pixel_rmse(camera, baseline[in_view],
+                                                   truth_test[in_view]),
         "camera_fit": dict(camera),
+        "locator": dict(model.locator),
         "R_diagonal_m2": np.diag(R),
+        "R_images": int(in_view.sum()),
         "R": R,
         "gate_calibration": gate,
     }
@@ -430,7 +439,7 @@ def write_detections(model, force: bool = False) -> dict:
     and no visibility is written beside it (the filter then gates alone), unless
     ``force``. Returns {name: sha256} of the predictions files written.
     """
-    from ball.detector import BallImageDataset, detect
+    from ball.detector import BallImageDataset, locate
     from pset4.io import save_npy
 
     written = {}
@@ -443,7 +452,7 @@ def write_detections(model, force: bool = False) -> dict:
             visibility_path(name).unlink(missing_ok=True)  # ours, of other detections
             continue
         images = BallImageDataset.from_folder(name, data_dir=data_dir()).images
-        positions, visible = detect(model, images)
+        positions, visible = locate(model, images)
         save_npy(predictions, positions.astype(np.float32), force=True)
         save_npy(visibility_path(name), visible.astype(np.float32), force=True)
         written[name] = _sha256(predictions)
@@ -512,7 +521,7 @@ def save_calibration(R, metrics: dict, model: str, written: dict) -> Path:
     sha256 of the predictions ``written`` into the noise file, for checkpoint ``model``."""
     from ball.noise import save_noise
 
-    in_view = metrics["test_images"] - metrics["test_excluded"]
+    in_view = metrics["R_images"]
     return save_noise(R, noise_path(), model=model, gate=metrics["gate_calibration"],
                       note="diagonal mean squared residual of the detector on the test images "
                            f"whose ball is wholly in view ({in_view} of {metrics['test_images']})",
@@ -530,7 +539,7 @@ def training_summary(info: dict, train_images: int) -> dict:
         "test_mse_per_epoch": history["test_mse"],
         "epoch_seconds": history.get("epoch_seconds", []),
         "epochs": len(history["epoch"]),
-        "train_images": min(train_images, limit),
+        "training_images_used": min(train_images, limit),
         "training_seconds": history["seconds"][-1] if history["seconds"] else 0.0,
         "training_load_average": history.get("load_average"),
         "training_device": history.get("device", "?"),

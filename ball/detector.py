@@ -49,6 +49,7 @@ import torch
 from scipy import ndimage
 from torch import nn
 
+from ball import silhouette
 from ball.render import DETECTOR_SIZE, dataset_layout, downsample, read_checked, valid_cache
 from common.camera import HEIGHT, WIDTH, PinholeCamera, fit_pinhole, robust_line
 from common.checks import check_shape
@@ -60,8 +61,9 @@ from pset4.paths import DATA_DIR
 
 #: Printed when data is missing.
 MAKE_DATA = "run `pset4 data` to render it"
-#: Version of the checkpoint's contents; older checkpoints (no fitted camera) are refused.
-CHECKPOINT_FORMAT = 2
+#: Version of the checkpoint's contents; older checkpoints (no fitted camera, no
+#: ``locator`` for the balls the CNN does not see whole) are refused.
+CHECKPOINT_FORMAT = 3
 #: A detection counts as "ball visible" when the head's probability exceeds this.
 VISIBLE_THRESHOLD = 0.5
 
@@ -305,12 +307,17 @@ class BallNet(nn.Module):
     """
 
     def __init__(self, width: int = 16, input_size=DETECTOR_SIZE, coverage_floor: float = 0.0,
-                 camera: dict | None = None):
+                 camera: dict | None = None, locator: dict | None = None):
         super().__init__()
         if camera is None or any(key not in camera for key in CAMERA_KEYS):
             raise ValueError(f"camera: expected a fitted mapping with keys {CAMERA_KEYS} "
                              f"(fit_label_camera), got {camera}")
         self.camera = {key: float(camera[key]) for key in CAMERA_KEYS}
+        if not all(np.isfinite(list(self.camera.values()))) or 0 in (self.camera["fx"],
+                                                                      self.camera["fy"]):
+            raise ValueError(f"camera: expected finite values and fx, fy != 0, got {self.camera}")
+        #: What ``locate`` needs beyond the CNN (``fit_locator``); None before it is fitted.
+        self.locator = None if locator is None else checked_locator(locator)
         #: The fitted label-to-pixel mapping (``camera`` without k).
         self.pinhole = PinholeCamera.from_mapping(self.camera)
         self.input_size = tuple(input_size)
@@ -479,6 +486,160 @@ def label_masks(images: torch.Tensor, positions, camera: dict) -> tuple[np.ndarr
     return inside & blobs["complete"], overlap & blobs["found"]
 
 
+# ----------------------------------------------------------------------------- every image
+
+#: Wholly-in-view training images on which ``fit_locator`` calibrates the sphere's radius.
+RADIUS_CALIBRATION_IMAGES = 60
+#: The silhouette fit's box: the training labels' box widened by this share of its size.
+LABEL_BOX_PAD = 0.02
+#: A partly visible ball counts as "a quarter in view" from this fraction of its disc on.
+QUARTER = 0.25
+
+
+def _channels_last(images) -> np.ndarray:
+    """uint8 images (N, 3, h, w) (tensor or array) as a numpy array (N, h, w, 3)."""
+    array = images.numpy() if isinstance(images, torch.Tensor) else np.asarray(images)
+    return np.ascontiguousarray(array.transpose(0, 2, 3, 1))
+
+
+def fit_locator(images, positions, camera: dict) -> dict:
+    """What ``locate`` needs beyond the CNN, fitted on training images (N, 3, h, w) uint8
+    with their label positions (N, 3) m and the fitted ``camera``.
+
+    Returns plain data (stored in checkpoints): ``{"radius": the sphere radius m that
+    makes silhouette fits match the labels' depths (``silhouette.calibrate_radius``, on
+    the first RADIUS_CALIBRATION_IMAGES images whose blob is complete), "lower", "upper":
+    the labels' box (3,) m (``silhouette.label_bounds``), "white_guess": (3,) m the mean
+    label of the images without a blob, "white_images": their count}``. A white image
+    shows nothing, so under squared error the best guess for it is that mean (the labels'
+    mean when the training set holds no white image).
+    """
+    p = check_shape("positions", positions, (len(images), 3))
+    blobs = blob_measurements(images)
+    images = _channels_last(images)
+    pinhole = PinholeCamera.from_mapping(camera)
+    lower, upper = silhouette.label_bounds(p, pad=LABEL_BOX_PAD)
+    whole = np.flatnonzero(blobs["complete"])[:RADIUS_CALIBRATION_IMAGES]
+    radius = silhouette.calibrate_radius(images[whole], p[whole], pinhole,
+                                         camera["k"] / abs(camera["fx"]), (lower, upper),
+                                         silhouette.image_size_factor(images[0]))
+    white = ~blobs["found"]
+    guess = p[white].mean(axis=0) if white.any() else p.mean(axis=0)
+    return {"radius": radius, "lower": lower.tolist(), "upper": upper.tolist(),
+            "white_guess": guess.tolist(), "white_images": int(white.sum())}
+
+
+def checked_locator(locator) -> dict:
+    """``locator`` (``fit_locator``'s dict) with its values checked; ``ValueError`` naming
+    the entry that is missing, of another shape or not finite."""
+    if not isinstance(locator, dict):
+        raise ValueError(f"locator: expected a dict of radius, lower, upper, white_guess, "
+                         f"got {type(locator).__name__}")
+    out = {}
+    for key, shape in (("radius", ()), ("lower", (3,)), ("upper", (3,)), ("white_guess", (3,))):
+        if key not in locator:
+            raise ValueError(f"locator: expected an entry {key!r}, got keys {sorted(locator)}")
+        value = check_shape(f"locator[{key!r}]", locator[key], shape)
+        if not np.isfinite(value).all():
+            raise ValueError(f"locator[{key!r}]: expected finite values, got {value}")
+        out[key] = float(value) if shape == () else value.tolist()
+    if out["radius"] <= 0 or not np.all(np.less(out["lower"], out["upper"])):
+        raise ValueError(f"locator: expected radius > 0 and lower < upper, got {out}")
+    out["white_images"] = int(locator.get("white_images", 0))
+    return out
+
+
+def image_routes(images) -> np.ndarray:
+    """Which estimate ``locate`` gives each uint8 image (N, 3, h, w): (N,) str, "cnn" (the
+    blob is complete: the CNN sees the whole ball), "silhouette" (the blob touches the
+    border: the ball is partly in view) or "guess" (no blob: nothing to see)."""
+    blobs = blob_measurements(images)
+    return np.where(blobs["complete"], "cnn", np.where(blobs["found"], "silhouette", "guess"))
+
+
+def locate(model: BallNet, images, batch_size: int = 128, device=None,
+           progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The detector on every image: (positions (N, 3) float32 m, visibility (N,) float32).
+
+    uint8 images (N, 3, h, w). A ball seen whole (``image_routes`` "cnn") is the CNN's
+    ``detect``; a ball cut by the border ("silhouette") is located by the sphere whose
+    image matches what the image shows (``silhouette.fit_silhouette``: its centre may
+    lie outside the frame); an image without a ball ("guess") gets the training set's
+    mean white-image position, the MSE-optimal guess. The visibility is the CNN's head
+    on every image (a filter makes a frame without a visible ball a missing measurement).
+    """
+    if model.locator is None:
+        raise ValueError("model: expected a detector with a fitted locator (fit_locator), "
+                         "got none")
+    positions, visible = detect(model, images, batch_size, device)
+    routes = image_routes(images)
+    cut = np.flatnonzero(routes == "silhouette")
+    if len(cut):
+        small = _channels_last(images[cut])
+        pinhole = PinholeCamera.from_mapping(model.camera)
+        box = (np.array(model.locator["lower"]), np.array(model.locator["upper"]))
+        factor = silhouette.image_size_factor(small[0])
+        bar = progress_bar(range(len(cut)), desc="locating balls cut by the border",
+                           unit="img", enabled=progress and len(cut) >= 20)
+        for k in bar:
+            positions[cut[k]] = silhouette.fit_silhouette(small[k], pinhole,
+                                                          model.locator["radius"], box, factor)[0]
+    positions[routes == "guess"] = model.locator["white_guess"]
+    return positions, visible
+
+
+def visible_fraction(camera: dict, positions, samples: int = 64) -> np.ndarray:
+    """Fraction (N,) of each ball's disc (radius k / z around its projection through the
+    fitted ``camera``) that lies inside the 640 x 480 image, of label positions (N, 3) m;
+    measured on a ``samples`` x ``samples`` grid over the disc (error < 1 / samples)."""
+    p = check_shape("positions", positions, (None, 3))
+    uv, r = project_labels(camera, p)
+    grid = (np.arange(samples) + 0.5) / samples * 2 - 1
+    du, dv = np.meshgrid(grid, grid)
+    disc = du**2 + dv**2 <= 1
+    du, dv = du[disc], dv[disc]
+    u = uv[:, :1] + r[:, None] * du
+    v = uv[:, 1:] + r[:, None] * dv
+    inside = (u >= -0.5) & (u <= WIDTH - 0.5) & (v >= -0.5) & (v <= HEIGHT - 0.5)
+    return np.where(p[:, 2] > 0, inside.mean(axis=1), 0.0)
+
+
+def mse_breakdown(prefix: str, predictions, truth, images, camera: dict,
+                  white_guess) -> dict:
+    """The handout's MSE over every image and its parts (m², mean over x, y, z).
+
+    ``predictions``, ``truth`` (N, 3) m of uint8 ``images`` (N, 3, h, w). Parts, each
+    with its count (an MSE is None for an empty part):
+
+    * ``not_in_view``: pure white images (no pixel below 255 in the downsampled copy);
+    * ``in_view``: the others whose disc lies wholly in the image (``view_status``);
+    * ``partly_in_view``: the rest, and ``partly_in_view_quarter`` those of them with at
+      least a quarter of the disc in the image (``visible_fraction``);
+    * ``floor``: the share of the whole MSE that the white images force on any detector
+      guessing ``white_guess`` (3,) m for them (the training set's mean white position):
+      their squared error summed, over N.
+
+    Keys ``{prefix}_mse``, ``{prefix}_images`` and ``{prefix}_mse_<part>``,
+    ``{prefix}_<part>_count``, ``{prefix}_mse_floor``.
+    """
+    truth = check_shape("truth", truth, (None, 3))
+    predictions = check_shape("predictions", predictions, truth.shape)
+    white = np.asarray(images).reshape(len(truth), -1).min(axis=1) == 255
+    inside = view_status(camera, truth)[0]
+    fraction = visible_fraction(camera, truth)
+    squared = np.mean((predictions - truth) ** 2, axis=1)
+    parts = {"in_view": inside & ~white, "partly_in_view": ~inside & ~white,
+             "partly_in_view_quarter": ~inside & ~white & (fraction >= QUARTER),
+             "not_in_view": white}
+    out = {f"{prefix}_mse": float(squared.mean()), f"{prefix}_images": len(truth)}
+    for part, mask in parts.items():
+        out[f"{prefix}_mse_{part}"] = float(squared[mask].mean()) if mask.any() else None
+        out[f"{prefix}_{part}_count"] = int(mask.sum())
+    forced = np.mean((np.asarray(white_guess, dtype=float) - truth[white]) ** 2, axis=1)
+    out[f"{prefix}_mse_floor"] = float(forced.sum() / len(truth))
+    return out
+
+
 def train_detector(train_set: BallImageDataset, test_set: BallImageDataset | None = None,
                    config: DetectorConfig = DetectorConfig(), device=None, progress: bool = True):
     """Fit the label camera, then train a ``BallNet`` on ``train_set``; return ``(model, history)``.
@@ -500,13 +661,15 @@ def train_detector(train_set: BallImageDataset, test_set: BallImageDataset | Non
         images, positions = images[:config.train_limit], positions[:config.train_limit]
     blobs = blob_measurements(images)
     camera = fit_label_camera(blobs, positions.numpy().astype(float))
+    locator = fit_locator(images, positions.numpy().astype(float), camera)
     in_view, visible = label_masks(images, positions.numpy(), camera)
     in_view_t, visible_t = torch.from_numpy(in_view), torch.from_numpy(visible).float()
     test_in_view = None
     if test_set is not None:
         test_in_view = label_masks(test_set.images, test_set.positions.numpy(), camera)[0]
     model = BallNet(config.width, input_size=(images.shape[3], images.shape[2]),
-                    coverage_floor=config.coverage_floor, camera=camera).to(device)
+                    coverage_floor=config.coverage_floor, camera=camera,
+                    locator=locator).to(device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate,
                                   weight_decay=config.weight_decay)
     steps_per_epoch = -(-len(images) // config.batch_size)
@@ -567,6 +730,7 @@ def save_detector(path: Path, model: BallNet, config: DetectorConfig, history: d
     """
     payload = {"format": CHECKPOINT_FORMAT, "state_dict": model.state_dict(),
                "config": asdict(config), "history": history, "camera": dict(model.camera),
+               "locator": dict(model.locator),
                "input_size": list(model.input_size), **(extra or {})}
     with atomic_path(path, force=True) as tmp:
         torch.save(payload, tmp)
@@ -621,15 +785,25 @@ def load_detector(path: Path) -> tuple[BallNet, dict]:
 
 def detector_from_checkpoint(payload: dict, path: Path) -> tuple[BallNet, dict]:
     """``load_detector`` of contents already read from ``path`` by ``read_checkpoint``
-    (``path`` names the file in errors); the weights are taken out of ``payload``."""
+    (``path`` names the file in errors); the weights are taken out of ``payload``.
+
+    A configuration with a missing or an unknown key, a camera or locator entry that is
+    missing, of another type or not finite, or weights of another shape: ``BadInputError``
+    naming ``pset4 train --force``.
+    """
     payload = dict(payload)
-    config = DetectorConfig(**payload["config"])
-    model = BallNet(config.width, input_size=tuple(payload["input_size"]),
-                    coverage_floor=config.coverage_floor, camera=payload["camera"])
     try:
+        config = DetectorConfig(**payload["config"])
+        model = BallNet(config.width, input_size=tuple(payload["input_size"]),
+                        coverage_floor=config.coverage_floor, camera=payload["camera"],
+                        locator=payload["locator"])
         model.load_state_dict(payload.pop("state_dict"))
-    except RuntimeError as error:
-        raise BadInputError(f"weights do not fit the network ({str(error)[:160]})", path=path,
+    except KeyError as error:
+        raise BadInputError(f"not a complete detector checkpoint: no entry {error}", path=path,
+                            command="pset4 train --force") from None
+    except (TypeError, ValueError, RuntimeError) as error:
+        raise BadInputError(f"not a valid detector checkpoint ({type(error).__name__}: "
+                            f"{str(error)[:160]})", path=path,
                             command="pset4 train --force") from None
     return model.eval(), payload
 
