@@ -279,8 +279,9 @@ class _ShiftRows(torch.autograd.Function):
             planes[1].copy_(y.expand(count, height, width))
         ctx.save_for_backward(source, grid)
         ctx.geometry = (count, channels, height, width, padded_height, padded_width, scale)
-        return torch.grid_sampler_2d(source, grid, 0, 0, False).view(count, channels, height,
-                                                                     width)
+        # Not viewed back to (N, C, H, W) here: a view made inside a Function may not be
+        # modified in place (out.clamp_()), so the caller views it (_shift_rows).
+        return torch.grid_sampler_2d(source, grid, 0, 0, False)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -300,6 +301,11 @@ class _ShiftRows(torch.autograd.Function):
         if need_disp:
             grad_disp = grad_grid.view(count, height, width, 2)[..., 0] * scale
         return grad_img, grad_disp
+
+
+def _shift_rows(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
+    """:class:`_ShiftRows` of img (N, C, H, W) and disp (N, H, W), as (N, C, H, W)."""
+    return _ShiftRows.apply(img, disp).view(img.shape)
 
 
 def bilinear_sampler(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
@@ -341,10 +347,10 @@ def bilinear_sampler(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
     if disp.shape[1] == 1:
         # (reshape, not shift[:, 0]: a view whose backward is a view, no zero-filled copy)
         shift = shift.reshape(disp.shape[0], height, width).expand(batch, height, width)
-        out = _ShiftRows.apply(source.expand(shape), shift)
+        out = _shift_rows(source.expand(shape), shift)
     else:  # one disparity per channel: every channel its own single-channel image
-        out = _ShiftRows.apply(source.expand(shape).reshape(batch * channels, 1, height, width),
-                               shift.expand(shape).reshape(batch * channels, height, width))
+        out = _shift_rows(source.expand(shape).reshape(batch * channels, 1, height, width),
+                          shift.expand(shape).reshape(batch * channels, height, width))
         out = out.view(shape)
     return out.to(img.dtype)
 

@@ -218,6 +218,34 @@ def test_every_shape_matches_the_reference_forward_and_backward(img_shape, disp_
     assert torch.autograd.gradcheck(bilinear_sampler, (img, disp), eps=1e-6, atol=1e-8)
 
 
+@pytest.mark.parametrize("img_shape, disp_shape", [
+    ((2, 3, 5, 7), (2, 1, 5, 7)), ((2, 1, 5, 7), (2, 1, 5, 7)), ((2, 3, 5, 7), (2, 3, 5, 7)),
+    ((1, 3, 4, 16), (2, 1, 4, 16)),
+])
+@pytest.mark.parametrize("inplace", ["clamp_", "mul_", "slice"])
+def test_the_output_may_be_modified_in_place_as_grid_samples_may(img_shape, disp_shape,
+                                                                 inplace):
+    def modify(out):
+        if inplace == "clamp_":
+            out.clamp_(0.2, 0.7)
+        elif inplace == "mul_":
+            out.mul_(3.0)
+        else:
+            out[..., 0] = 0.0
+        return out
+
+    img = _random(img_shape, seed=25, dtype=torch.float64).requires_grad_()
+    disp = _kink_free_disparity(disp_shape, img_shape[-1], seed=26).requires_grad_()
+    upstream = _random(torch.broadcast_shapes(img_shape, disp_shape), seed=27,
+                       dtype=torch.float64)
+    out = modify(bilinear_sampler(img, disp))
+    grads = torch.autograd.grad(out, (img, disp), upstream)
+    expected = modify(_reference(img, disp))
+    torch.testing.assert_close(out, expected, rtol=0, atol=1e-12)
+    for grad, expected_grad in zip(grads, torch.autograd.grad(expected, (img, disp), upstream)):
+        torch.testing.assert_close(grad, expected_grad, rtol=1e-12, atol=1e-10)
+
+
 def test_one_disparity_per_channel_matches_grid_sample_channel_by_channel():
     height, width = 6, 12
     img = _random((2, 3, height, width), seed=23, dtype=torch.float64)
