@@ -232,15 +232,31 @@ def run(checkpoint: Path, config: DepthTrainConfig, force: bool, label: str) -> 
     return summary
 
 
+def command_checkpoint(fast: bool, ablation: bool = False) -> Path:
+    """The checkpoint that ``pset4 train-depth`` (``ablation``: ``-ablation``) writes."""
+    return CHECKPOINTS[fast][int(ablation)]
+
+
+def written_folders(checkpoint: Path, force: bool) -> list[Path]:
+    """The folders that :func:`run` of ``checkpoint`` writes in: none when it keeps an
+    existing checkpoint (no ``force``), else the checkpoint's own folder, and
+    :data:`FAST_DIR` too when it backs an existing one up there."""
+    checkpoint = Path(checkpoint)
+    if checkpoint.exists() and not force:
+        return []
+    return [checkpoint.parent] + ([FAST_DIR] if checkpoint.exists() else [])
+
+
 def train_depth_command(args) -> None:
     """``pset4 train-depth``: the default run into p1/ (fast: outputs/depth/), see the module."""
-    run(CHECKPOINTS[args.fast][0], CONFIGS[args.fast], args.force,
+    run(command_checkpoint(args.fast), CONFIGS[args.fast], args.force,
         "the fast run" if args.fast else "the default run")
 
 
 def train_ablation_command(args) -> None:
     """``pset4 train-depth-ablation``: the same run without the left-right consistency term."""
-    run(CHECKPOINTS[args.fast][1], replace(CONFIGS[args.fast], lr_weight=0.0), args.force,
+    run(command_checkpoint(args.fast, ablation=True), replace(CONFIGS[args.fast], lr_weight=0.0),
+        args.force,
         f"the {'fast ' if args.fast else ''}run without left-right consistency")
 
 

@@ -240,10 +240,14 @@ EXTRA_COMMANDS: dict = {
 
 
 def _train_depth(function: str, args) -> None:
-    """Run ``p1.train_depth.<function>(args)`` once its folders are known to be writable."""
-    _raise_all("pset4 train-depth",
-               preflight_problems([_p1_folder(), _paths().OUTPUT_DIR], metrics=False))
-    getattr(importlib.import_module("p1.train_depth"), function)(args)
+    """Run ``p1.train_depth.<function>(args)`` once the folders it writes in (exactly those:
+    ``--fast`` writes only under outputs/depth/, so a read-only p1/ is fine) are known to be
+    writable."""
+    train_depth = importlib.import_module("p1.train_depth")
+    checkpoint = train_depth.command_checkpoint(args.fast, function == "train_ablation_command")
+    _raise_all("pset4 train-depth", preflight_problems(
+        train_depth.written_folders(checkpoint, args.force), metrics=False))
+    getattr(train_depth, function)(args)
 
 #: The steps of ``pset4 all``, in order.
 ALL_STEPS = ["data", "train", "figures", "bench", "report", "zip"]

@@ -276,6 +276,39 @@ def test_figure_folder_that_is_a_file_is_refused_before_work(world):
     assert calls(world) == []
 
 
+DEPTH_RUNNER = """
+import sys
+import p1.train_depth as train_depth
+import pset4.cli as cli
+def run(checkpoint, config, force, label):  # records what it would write, trains nothing
+    print("would write", checkpoint)
+train_depth.run = run
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("args, written", [
+    (["train-depth", "--fast"], "outputs/depth/fast_checkpoint.pt"),
+    (["train-depth"], "p1/depth_checkpoint.pt"),  # exists: run keeps it, nothing written
+    (["train-depth", "--force"], None)])  # writes p1/: refused in one line
+def test_read_only_p1_refuses_only_what_writes_there(world, args, written):
+    """Issue 17.10: a read-only p1/ refused `pset4 train-depth --fast`, which writes only
+    under outputs/depth/. The repository's p1/ is made read-only for the command alone."""
+    if os.geteuid() != 0:
+        pytest.skip("needs a private read-only mount: chmod would change the shared p1/")
+    prefix, _ = read_only_prefix(REPO / "p1")
+    result = subprocess.run([*prefix, sys.executable, "-c", DEPTH_RUNNER, *args],
+                            capture_output=True, text=True, env=world["env"], cwd=world["cwd"],
+                            timeout=120)
+    if written is None:
+        assert_one_line_error(result, str(REPO / "p1"), "writable")
+        assert "would write" not in result.stdout
+        return
+    assert result.returncode == 0, result.stdout + result.stderr
+    where = REPO if written.startswith("p1") else world["root"]
+    assert f"would write {where / written}" in result.stdout
+
+
 # ---------------------------------------------------------------- environment values
 
 
