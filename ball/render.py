@@ -16,15 +16,26 @@ v = 240 - 500 y / z, i.e. the label's y points UP the image. ``label_to_camera``
 negated, its own inverse) converts; every sampled position and the trajectory live in
 label coordinates and are converted just before rendering.
 
-Shading (limb darkening, no light direction): a hit point whose normal makes the angle
-acos(mu) with the ray back to the camera gets colour ``BALL_COLOUR`` * mu **
-``LIMB_EXPONENT``, bright in the middle and black at the limb. A pixel is *clearly red*
+Shading (no light direction, no ambient white, no highlight): a hit point whose normal
+makes the angle acos(mu) with the ray back to the camera gets ``BALL_COLOUR`` = pure red
+times ``shade(mu)``: 1 (saturated, (255, 0, 0) exactly) for mu >= ``SHADE_FULL_MU``, a
+linear ramp down to ``SHADE_RAMP_END`` at mu = ``SHADE_RIM_MU``, and a flat dark rim
+``SHADE_RIM`` beyond, out to the limb. Green and blue are 0 wherever the ball covers a
+pixel wholly. Anti-aliasing is a separable tent filter of radius ``FILTER_REACH`` = 1 px
+(bilinear reconstruction) over ``SUPERSAMPLING``² sub-pixel rays per pixel, so the rim
+blends into white over about 2 px. The four shade constants are fitted to the course's
+radial profile (``ball.stats.COURSE["profile"]``: mean colour per ring of r / R, R the
+full radius sqrt(non-white area / pi) fitted as k / z, ``ball.stats.measure_images``).
+The full radius is k ~ 106 / z px rather than f r / z = 100 / z because the filter's
+footprint reaches ~1 px past the silhouette (a least-squares k of 100 / z + c over z
+uniform in [4, 9] m is 100 + 5.8 c) and off-axis balls stretch by a few per cent; the
+silhouette itself stays the exact image of the 0.2 m sphere, and the filter keeps its
+area (a normalised kernel conserves coverage). A pixel is *clearly red*
 (``ball.stats.clearly_red``) when its red excess R - max(G, B) is at least
-``CLEARLY_RED_EXCESS`` = 128 of 255; the excess is linear in the mix with the white
-background, so anti-aliased edge pixels and the dark limb both fall below it.
-``LIMB_EXPONENT`` = 0.75 is tuned so that the clearly red area pi r² gives r = 90 / z px:
-on our 1000 training images (875 with a whole ball) ``ball_stats.measure_images`` fits
-89.9 / z (rms 0.32 px; the off-axis stretch adds ~2 %) and a median of 213 colours.
+``CLEARLY_RED_EXCESS`` = 128 of 255; the dark rim (``SHADE_RIM`` < 128 / 255) and the
+anti-aliased edge fall below it, so the clearly red radius is about 90 / z px. Measured
+numbers (ours against the course's): tests/test_p4_render.py and the figure
+"4_render_vs_course".
 Noise (``PIXEL_NOISE``) and thin white occluding stripes (``STRIPE_PROBABILITY``) are
 options of ``render_ball``, off by default (the course's images have neither).
 
@@ -82,11 +93,14 @@ from pset4.paths import DATA_DIR
 
 #: Radius of the ball (m).
 BALL_RADIUS = 0.2
-#: RGB colour of the ball's centre on [0, 1] (seen head-on, mu = 1).
-BALL_COLOUR = np.array([0.92, 0.07, 0.05])
-#: Limb darkening: the shade at a surface point is mu ** LIMB_EXPONENT, mu the cosine
-#: between its normal and the ray back to the camera (tuned: clearly red radius 90 / z).
-LIMB_EXPONENT = 0.75
+#: RGB colour of the ball on [0, 1] where it is saturated: pure red (G = B = 0 on the ball).
+BALL_COLOUR = np.array([1.0, 0.0, 0.0])
+#: The shade profile over mu, the cosine between a surface normal and the ray back to the
+#: camera (``shade``): saturated for mu >= SHADE_FULL_MU, a linear ramp down to
+#: SHADE_RAMP_END at SHADE_RIM_MU, a flat dark rim SHADE_RIM below it (fitted to the
+#: course's measured ring profile, ``ball.stats.COURSE["profile"]``).
+SHADE_FULL_MU, SHADE_RIM_MU = 0.715, 0.43
+SHADE_RAMP_END, SHADE_RIM = 0.66, 0.47
 #: The clearly red threshold on R - max(G, B) (of 255) that the tuning uses.
 CLEARLY_RED_EXCESS = 128
 #: Options (off by default): Gaussian pixel noise std on [0, 1], stripe probability and width.
@@ -103,6 +117,8 @@ LABEL_Y_SIGN = -1.0
 INITIAL_LABEL_STATE = process.INITIAL_MEAN.copy()
 #: Sub-pixel rays per pixel along each axis (anti-aliasing).
 SUPERSAMPLING = 3
+#: Radius (px) of the separable tent filter that anti-aliases (a pixel sees +-1 px).
+FILTER_REACH = 1
 #: zlib level of the PNGs (clean images: runs of white compress to a few kB).
 PNG_COMPRESS_LEVEL = 6
 #: Base seed of every data set, and the data set numbers in the seeds.
@@ -332,41 +348,73 @@ def blank_runs(blank) -> list[tuple[int, int]]:
 # ----------------------------------------------------------------------------- rendering
 
 
+def shade(mu) -> np.ndarray:
+    """Shade factor (...) on [0, 1] of surface points with cosine mu (...) to the camera.
+
+    1 for mu >= ``SHADE_FULL_MU`` (saturated), linear from 1 down to ``SHADE_RAMP_END``
+    as mu falls to ``SHADE_RIM_MU``, and ``SHADE_RIM`` (the dark rim) below it.
+    """
+    mu = np.asarray(mu, dtype=float)
+    ramp = SHADE_RAMP_END + (1.0 - SHADE_RAMP_END) * (mu - SHADE_RIM_MU) / (
+        SHADE_FULL_MU - SHADE_RIM_MU)
+    return np.where(mu >= SHADE_RIM_MU, np.clip(ramp, 0.0, 1.0), SHADE_RIM)
+
+
+def _tent_weights(s: int = SUPERSAMPLING, reach: int = FILTER_REACH) -> np.ndarray:
+    """Weights (2 reach s,) of the 1-D tent filter at the sub-ray offsets (k + 1/2) / s -
+    reach px from a pixel centre, summing to 1."""
+    offsets = (np.arange(2 * reach * s) + 0.5) / s - reach
+    weights = 1.0 - np.abs(offsets) / reach
+    return weights / weights.sum()
+
+
+def _filter_rows_cols(samples: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Tent-filter sub-ray samples (H', W', ...) to pixels (height, width, ...): pixel (j, i)
+    weighs the 2 reach s x 2 reach s samples starting at (j s, i s)."""
+    s, weights = SUPERSAMPLING, _tent_weights()
+    window = len(weights)
+    cols = np.lib.stride_tricks.sliding_window_view(samples, window, axis=1)[:, ::s][:, :width]
+    cols = np.tensordot(cols, weights, axes=([-1], [0]))
+    rows = np.lib.stride_tricks.sliding_window_view(cols, window, axis=0)[::s][:height]
+    return np.tensordot(rows, weights, axes=([-1], [0]))
+
+
 def _sphere_patch(centre: np.ndarray, u0: int, v0: int, width: int, height: int):
     """Shaded colour (h, w, 3) and coverage (h, w) of the ball over a pixel box.
 
-    Camera-frame centre (3,) m. The box's top-left pixel centre is (u0, v0). Coverage is
-    the fraction of the SUPERSAMPLING² sub-pixel rays hitting the sphere; the colour
-    averages the hits. A ray d = (dx, dy, 1) hits where |t d - c|² = r² has a root:
-    (d·c)² >= |d|² (|c|² - r²); the shade is BALL_COLOUR mu^LIMB_EXPONENT with
-    mu = n · (-d / |d|) at the nearest hit.
+    Camera-frame centre (3,) m. The box's top-left pixel centre is (u0, v0). Sub-pixel
+    rays are cast on a grid of spacing 1 / SUPERSAMPLING px; a pixel's coverage is the
+    tent-weighted (``_tent_weights``, radius FILTER_REACH px) fraction of the rays about
+    it that hit the sphere, its colour the same weighted mean over the hits. A ray
+    d = (dx, dy, 1) hits where |t d - c|² = r² has a root: (d·c)² >= |d|² (|c|² - r²); the
+    colour is BALL_COLOUR shade(mu) with mu = n · (-d / |d|) at the nearest hit.
     """
-    s = SUPERSAMPLING
-    offsets = (np.arange(s) + 0.5) / s - 0.5
-    dx, dy = CAMERA.back_project((u0 + np.arange(width)[:, None] + offsets[None, :]).ravel(),
-                                 (v0 + np.arange(height)[:, None] + offsets[None, :]).ravel(),
-                                 1.0)  # the rays (dx, dy, 1) through the sub-pixels
+    s, reach = SUPERSAMPLING, FILTER_REACH
+    # One shared grid: pixel i's rays are samples i s .. i s + 2 reach s - 1.
+    us = u0 - reach + (np.arange((width - 1) * s + 2 * reach * s) + 0.5) / s
+    vs = v0 - reach + (np.arange((height - 1) * s + 2 * reach * s) + 0.5) / s
+    dx, dy = CAMERA.back_project(us, vs, 1.0)  # the rays (dx, dy, 1) through the sub-pixels
     k = centre @ centre - BALL_RADIUS**2
-    a = dy[:, None] ** 2 + (dx[None, :] ** 2 + 1.0)  # (h s, w s) = |d|²
+    a = dy[:, None] ** 2 + (dx[None, :] ** 2 + 1.0)  # (H', W') = |d|²
     b = (centre[1] * dy)[:, None] + (centre[0] * dx + centre[2])[None, :]  # d · c
     disc = b**2 - a * k
     hit = disc >= 0
     # n · (-d/|d|) = (d·c - t |d|²) / (r |d|) with t = (b - sqrt(disc)) / a: sqrt(disc) / (r |d|).
     mu = np.where(hit, np.sqrt(np.clip(disc, 0.0, None) / a) / BALL_RADIUS, 0.0)
-    shade = np.clip(mu, 0.0, 1.0) ** LIMB_EXPONENT
-    colour = (shade.reshape(height, s, width, s).sum(axis=(1, 3))[..., None]
-              * BALL_COLOUR)
-    coverage = hit.reshape(height, s, width, s).sum(axis=(1, 3)).astype(float)
-    colour = colour / np.maximum(coverage, 1.0)[..., None]
-    return colour, coverage / s**2
+    shaded = np.where(hit, shade(np.clip(mu, 0.0, 1.0)), 0.0)
+    coverage = _filter_rows_cols(hit.astype(float), width, height)
+    colour = _filter_rows_cols(shaded, width, height)[..., None] * BALL_COLOUR
+    colour = colour / np.maximum(coverage, 1e-12)[..., None]
+    return colour, coverage
 
 
 def render_ball(position, rng: np.random.Generator | None = None, *, noise: float = 0.0,
                 stripe_probability: float = 0.0) -> np.ndarray:
     """Render the ball centred at CAMERA-frame ``position`` (3,) m: uint8 RGB (480, 640, 3).
 
-    The default is the course's look: white (255, 255, 255) background, limb-darkened red
-    ball seen through K, nothing else, and no random draw (``rng`` unused). Options, each
+    The default is the course's look: white (255, 255, 255) background, a red ball seen
+    through K (saturated core, darker ramp, dark rim: ``shade``), nothing else, and no
+    random draw (``rng`` unused). Options, each
     drawing from ``rng``: a thin white occluding stripe across the ball with probability
     ``stripe_probability`` and Gaussian pixel noise of std ``noise`` on [0, 1]
     (``PIXEL_NOISE``, ``STRIPE_PROBABILITY`` are the old defaults). Parts of the ball
@@ -379,8 +427,9 @@ def render_ball(position, rng: np.random.Generator | None = None, *, noise: floa
         raise ValueError("rng: expected a numpy Generator when noise or stripes are on, got None")
     image = np.ones((HEIGHT, WIDTH, 3), dtype=np.float64)
     u_lo, u_hi, v_lo, v_hi = projected_box(c)
-    u0, u1 = max(int(np.floor(u_lo)) - 1, 0), min(int(np.ceil(u_hi)) + 1, WIDTH - 1)
-    v0, v1 = max(int(np.floor(v_lo)) - 1, 0), min(int(np.ceil(v_hi)) + 1, HEIGHT - 1)
+    margin = FILTER_REACH + 1  # the filter reaches FILTER_REACH px past the silhouette
+    u0, u1 = max(int(np.floor(u_lo)) - margin, 0), min(int(np.ceil(u_hi)) + margin, WIDTH - 1)
+    v0, v1 = max(int(np.floor(v_lo)) - margin, 0), min(int(np.ceil(v_hi)) + margin, HEIGHT - 1)
     draw_stripe = stripe_probability > 0 and rng.random() < stripe_probability
     if u1 >= u0 and v1 >= v0:
         colour, coverage = _sphere_patch(c, u0, v0, u1 - u0 + 1, v1 - v0 + 1)

@@ -10,6 +10,14 @@ u = 320 + 500 x / z, v = 240 - 500 y / z (fx = +500, fy = -500).
 (their excess is 0), so anti-aliased edge pixels and the dark limb fall below it; the
 clearly red radius of an image is sqrt(area / pi) of those pixels.
 
+*Full radius* (``full_radius``): sqrt(area / pi) of the non-white pixels, fitted as k / z
+over the images (the course's: 106 / z). The *radial profile* (``radial_profile``) is
+the mean colour per ring of r / R about the non-white centroid, with R = k / z of that
+fit, in rings of 0.1 (``PROFILE_EDGES``); the course's (``COURSE["profile"]``) is
+(255, 0, 0) exactly below 0.6 (G = B = 0 inside the ball), then about (247, 0, 0),
+(216, 0, 0), (165, 3, 3) and an anti-aliased rim (205, 158, 158) at 0.9-1.0, the same
+at every depth.
+
 ``measure_images(paths, positions)`` returns the statistics and
 ``comparison_figure(stats)`` draws them beside a few of the images.
 """
@@ -23,15 +31,25 @@ from common.camera import HEIGHT, WIDTH, fit_pinhole
 from common.checks import check_shape
 
 #: The course's facts, measured on its own files.
+#: Ring edges of the radial profile, in r / R (R the fitted full radius).
+PROFILE_EDGES = np.round(np.arange(11) / 10.0, 1)
+#: Rings of r / R below this are saturated in the course's images: (255, 0, 0) exactly.
+SATURATED_BELOW = 0.6
 COURSE = {"background": (255, 255, 255), "distinct_colours": 200, "clearly_red_k": 90.0,
-          "geometric_k": 100.0, "fx": 500.0, "fy": -500.0, "cx": 320.0, "cy": 240.0}
+          "geometric_k": 100.0, "full_radius_k": 106.0, "fx": 500.0, "fy": -500.0,
+          "cx": 320.0, "cy": 240.0,
+          "profile": np.array([[255, 0, 0]] * 6 + [[247, 0, 0], [216, 0, 0], [165, 3, 3],
+                                                   [205, 158, 158]], dtype=float)}
 #: ``clearly_red`` thresholds R - max(G, B) at ``ball_render.CLEARLY_RED_EXCESS`` = 128 of 255.
-__all__ = ["COURSE", "CLEARLY_RED_EXCESS", "clearly_red", "distinct_colours", "red_region",
+__all__ = ["COURSE", "CLEARLY_RED_EXCESS", "PROFILE_EDGES", "clearly_red", "distinct_colours",
+           "full_radius", "radial_profile", "red_region",
            "background_white_fraction", "fit_inverse_depth", "fit_label_convention",
            "measure_images", "comparison_figure"]
 #: Images whose clearly red region has fewer pixels, or touches the image's outer
 #: BORDER_PX pixels, are left out of the radius and convention fits (cut off or absent).
 MIN_RED_PIXELS, BORDER_PX = 20, 2
+#: Depth bins (m) of the per-depth radial profile.
+DEPTH_BINS = np.array([4.0, 5.0, 6.0, 7.0, 8.0, 9.0])
 #: Side (px) of the example crops the figure shows.
 CROP = 96
 
@@ -58,6 +76,42 @@ def distinct_colours(image) -> int:
     non_white = image[_non_white(image)]  # (n, 3): sorting only these is fast
     packed = (non_white[:, 0].astype(np.uint32) << 16) | (non_white[:, 1].astype(np.uint32) << 8)
     return int(np.unique(packed | non_white[:, 2]).size) + int(len(non_white) < image[..., 0].size)
+
+
+def full_radius(image) -> tuple[float, float, float]:
+    """(u, v, radius) px of the non-white region of a uint8 image (H, W, 3): its centroid
+    and sqrt(count / pi); (NaN, NaN, 0) for a pure white image."""
+    rows, cols = np.nonzero(_non_white(np.asarray(image)))
+    if len(rows) == 0:
+        return np.nan, np.nan, 0.0
+    return float(cols.mean()), float(rows.mean()), float(np.sqrt(len(rows) / np.pi))
+
+
+def radial_profile(image, centre, radius: float, edges=PROFILE_EDGES) -> np.ndarray:
+    """Mean colour (rings, 3) of a uint8 image (H, W, 3) per ring of r / ``radius``.
+
+    r is the distance (px) of a pixel centre from ``centre`` (u, v); ring j holds
+    edges[j] <= r / radius < edges[j + 1]. An empty ring is NaN.
+    """
+    image = np.asarray(image)
+    u, v = centre
+    vv, uu = np.ogrid[:image.shape[0], :image.shape[1]]
+    ring = np.digitize(np.hypot(uu - u, vv - v) / radius, edges) - 1
+    profile = np.full((len(edges) - 1, 3), np.nan)
+    for j in range(len(profile)):
+        pixels = image[ring == j]
+        if len(pixels):
+            profile[j] = pixels.mean(axis=0)
+    return profile
+
+
+def saturated_fraction(image, centre, radius: float, below: float = SATURATED_BELOW) -> float:
+    """Fraction of the pixels with r / ``radius`` < ``below`` that are (255, 0, 0) exactly."""
+    image = np.asarray(image)
+    u, v = centre
+    vv, uu = np.ogrid[:image.shape[0], :image.shape[1]]
+    inner = image[np.hypot(uu - u, vv - v) < below * radius]
+    return float(np.mean((inner == [255, 0, 0]).all(axis=-1))) if len(inner) else np.nan
 
 
 def red_region(image) -> dict:
@@ -125,6 +179,18 @@ def fit_label_convention(pixels, positions) -> dict:
     return {**camera.as_dict(), "rms_px": float(np.sqrt(np.mean((uv - camera.project(p)) ** 2)))}
 
 
+def _ball_crop(image: np.ndarray, margin: float = 1.3) -> tuple[np.ndarray, tuple, float]:
+    """(crop, centre (u, v) in the crop, full radius px) about the non-white region; the crop
+    is ``margin`` full radii + 3 px either side (kept small: a profile needs only that)."""
+    u, v, radius = full_radius(image)
+    if not radius:
+        return image[:0, :0], (np.nan, np.nan), 0.0
+    half = int(np.ceil(margin * radius)) + 3
+    top, left = max(int(round(v)) - half, 0), max(int(round(u)) - half, 0)
+    crop = image[top:int(round(v)) + half + 1, left:int(round(u)) + half + 1].copy()
+    return crop, (u - left, v - top), radius
+
+
 def _crop(image: np.ndarray, u: float, v: float, side: int = CROP) -> np.ndarray:
     """A side x side crop centred at (u, v), padded with white beyond the image."""
     padded = np.pad(image, ((side, side), (side, side), (0, 0)), constant_values=255)
@@ -146,6 +212,11 @@ def measure_images(paths, positions, examples: int = 4) -> dict:
     - "fitted": M, the images whose clearly red region is whole (``red_region``);
       "depth" (M,) m, "radius" (M,) px, "radius_k" (k of r = k / z, px m) and
       "radius_rms_px";
+    - "full_radius" (M,) px (``full_radius``), its fit "full_radius_k" and
+      "full_radius_rms_px"; "profile" (10, 3), the mean over the M images of their
+      ``radial_profile`` with R = full_radius_k / z, "profile_by_depth" (3, 10, 3) the same
+      per depth bin "depth_bins" (m), and "saturated_fraction" (M,), the share of each
+      ball's pixels below r / R = 0.6 that are (255, 0, 0) exactly;
     - "convention": ``fit_label_convention`` of the red centroids;
     - "examples": up to ``examples`` (crop (96, 96, 3) uint8, depth m), spread in depth;
     - "course": ``COURSE``.
@@ -153,7 +224,7 @@ def measure_images(paths, positions, examples: int = 4) -> dict:
     paths = list(paths)
     positions = check_shape("positions", positions, (len(paths), 3))
     colours = np.empty(len(paths), dtype=int)
-    regions, non_white = [], []
+    regions, non_white, balls = [], [], []
     for path in paths:
         image = read_png(path)
         if image.shape != (HEIGHT, WIDTH, 3):
@@ -162,6 +233,7 @@ def measure_images(paths, positions, examples: int = 4) -> dict:
         regions.append(red_region(image))
         colours[len(regions) - 1] = distinct_colours(image)
         non_white.append(np.argwhere(_non_white(image)))  # (n, 2) rows, cols
+        balls.append(_ball_crop(image))
     used = np.array([i for i, r in enumerate(regions) if r["inside"]], dtype=int)
     if len(used) < 2:
         raise ValueError(f"paths: expected at least 2 images with a whole clearly red ball, got "
@@ -169,6 +241,16 @@ def measure_images(paths, positions, examples: int = 4) -> dict:
     radius = np.array([regions[i]["radius"] for i in used])
     depth = positions[used, 2]
     k, rms = fit_inverse_depth(radius, depth)
+    full = np.array([balls[i][2] for i in used])
+    full_k, full_rms = fit_inverse_depth(full, depth)
+    profiles = np.array([radial_profile(balls[i][0], balls[i][1], full_k / z)
+                         for i, z in zip(used, depth)])
+    saturated = np.array([saturated_fraction(balls[i][0], balls[i][1], full_k / z)
+                          for i, z in zip(used, depth)])
+    bins = np.digitize(depth, DEPTH_BINS[1:-1])
+    by_depth = np.array([np.nanmean(profiles[bins == b], axis=0) if np.any(bins == b)
+                         else np.full(profiles.shape[1:], np.nan)
+                         for b in range(len(DEPTH_BINS) - 1)])
     pixels = np.array([[regions[i]["u"], regions[i]["v"]] for i in used])
     convention = fit_label_convention(pixels, positions[used])
     # Background: every pixel off the ball's predicted geometric disc must be pure white.
@@ -195,6 +277,13 @@ def measure_images(paths, positions, examples: int = 4) -> dict:
         "radius_k": k,
         "radius_rms_px": rms,
         "distinct_colours_whole": colours[used],
+        "full_radius": full,
+        "full_radius_k": full_k,
+        "full_radius_rms_px": full_rms,
+        "profile": np.nanmean(profiles, axis=0),
+        "profile_by_depth": by_depth,
+        "depth_bins": DEPTH_BINS.copy(),
+        "saturated_fraction": saturated,
         "convention": convention,
         "examples": [(_crop(image, regions[i]["u"], regions[i]["v"]), float(positions[i, 2]))
                      for i, image in images.items()],
@@ -202,9 +291,34 @@ def measure_images(paths, positions, examples: int = 4) -> dict:
     }
 
 
+def profile_axes(ax, stats: dict):
+    """Draw on ``ax`` our radial profile (R, G per ring of r / R, mean and per depth bin)
+    against the course's; returns ``ax``. ``stats`` from ``measure_images``."""
+    mids = (PROFILE_EDGES[:-1] + PROFILE_EDGES[1:]) / 2
+    course = np.asarray(stats["course"]["profile"])
+    bins = stats["depth_bins"]
+    for b, row in enumerate(stats["profile_by_depth"]):
+        if np.isfinite(row).all():
+            ax.plot(mids, row[:, 0], color="tab:red", lw=0.8, alpha=0.35,
+                    label="ours per depth bin (1 m)" if b == 0 else None)
+    ax.plot(mids, stats["profile"][:, 0], "o-", color="tab:red", label="ours, red")
+    ax.plot(mids, stats["profile"][:, 1], "o-", color="tab:green", label="ours, green = blue")
+    ax.plot(mids, course[:, 0], "ks--", mfc="none", label="course, red")
+    ax.plot(mids, course[:, 1], "k^--", mfc="none", label="course, green")
+    ax.set_xlabel(f"r / R, R = {stats['full_radius_k']:.1f} / z (course "
+                  f"{stats['course']['full_radius_k']:.0f} / z)")
+    ax.set_ylabel("mean value per ring (of 255)")
+    ax.set_title(f"radial profile ({bins[0]:.0f}-{bins[-1]:.0f} m)", fontsize=10)
+    ax.set_ylim(-5, 265)
+    ax.legend(fontsize=7, loc="center left", framealpha=1.0)
+    ax.grid(alpha=0.3)
+    return ax
+
+
 def comparison_figure(stats: dict, title: str = "our rendered images against the course's "
                                                  "measured statistics"):
-    """Figure: example crops, clearly red radius against depth, distinct colours per image.
+    """Figure: example crops, clearly red radius against depth, distinct colours per image
+    and the radial profile (``profile_axes``).
 
     ``stats`` from ``measure_images``. The radius panel draws our points, our fit k / z,
     the course's 90 / z and the geometric f r / z = 100 / z; the colour panel marks the
@@ -214,8 +328,8 @@ def comparison_figure(stats: dict, title: str = "our rendered images against the
 
     course = stats["course"]
     examples = stats["examples"]
-    fig = plt.figure(figsize=(13.0, 4.3), layout="constrained")
-    grid = fig.add_gridspec(2, 4, width_ratios=[0.9, 0.9, 2.2, 2.0])
+    fig = plt.figure(figsize=(17.0, 4.3), layout="constrained")
+    grid = fig.add_gridspec(2, 5, width_ratios=[0.9, 0.9, 2.2, 2.0, 2.2])
     for j, (crop, z) in enumerate(examples[:4]):
         ax = fig.add_subplot(grid[j // 2, j % 2])
         ax.imshow(crop, interpolation="nearest")
@@ -256,6 +370,9 @@ def comparison_figure(stats: dict, title: str = "our rendered images against the
     ax.set_title("colours per image", fontsize=10)
     ax.set_ylim(0, ax.get_ylim()[1] * 1.45)  # room for the legend above the bars
     ax.legend(fontsize=8, loc="upper left", framealpha=1.0)
+
+    ax = fig.add_subplot(grid[:, 4])
+    profile_axes(ax, stats)
 
     c = stats["convention"]
 
