@@ -176,17 +176,128 @@ def save_depth_checkpoint(path: Path, model: DepthNet, config: DepthTrainConfig,
     return Path(path)
 
 
+def checkpoint_command(path: Path) -> str:
+    """The command that remakes the checkpoint ``path`` (``--force``: it exists)."""
+    for fast, (plain, ablation) in CHECKPOINTS.items():
+        option = " --fast" if fast else ""
+        if Path(path) == plain:
+            return f"pset4 train-depth{option} --force"
+        if Path(path) == ablation:
+            return f"pset4 train-depth-ablation{option} --force"
+    return "pset4 train-depth --force"
+
+
+def _bad(path: Path, message: str):
+    from pset4.errors import BadInputError
+
+    return BadInputError(f"not a depth checkpoint of pset4 train-depth: {message}", path=path,
+                         command=checkpoint_command(path))
+
+
+def _check_keys(path: Path, where: str, value, expected) -> None:
+    """``value`` must be a dict with exactly the keys ``expected``."""
+    if not isinstance(value, dict):
+        raise _bad(path, f"expected {where} to be a dict, got {type(value).__name__}")
+    missing, extra = sorted(set(expected) - set(value)), sorted(set(value) - set(expected))
+    if missing or extra:
+        raise _bad(path, f"{where}: expected the keys {', '.join(sorted(expected))}; "
+                         + "; ".join(f"{label} {', '.join(map(str, keys))}" for label, keys
+                                     in (("missing", missing), ("unknown", extra)) if keys))
+
+
+def _check_number(path: Path, where: str, value, kind: type, low=None, high=None) -> None:
+    """``value`` must be a ``kind`` (int: a whole number, float: any finite real; never a
+    bool unless ``kind`` is bool) within [low, high]."""
+    import math
+
+    if kind is bool:
+        ok = isinstance(value, bool)
+    elif kind is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    else:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) \
+            and math.isfinite(value)
+    ok = ok and (low is None or value >= low) and (high is None or value <= high)
+    if not ok:
+        bounds = "" if low is None else f" in [{low}, {'inf' if high is None else high}]"
+        raise _bad(path, f"expected {where} a {kind.__name__}{bounds}, got {value!r}")
+
+
+#: StereoRig fields: (type, low, high). The network needs H and W multiples of 32, >= 64.
+RIG_FIELDS = {"height": (int, 64, None), "width": (int, 64, None),
+              "focal_fraction": (float, 1e-6, None), "baseline": (float, 1e-6, None),
+              "camera_height": (float, 1e-6, None), "horizon_fraction": (float, 0.0, 1.0),
+              "wall_depth": (float, 1e-6, None)}
+
+
+def checked_payload(payload, path: Path) -> tuple[DepthTrainConfig, StereoRig]:
+    """Check a loaded checkpoint ``payload`` (the dict of :func:`save_depth_checkpoint`):
+    exactly its keys, a configuration of exactly :class:`DepthTrainConfig`'s fields with
+    values of their types, a rig of :class:`StereoRig`'s fields (sizes multiples of 32,
+    positive lengths). Returns (config, rig); ``BadInputError`` naming the file, the entry,
+    the expected and the actual value, and the command that remakes it, otherwise."""
+    from dataclasses import fields
+
+    _check_keys(path, "the checkpoint", payload, ("state_dict", "config", "rig", "info"))
+    config, rig = payload["config"], payload["rig"]
+    _check_keys(path, "config", config, [f.name for f in fields(DepthTrainConfig)])
+    for field in fields(DepthTrainConfig):
+        default = getattr(DEFAULT, field.name)
+        if field.name == "channels":
+            channels = config["channels"]
+            if not (isinstance(channels, (list, tuple)) and len(channels) == len(default)):
+                raise _bad(path, f"expected config.channels a list of {len(default)} widths, "
+                                 f"got {channels!r}")
+            for i, width in enumerate(channels):
+                _check_number(path, f"config.channels[{i}]", width, int, 1, 4096)
+        elif field.name == "scales":
+            _check_number(path, "config.scales", config["scales"], int, 1, 3)
+        else:
+            _check_number(path, f"config.{field.name}", config[field.name], type(default),
+                          *((0, None) if type(default) in (int, float) else ()))
+    _check_keys(path, "rig", rig, RIG_FIELDS)
+    for name, (kind, low, high) in RIG_FIELDS.items():
+        _check_number(path, f"rig.{name}", rig[name], kind, low, high)
+        if name in ("height", "width") and rig[name] % 32:
+            raise _bad(path, f"expected rig.{name} a multiple of 32, got {rig[name]}")
+    if not isinstance(payload["info"], dict):
+        raise _bad(path, f"expected info to be a dict, got {type(payload['info']).__name__}")
+    return (DepthTrainConfig(**(config | {"channels": tuple(config["channels"])})),
+            StereoRig(**rig))
+
+
 def load_depth_checkpoint(path: Path, device=None):
-    """Load a checkpoint: returns (model in eval mode, DepthTrainConfig, StereoRig, info)."""
+    """Load a checkpoint: returns (model in eval mode, DepthTrainConfig, StereoRig, info).
+
+    Raises ``MissingInputError`` when ``path`` does not exist and ``BadInputError`` (one
+    line naming the file, what is wrong and the command that remakes it) when it cannot be
+    read, is not a checkpoint of :func:`save_depth_checkpoint` (:func:`checked_payload`), or
+    its weights do not fit its configuration. Only tensors and plain values are unpickled
+    (``weights_only``): a planted object is refused, never run.
+    """
+    import pickle
+
+    from pset4.errors import MissingInputError
+
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{path} is missing; run `pset4 train-depth` to train it")
-    payload = torch.load(path, map_location="cpu", weights_only=True)
-    fields = payload["config"]
-    config = DepthTrainConfig(**(fields | {"channels": tuple(fields["channels"])}))
-    rig = StereoRig(**payload["rig"])
+        raise MissingInputError("depth checkpoint is missing", path=path,
+                                command=checkpoint_command(path).replace(" --force", ""))
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as error:
+        # torch's own text can advise weights_only=False, which would run a planted file.
+        raise _bad(path, f"cannot be read ({type(error).__name__}: truncated, corrupt or "
+                         "holding objects other than tensors)") from None
+    config, rig = checked_payload(payload, path)
     model = make_model(config)
-    model.load_state_dict(payload["state_dict"])
+    try:
+        model.load_state_dict(payload["state_dict"])
+    except (RuntimeError, TypeError, AttributeError) as error:
+        first = str(error).strip().splitlines()
+        raise _bad(path, "the weights do not fit its configuration "
+                         f"({first[1].strip() if len(first) > 1 else type(error).__name__})"
+                   ) from None
     model.to(device or choose_device()).eval()
     return model, config, rig, payload["info"]
 
