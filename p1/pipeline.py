@@ -30,7 +30,7 @@ from p1.problems import (
     generate_image_left,
     generate_image_right,
 )
-from p1.stereo_pair import DATA_PATH, load_pair, write_data
+from p1.stereo_pair import DATA_PATH, fill_holes, load_pair, write_data
 from pset4.errors import BadInputError, MissingInputError
 from pset4.io import save_figure
 
@@ -50,15 +50,15 @@ def generate_data(force: bool, fast: bool) -> None:
 
 
 def pair_tensors(arrays: dict) -> dict[str, torch.Tensor]:
-    """The pair as float32 tensors: images (1, 3, H, W); disparities (1, 1, H, W) as
-    fractions of W with unknown values set to 0, and boolean masks ``known_l``, ``known_r``."""
+    """The pair (the arrays of ``p1/data.npz``) as tensors: images (1, 3, H, W) float32;
+    disparities (1, 1, H, W) float32, dense (holes filled), as fractions of W; and the
+    boolean masks ``known_l``, ``known_r`` (1, 1, H, W) of measured disparities."""
     disparities = torch.from_numpy(np.asarray(arrays["disparities"], dtype=np.float32))
-    known = torch.isfinite(disparities)
-    filled = torch.where(known, disparities, torch.zeros_like(disparities))
+    known = torch.from_numpy(np.asarray(arrays["disparities_known"], dtype=bool))
     return {
         "img_l": torch.from_numpy(np.asarray(arrays["left_image"], dtype=np.float32)),
         "img_r": torch.from_numpy(np.asarray(arrays["right_image"], dtype=np.float32)),
-        "disp_l": filled[:, :1], "disp_r": filled[:, 1:],
+        "disp_l": disparities[:, :1], "disp_r": disparities[:, 1:],
         "known_l": known[:, :1], "known_r": known[:, 1:],
     }
 
@@ -251,8 +251,11 @@ def check_pair(arrays: dict, path: Path = DATA_PATH, command: str = "pset4 data 
     """Raise ``BadInputError`` (naming ``path`` and ``command``) unless ``arrays`` is a pair.
 
     A pair: ``left_image``, ``right_image`` (B, 3, H, W) finite real values in [0, 1];
-    ``disparities`` (B, 2, H, W) fractions of W, >= 0 or NaN (unknown), never inf.
+    ``disparities`` (B, 2, H, W) fractions of W, finite and >= 0; ``disparities_known``
+    (B, 2, H, W) bool. The older format, without ``disparities_known`` and NaN where
+    unknown (never inf), is a pair too (:func:`read_pair` converts it).
     """
+    older = "disparities_known" not in arrays
     missing = sorted(set(PAIR_CHANNELS) - set(arrays))
     if missing:
         raise BadInputError(f"expected the arrays {', '.join(PAIR_CHANNELS)}, "
@@ -267,19 +270,31 @@ def check_pair(arrays: dict, path: Path = DATA_PATH, command: str = "pset4 data 
             raise BadInputError(f"{name}: expected B, H, W = {shape} like left_image, got "
                                 f"{array.shape}", path=path, command=command)
         shape = (array.shape[0], *array.shape[2:])
-        if name == "disparities":
+        if name == "disparities" and older:
             bad, expected = np.isinf(array) | (array < 0), "values >= 0 or NaN"
+        elif name == "disparities":
+            bad, expected = ~(array >= 0) | np.isinf(array), "finite values >= 0"
         else:
             bad, expected = ~((array >= 0) & (array <= 1)), "finite values in [0, 1]"
         if bad.any():
             first = tuple(int(i) for i in np.argwhere(bad)[0])
             raise BadInputError(f"{name}: expected {expected}, got {array[first]} at index "
                                 f"{first}", path=path, command=command)
+    if not older:
+        known = np.asarray(arrays["disparities_known"])
+        if known.dtype != bool or known.shape != np.shape(arrays["disparities"]):
+            raise BadInputError(f"disparities_known: expected bool of the shape of disparities "
+                                f"{np.shape(arrays['disparities'])}, got {known.dtype} "
+                                f"{known.shape}", path=path, command=command)
 
 
 def read_pair(path: Path = DATA_PATH) -> dict[str, np.ndarray]:
     """The checked arrays of ``p1/data.npz``: ``MissingInputError`` if it is absent,
-    ``BadInputError`` (run ``pset4 data --force``) if it is corrupt or not a pair."""
+    ``BadInputError`` (run ``pset4 data --force``) if it is corrupt or not a pair.
+
+    A file of the older format (NaN where unknown) is returned in the current one: its
+    holes filled by ``fill_holes`` and ``disparities_known`` where it was finite.
+    """
     path = Path(path)
     if not path.exists():
         raise MissingInputError("the stereo pair is missing", path=path, command="pset4 data")
@@ -291,6 +306,14 @@ def read_pair(path: Path = DATA_PATH) -> dict[str, np.ndarray]:
         raise BadInputError(f"not a readable .npz file ({error})", path=path,
                             command="pset4 data --force") from None
     check_pair(arrays, path)
+    if "disparities_known" not in arrays:  # the older format: NaN where unknown
+        known = np.isfinite(arrays["disparities"])
+        if not known.any(axis=(-2, -1)).all():
+            raise BadInputError("disparities: expected some known (finite) values in each "
+                                "map, got a map of NaN only", path=path,
+                                command="pset4 data --force")
+        arrays = arrays | {"disparities": fill_holes(arrays["disparities"]),
+                           "disparities_known": known}
     return arrays
 
 

@@ -10,7 +10,11 @@ are scaled by the same factor: d / W = (d / 4) / (W / 4).
 
 File format of ``p1/data.npz``: ``left_image``, ``right_image`` (1, 3, H, W)
 float32 in [0, 1]; ``disparities`` (1, 2, H, W) float32, channel 0 the left disparity,
-channel 1 the right one, as fractions of W (d = x_left - x_right >= 0), NaN where unknown.
+channel 1 the right one, as fractions of W (d = x_left - x_right >= 0), dense: the holes
+(no ground truth, occluded, or outside the other view) filled by :func:`fill_holes`;
+``disparities_known`` (1, 2, H, W) bool, True where the disparity was measured. Dense,
+because the starter's main saves the maps with ``plt.imsave``, and one NaN makes such an
+image wholly transparent; metrics "on pixels with known disparity" use the mask.
 """
 
 from __future__ import annotations
@@ -74,6 +78,40 @@ def forward_warp_disparity(disp_left: np.ndarray) -> np.ndarray:
     return best.reshape(height, width).astype(np.float32)
 
 
+def _nearest_known(known: np.ndarray) -> np.ndarray:
+    """(..., W) column index of the nearest known pixel at or left of each pixel, -1 if none."""
+    columns = np.where(known, np.arange(known.shape[-1]), -1)
+    return np.maximum.accumulate(columns, axis=-1)
+
+
+def fill_holes(disparity: np.ndarray) -> np.ndarray:
+    """Fill the NaN of a disparity map (..., H, W) along its rows, favouring the background.
+
+    A hole takes the smaller of the nearest known disparities to its left and to its right
+    in its row (the farther surface: holes are mostly occlusions, which the background
+    fills), or the one that exists; a row with nothing known takes the smallest known
+    disparity of its map. A map with nothing known is refused (``ValueError``).
+    Returns a new float array of the same shape and dtype, without NaN.
+    """
+    disparity = np.asarray(disparity)
+    known = np.isfinite(disparity)
+    if not known.any(axis=(-2, -1)).all():
+        raise ValueError(f"disparity: expected at least one known (finite) value per map, "
+                         f"got a map of shape {disparity.shape[-2:]} with none")
+    width = disparity.shape[-1]
+    left = _nearest_known(known)
+    right = width - 1 - _nearest_known(known[..., ::-1])[..., ::-1]
+    candidates = np.full((2,) + disparity.shape, np.inf)
+    for k, index in enumerate((left, right)):
+        found = (index >= 0) & (index < width)
+        values = np.take_along_axis(disparity, np.clip(index, 0, width - 1), axis=-1)
+        candidates[k][found] = values[found]
+    fill = candidates.min(axis=0)
+    floor = np.nanmin(disparity, axis=(-2, -1), keepdims=True)
+    fill = np.where(np.isfinite(fill), fill, floor)
+    return np.where(known, disparity, fill).astype(disparity.dtype)
+
+
 def build_pair() -> dict[str, np.ndarray]:
     """The arrays of ``p1/data.npz`` (format in the module docstring), built in memory."""
     left, right, disp_left = load_motorcycle()
@@ -83,7 +121,8 @@ def build_pair() -> dict[str, np.ndarray]:
     return {
         "left_image": np.ascontiguousarray(left.transpose(2, 0, 1)[None]),
         "right_image": np.ascontiguousarray(right.transpose(2, 0, 1)[None]),
-        "disparities": disparities.astype(np.float32),
+        "disparities": fill_holes(disparities.astype(np.float32)),
+        "disparities_known": np.isfinite(disparities),
     }
 
 

@@ -21,8 +21,7 @@ from p1.stereo_pair import build_pair
 def _real_pair():
     arrays = build_pair()
     disparities = torch.from_numpy(arrays["disparities"])
-    known = torch.isfinite(disparities)
-    disparities = torch.where(known, disparities, torch.zeros_like(disparities))
+    known = torch.from_numpy(arrays["disparities_known"])
     return (torch.from_numpy(arrays["left_image"]), torch.from_numpy(arrays["right_image"]),
             disparities[:, :1], disparities[:, 1:], known[:, :1], known[:, 1:])
 

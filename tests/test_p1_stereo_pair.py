@@ -5,11 +5,25 @@ from __future__ import annotations
 
 from functools import lru_cache
 
-import numpy as np
-import torch
+import matplotlib
 
-from p1.pipeline import pair_tensors, synthesis_metrics, view_synthesis
-from p1.stereo_pair import build_pair, forward_warp_disparity, load_pair, write_data
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+from p1.pipeline import pair_tensors, read_pair, synthesis_metrics, view_synthesis  # noqa: E402
+from p1.problems import generate_image_left, generate_image_right  # noqa: E402
+from p1.stereo_pair import (  # noqa: E402
+    build_pair,
+    fill_holes,
+    forward_warp_disparity,
+    load_motorcycle,
+    load_pair,
+    save_npz,
+    write_data,
+)
 
 
 @lru_cache(maxsize=1)
@@ -52,16 +66,76 @@ def test_forward_warp_of_a_fronto_parallel_plane():
 
 def test_format_of_the_pair():
     arrays = _arrays()
-    assert set(arrays) == {"left_image", "right_image", "disparities"}
+    assert set(arrays) == {"left_image", "right_image", "disparities", "disparities_known"}
     assert arrays["left_image"].shape == arrays["right_image"].shape == (1, 3, 500, 741)
-    assert arrays["disparities"].shape == (1, 2, 500, 741)
-    assert all(a.dtype == np.float32 for a in arrays.values())
+    assert arrays["disparities"].shape == arrays["disparities_known"].shape == (1, 2, 500, 741)
+    assert arrays["disparities_known"].dtype == bool
+    assert all(arrays[k].dtype == np.float32 for k in ("left_image", "right_image", "disparities"))
     for name in ("left_image", "right_image"):
         assert 0.0 <= arrays[name].min() and arrays[name].max() <= 1.0
-    disparities = arrays["disparities"]
-    known = np.isfinite(disparities)
+    disparities, known = arrays["disparities"], arrays["disparities_known"]
+    assert np.isfinite(disparities).all()  # dense: the holes filled
     assert 0.8 < known[:, 0].mean() < 1.0 and 0.8 < known[:, 1].mean() < 1.0
-    assert (disparities[known] > 0).all() and (disparities[known] < 0.1).all()  # fractions of W
+    assert (disparities > 0).all() and (disparities < 0.1).all()  # fractions of W
+    # The known pixels are scikit-image's ground truth, unchanged, and only those.
+    _, _, truth = load_motorcycle()
+    np.testing.assert_array_equal(known[0, 0], np.isfinite(truth))
+    np.testing.assert_array_equal(disparities[0, 0][known[0, 0]],
+                                  truth[np.isfinite(truth)] / np.float32(741))
+
+
+def _brute_force_fill(disparity: np.ndarray) -> np.ndarray:
+    """Each hole: min of the nearest known values left and right in its row (or the one
+    there is); a row with none known: the map's smallest known value."""
+    out = disparity.copy()
+    floor = np.nanmin(disparity)
+    for y, row in enumerate(disparity):
+        for x in np.flatnonzero(np.isnan(row)):
+            left = [v for v in row[:x][::-1] if np.isfinite(v)][:1]
+            right = [v for v in row[x + 1:] if np.isfinite(v)][:1]
+            out[y, x] = min(left + right) if left + right else floor
+    return out
+
+
+def test_holes_are_filled_from_the_row_favouring_the_background():
+    rng = np.random.default_rng(3)
+    disparity = rng.uniform(1.0, 9.0, (6, 30))
+    disparity[rng.random((6, 30)) < 0.3] = np.nan
+    disparity[2] = np.nan  # a row with nothing known
+    disparity[4, :5] = np.nan  # a hole at the border
+    filled = fill_holes(disparity)
+    np.testing.assert_array_equal(filled, _brute_force_fill(disparity))
+    both = fill_holes(np.stack([disparity, disparity[::-1]]))  # maps of a batch, separately
+    np.testing.assert_array_equal(both[1], _brute_force_fill(disparity[::-1]))
+    with pytest.raises(ValueError, match=r"disparity: expected at least one known"):
+        fill_holes(np.stack([disparity, np.full_like(disparity, np.nan)]))
+
+
+def test_the_starters_imsave_calls_write_opaque_images(tmp_path):
+    """The starter's main saves disparities[0, 0], [0, 1] and the two warped disparities
+    with plt.imsave(cmap='plasma'); a NaN anywhere made such an image wholly transparent."""
+    arrays = _arrays()
+    disparities = torch.from_numpy(arrays["disparities"])
+    disp_l, disp_r = disparities[:, :1], disparities[:, 1:]
+    maps = {"disp_left": disparities[0, 0], "disp_right": disparities[0, 1],
+            "warped_left": generate_image_left(disp_r, disp_l)[0, 0],
+            "warped_right": generate_image_right(disp_l, disp_r)[0, 0]}
+    for name, values in maps.items():
+        plt.imsave(tmp_path / f"{name}.png", values.numpy(), cmap="plasma")
+        image = plt.imread(tmp_path / f"{name}.png")
+        assert image.shape == (500, 741, 4)
+        assert (image[..., 3] == 1.0).all(), f"{name}: transparent pixels"
+        assert len(np.unique(image[..., :3].reshape(-1, 3), axis=0)) > 50, f"{name}: flat"
+
+
+def test_an_older_file_with_nan_disparities_is_read_in_the_current_format(tmp_path):
+    arrays = _arrays()
+    older = {k: arrays[k] for k in ("left_image", "right_image")}
+    older["disparities"] = np.where(arrays["disparities_known"], arrays["disparities"], np.nan)
+    path = save_npz(tmp_path / "data.npz", older)
+    read = read_pair(path)
+    for name, array in arrays.items():
+        np.testing.assert_array_equal(read[name], array)
 
 
 def test_write_data_is_atomic_kept_and_byte_identical(tmp_path):
@@ -77,7 +151,8 @@ def test_write_data_is_atomic_kept_and_byte_identical(tmp_path):
     for name, array in _arrays().items():
         np.testing.assert_array_equal(loaded[name], array)
     with np.load(path) as archive:
-        assert sorted(archive.files) == ["disparities", "left_image", "right_image"]
+        assert sorted(archive.files) == ["disparities", "disparities_known", "left_image",
+                                         "right_image"]
 
 
 def test_rebuilt_views_are_much_closer_than_the_unwarped_ones():
@@ -104,3 +179,29 @@ def test_rebuilt_views_are_much_closer_than_the_unwarped_ones():
         errors.append(error[known[0, 0].numpy()].mean())
     assert abs(errors[0] - metrics["l1_rebuilt_left"]) < 1e-3
     assert errors[1] > metrics["l1_unwarped_left"]
+
+
+def test_a_current_file_with_nan_or_a_bad_mask_is_refused(tmp_path):
+    from pset4.errors import BadInputError
+
+    rng = np.random.default_rng(2)
+    good = {"left_image": rng.uniform(0, 1, (1, 3, 4, 6)).astype(np.float32),
+            "right_image": rng.uniform(0, 1, (1, 3, 4, 6)).astype(np.float32),
+            "disparities": rng.uniform(0, 0.2, (1, 2, 4, 6)).astype(np.float32),
+            "disparities_known": rng.random((1, 2, 4, 6)) < 0.8}
+    nan = good["disparities"].copy()
+    nan[0, 1, 2, 3] = np.nan
+    bad = {"nan": ({"disparities": nan}, r"disparities: expected finite values >= 0, got nan "
+                                         r"at index \(0, 1, 2, 3\)"),
+           "mask dtype": ({"disparities_known": np.ones((1, 2, 4, 6), np.float32)},
+                          r"disparities_known: expected bool .* got float32"),
+           "mask shape": ({"disparities_known": np.ones((1, 1, 4, 6), bool)},
+                          r"disparities_known: expected bool of the shape of disparities "
+                          r"\(1, 2, 4, 6\), got bool \(1, 1, 4, 6\)")}
+    read = read_pair(save_npz(tmp_path / "good.npz", good))
+    for name, array in good.items():
+        np.testing.assert_array_equal(read[name], array)
+    for name, (change, message) in bad.items():
+        path = save_npz(tmp_path / f"{name.replace(' ', '_')}.npz", good | change)
+        with pytest.raises(BadInputError, match=message):
+            read_pair(path)
