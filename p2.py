@@ -7,6 +7,7 @@ with h the pinhole projection through K. Run ``python p2.py`` for the figures.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -169,12 +170,38 @@ def load_data(state_path=None, measurement_path=None):
     return states, measurements
 
 
+@contextmanager
+def data_must_filter(path: Path, command: str):
+    """Run the block's filters on a data set: a ``FilterDivergenceError`` there is the data's
+    fault (finite values no fly produces: far outside the image, say), raised as a
+    ``BadInputError`` naming the measurement file ``path`` and ``command``."""
+    from common.kalman import FilterDivergenceError
+    from pset4.errors import BadInputError
+
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):
+            yield
+    except FilterDivergenceError as error:
+        raise BadInputError(f"the EKF cannot follow these measurements ("
+                            f"{str(error).split(':')[0]}): not measurements of the model's fly",
+                            path=path, command=command) from None
+
+
+def filter_data_set(states, measurements) -> tuple:
+    """The filters of 2e on the data: ``(EKF outputs as Q2_solution.EKF returns them,
+    prior_comparison)``; ``BadInputError`` for measurements the EKF cannot follow."""
+    with data_must_filter(data_paths()[1], "pset4 data --force --only p2"):
+        return (Q2_solution().EKF(measurements),
+                prior_comparison(Q2_solution(), states, measurements))
+
+
 def validate_inputs(fast: bool = False) -> None:
-    """Read and check every input of :func:`make_figures` (the Q2E files); write nothing.
+    """Read and check every input of :func:`make_figures` (the Q2E files, and that the EKF
+    can follow the measurements); write nothing.
 
     Raises the ``pset4.errors.UserError`` subclass that fits (missing or bad file).
     """
-    load_data()
+    filter_data_set(*load_data())
 
 
 def per_axis_errors(states, means, covs) -> dict:
@@ -289,10 +316,10 @@ def make_figures(fast: bool = False) -> dict:
     from pset4.io import save_figure
 
     states, measurements = load_data()  # checked before anything is written
+    (means, covs, obs_means, obs_covs), priors = filter_data_set(states, measurements)
     states_sim, observations_sim = course_simulation(Q2_solution, DATA_SEED, 100)
     save_figure(plot_simulation(states_sim, observations_sim), "2c_simulation")
 
-    means, covs, obs_means, obs_covs = Q2_solution().EKF(measurements)
     fig, ax = plt.subplots(figsize=(8, 6))
     plotting.setup_image_axes(ax, "2e: predicted measurements (95 % ellipses) over measurements")
     plot_predicted_measurements(ax, measurements, obs_means, obs_covs)
@@ -324,7 +351,7 @@ def make_figures(fast: bool = False) -> dict:
 
     return {
         "data_run": per_axis_errors(states, means, covs),
-        "prior_comparison": prior_comparison(Q2_solution(), states, measurements),
+        "prior_comparison": priors,
         "monte_carlo": per_axis_errors(mc_states, mc_result.means, mc_result.covs) | {"runs": runs},
         "nees": {k: v for k, v in nees.items() if k != "per_step"},
         "nis": {k: v for k, v in nis.items() if k != "per_step"},

@@ -23,6 +23,7 @@ from p2 import (
     Q2_solution,
     consistency,
     course_simulation,
+    data_must_filter,
     prior_comparison,
 )
 
@@ -198,12 +199,20 @@ def load_data(directory=None) -> tuple[np.ndarray, np.ndarray]:
     return states, measurements
 
 
+def filter_data_set(states, measurements, directory=None) -> tuple:
+    """The filters of 3d on the data: ``((mono, stereo) of run_ekfs, prior_comparison)``;
+    ``BadInputError`` naming the measurement file for measurements they cannot follow."""
+    with data_must_filter(_data_dir(directory) / MEASUREMENT_FILE, "pset4 data --force --only p3"):
+        return run_ekfs(measurements), prior_comparison(Q3_solution(), states, measurements)
+
+
 def validate_inputs(fast: bool = False, directory=None) -> None:
-    """Read and check every input of :func:`make_figures` (the Q3D files); write nothing.
+    """Read and check every input of :func:`make_figures` (the Q3D files, and that the EKFs
+    can follow the measurements); write nothing.
 
     Raises the ``pset4.errors.UserError`` subclass that fits (missing or bad file).
     """
-    load_data(directory)
+    filter_data_set(*load_data(directory), directory)
 
 
 # --------------------------------------------------------------------------- Monte Carlo
@@ -475,13 +484,12 @@ def make_figures(fast: bool = False, data_dir=None, figure_dir=None) -> dict:
     print("  p3: stereo and mono EKF on the 3d data set", flush=True)
     states, measurements = load_data(data_dir)
     times = process.DT * np.arange(1, len(states) + 1)
-    mono, stereo = run_ekfs(measurements)
+    (mono, stereo), priors = filter_data_set(states, measurements, data_dir)
     save_figure(figure_predicted_measurements(measurements, stereo.predicted_obs_means,
                                               stereo.predicted_obs_covs),
                 "3d_predicted_measurements", figure_dir)
     save_figure(figure_estimated_positions(states, stereo.means, stereo.covs),
                 "3d_estimated_positions", figure_dir)
-    priors = prior_comparison(Q3_solution(), states, measurements)
 
     print(f"  p3: Monte Carlo, {runs} trajectories, mono and stereo EKF", flush=True)
     mc_states, mc_meas = simulate_runs(runs)

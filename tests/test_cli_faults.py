@@ -169,6 +169,43 @@ def test_truncated_state_file_stops_figures_before_anything_is_written(world):
     assert calls(world) == []  # the stage before p2 did not run either
 
 
+@pytest.mark.parametrize("stage, scale", [("p2", 1e3), ("p2", 1e300), ("p3", 1e6)])
+def test_finite_but_absurd_measurements_stop_figures_before_anything_is_written(world, stage,
+                                                                               scale):
+    """Issue 17.5: a Q2E file of finite but absurd values ended in a FilterDivergenceError
+    traceback, after 2c_simulation.png was written. The course's own data, scaled."""
+    import p2
+    import p3
+
+    root = world["root"]
+    (root / "data").mkdir(parents=True)
+    if stage == "p2":  # rows t = 1..99 of the course's simulation, as the files hold them
+        states, observations = (a[1:] for a in p2.course_simulation(p2.Q2_solution))
+        names = ("Q2E_state.npy", "Q2E_measurement.npy")
+    else:
+        states, observations = p3.simulate_data_set()
+        names = (p3.STATE_FILE, p3.MEASUREMENT_FILE)
+    np.save(root / "data" / names[0], states)
+    np.save(root / "data" / names[1], observations * scale)
+    before = old_outputs(root)
+    result = pset4(world, FAKE | {stage: stage}, "figures")
+    assert_one_line_error(result, names[1], "EKF cannot follow",
+                          f"pset4 data --force --only {stage}")
+    assert snapshot(root) == before  # no figure, no metrics.json rewritten
+    assert calls(world) == []  # the stage before it did not run either
+
+
+def test_the_course_data_passes_the_filter_check(tmp_path, monkeypatch):
+    import p2
+    import p3
+    from pset4 import paths
+
+    monkeypatch.setattr(paths, "DATA_DIR", tmp_path)
+    for stage in (p2, p3):
+        stage.generate_data()
+        stage.validate_inputs()
+
+
 def p4_inputs(root: Path, noise: str | None) -> None:
     """The files problem 4's figures read, without training or rendering: white frames,
     positions and detections of the right shapes, a checkpoint placeholder, ``noise``."""
