@@ -20,21 +20,16 @@ import torch
 from PIL import Image
 from torchvision import transforms
 
-# Only torch (and, for PIL images, pillow): the course's notebook imports this file as
+# Only torch, torchvision, numpy and pillow: the course's notebook imports this file as
 # ``from problems import ...`` from inside p1/, without the package and without ``common``.
 
 __all__ = ["StereoRandomFlip", "bilinear_sampler", "generate_image_left", "generate_image_right"]
 
 
 def _check_tensor_shape(name: str, tensor, expected: tuple) -> None:
-    """ValueError unless ``tensor`` is a torch.Tensor whose shape matches ``expected``.
-
-    ``expected`` lists every dimension: an int is a required size, ``None`` or a name such
-    as ``"H"`` matches any size (``None`` is shown as ``N``). The message names the
-    argument, the expected and the actual shape: ``"img: expected shape (B, C, H, W), got
-    (3, 4, 5)"`` (the same style as ``common.checks.check_shape``, which this file must not
-    import). Reads the shape only: no copy, fine for CUDA, meta and grad tensors.
-    """
+    """ValueError unless ``tensor`` is a torch.Tensor of shape ``expected``: an int is a
+    required size, ``None`` or a name such as ``"H"`` any size. Message: ``"img: expected
+    shape (B, C, H, W), got (3, 4, 5)"``."""
     if not isinstance(tensor, torch.Tensor):
         raise ValueError(f"{name}: expected a torch.Tensor, got {type(tensor).__name__}")
     shape = tuple(tensor.shape)
@@ -224,23 +219,14 @@ def _centres(count: int, padded: int, dtype: torch.dtype, device: torch.device) 
 class _ShiftRows(torch.autograd.Function):
     """out[n, c, y, x] = img[n, c, y, x + disp[n, y, x] W], linear along x, zeros outside.
 
-    One ``grid_sample`` call forward and one ``grid_sampler_2d_backward`` call backward: the
-    same two kernels as a bare ``grid_sample``, plus four small passes over the (N, H, W)
-    field (the grid: addcmul, nan_to_num, the y plane; the disparity gradient: a multiply), so
-    it costs a bare ``grid_sample`` plus those passes (``benchmarks/bench_sampler.py``, and
-    its ``profile`` for the per-op times). The CPU kernel always computes the grid gradient
-    (``output_mask`` only skips the image gradient), and its image gradient, a scatter of 4
-    taps per channel, is most of its time: no torch op scatters 2 taps for less.
-    Exactness: the input is seen through a power-of-two geometry (padded with zero columns
-    and rows when needed) and ``align_corners=False``, where the normalised coordinate of
-    pixel centre i is (2 i + 1) / P - 1 with P a power of two. Every step of grid_sample's
-    un-normalisation ((g + 1) P / 2 - 1/2) is then exact for an integer source column, and the
-    source row is exactly y: its vertical weight is exactly 0. So zero disparity returns img
-    exactly and a whole-pixel shift shifts exactly. With one channel the rows are folded
-    into the batch (an input of height 1), so no other row is ever read. NaN, infinite and
-    huge disparities are moved over a width outside the image: output 0, gradients 0.
+    One ``grid_sample`` kernel forward and one backward, on a geometry padded to powers of
+    two with ``align_corners=False``: there the normalised centre (2 i + 1) / P - 1 maps back
+    to exactly i, so the source row is exactly y (vertical weight 0) and whole-pixel shifts
+    are exact. With one channel the rows are folded into the batch (height 1). NaN, infinite
+    and huge disparities sample over a width outside the image: output 0, gradients 0.
 
-    Inputs (already checked, float32 or float64): img (N, C, H, W), disp (N, H, W).
+    Inputs (checked, float32 or float64): img (N, C, H, W), disp (N, H, W). Returns
+    grid_sampler's output, (N, C, H, W) or, folded, (N H, 1, 1, W).
     """
 
     @staticmethod
@@ -253,16 +239,10 @@ class _ShiftRows(torch.autograd.Function):
         if (padded_height, padded_width) != (height, width):
             source = torch.nn.functional.pad(img, (0, padded_width - width,
                                                    0, padded_height - height))
-        # x = centre + scale disp, computed as centre + (v disp) (scale / v) by one addcmul:
-        # v = 2 padded_width is a power of two, so this is the one rounding of scale disp,
-        # and every disparity that would overflow grid_sample's un-normalisation overflows
-        # here, to +-inf. NaN and +-inf then become -3 and +-3, over a width outside the
-        # image: output 0, gradients 0. The grid is two planes of one (2, N, H, W) buffer,
-        # x then y (the row's centre; 0 when folded), seen as (N, H, W, 2): grid_sample
-        # reads each plane's (H, W) contiguously, and no (N, H, W) temporary is allocated.
-        # (The interleaved (x, y) grid needed that temporary and a third pass: 3-5 % slower
-        # per forward + backward at one thread, page faults included; per-row planes
-        # (N, H, 2, W) are slower still: grid_sample reads them row by row.)
+        # x = centre + scale disp by one addcmul; scaling by the power of two 2 P first makes
+        # any disparity that would overflow grid_sample's un-normalisation overflow here, to
+        # +-inf, which nan_to_num moves outside the image with NaN. The grid is two planes
+        # (x, then y) of one (2, N, H, W) buffer, seen as (N, H, W, 2).
         scale = 2.0 * width / padded_width  # d(grid x) / d(disp): exact (a power of two times W)
         centres = _centres(width, padded_width, img.dtype, img.device)
         planes = torch.empty((2, count, height, width), dtype=img.dtype, device=img.device)
@@ -311,30 +291,15 @@ def _shift_rows(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
 def bilinear_sampler(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
     """Shift ``img`` along x by a per-pixel disparity: out[..., y, x] = img[..., y, x + disp W].
 
-    img: (B, C, H, W) float (float16 / bfloat16 are computed in float32 and returned in
-    their own dtype); disp: (B, 1, H, W) (one disparity for every channel) or (B, C, H, W)
-    (one per channel, as the starter's ``bilinear_sampler(img, torch.ones_like(img) * 0.5)``),
-    either batch being 1 to broadcast over the other; disp is a fraction of the width W,
-    same dtype and device as img. The source column s = x + disp[y, x] W is interpolated
-    linearly between its two neighbouring pixel centres (integer columns) of the same row y:
-    with x0 = floor(s),
+    img (B, C, H, W) float (half precision computed in float32); disp (B, 1, H, W) or
+    (B, C, H, W) (one disparity per channel),
+    either batch may be 1; disp is a fraction of the width W, same dtype and device as img.
+    With s = x + disp W and x0 = floor(s), linearly along the row and zero outside the image:
 
-        out[y, x] = (1 - (s - x0)) img[y, x0] + (s - x0) img[y, x0 + 1],
+        out[y, x] = (1 - (s - x0)) img[y, x0] + (s - x0) img[y, x0 + 1]
 
-    the image being zero outside columns 0 .. W-1, so zeros enter from the border. Zero
-    disparity returns ``img`` exactly, and a disparity k / W (k an integer, k / W exact)
-    shifts by exactly k pixels. Gradients flow to ``img`` and to ``disp`` (d out / d disp =
-    W (img[x0 + 1] - img[x0]), the right derivative at integer s). A NaN or infinite
-    disparity samples outside the image: output 0 there, and zero gradients from there to
-    both inputs. img should be finite: as in any linear interpolation, a non-finite pixel
-    times a weight of exactly 0 gives NaN (the pixel to its left with zero disparity, and,
-    with several channels and one disparity, the pixel above). Returns (B, C, H, W), B the
-    larger batch; a zero-size input gives a zero-size output.
-
-    This is the linear-along-x case of ``grid_sample(mode="bilinear", padding_mode="zeros")``
-    with the source row fixed at y, computed by grid_sample itself on a geometry where no
-    rounding of normalised coordinates mixes rows or moves a whole-pixel column (first
-    derivatives only).
+    Zero disparity returns ``img`` exactly; a NaN or infinite disparity gives 0. Gradients
+    flow to both inputs. Returns (B, C, H, W), B the larger batch.
     """
     _check_sampler_inputs(img, disp)
     batch = img.shape[0] if disp.shape[0] == 1 else disp.shape[0]
