@@ -365,7 +365,6 @@ def detector_metrics(model, test_set: BallImageDataset, train_set: BallImageData
         label_masks,
         locate,
         mse_breakdown,
-        visible_fraction,
     )
     from ball.noise import residual_covariance
 
@@ -386,11 +385,8 @@ def detector_metrics(model, test_set: BallImageDataset, train_set: BallImageData
     gate = calibrate_gate(test_pred[in_view], truth_test[in_view], R)
     baseline = classical_estimate(blob_measurements(test_set.images), camera)
     baseline_error = (baseline - truth_test)[in_view]
-    partly = ~in_view & (test_set.images.reshape(len(truth_test), -1).amin(dim=1) < 255).numpy()
     return {
         **out,
-        "test_partly_visible_fraction": visible_fraction(camera, truth_test[partly]),
-        "test_partly_squared_error": np.mean(error[partly] ** 2, axis=1),
         "detector_test_rmse_xyz": rmse(error[in_view]),
         "detector_test_bias_xyz": np.mean(error[in_view], axis=0),
         "detector_test_pixel_rmse_uv": _pixel_rmse(camera, test_pred[in_view],
@@ -407,6 +403,28 @@ def detector_metrics(model, test_set: BallImageDataset, train_set: BallImageData
         "R": R,
         "gate_calibration": gate,
     }
+
+
+MSE_PARTS = (("every image", ""), ("  ball wholly in view", "_in_view"),
+             ("  ball partly in view", "_partly_in_view"),
+             ("    of which >= 1/4 of the disc in view", "_partly_in_view_quarter"),
+             ("  not in view (white image)", "_not_in_view"))
+
+
+def mse_table(metrics: dict) -> str:
+    """Part a's MSE (m², mean over x, y, z) over every training and test image and its parts
+    with their counts (``ball.detector.mse_breakdown``'s keys), as a plain-text table."""
+    def cell(name, part):
+        value = metrics[f"{name}_mse{part}"]
+        count = metrics[f"{name}_images" if not part else f"{name}{part}_count"]
+        return f"{'-' if value is None else f'{value:.3g}':>10} ({count:4d})"
+
+    lines = [f"{'MSE (m²), (images)':42s} {'train':>17} {'test':>17}"]
+    lines += [f"{label:42s} {cell('train', part)} {cell('test', part)}"
+              for label, part in MSE_PARTS]
+    lines.append(f"{'floor forced by the white images':42s} "
+                 f"{metrics['train_mse_floor']:>10.3g} {'':6} {metrics['test_mse_floor']:>10.3g}")
+    return "\n".join(lines)
 
 
 def _sha256(path: Path) -> str:
@@ -806,55 +824,141 @@ def plot_learning_curve(ax, history: dict, baseline_mse: float | None = None):
     return lines
 
 
-def plot_test_examples(axes, images, truth, predictions, camera: dict, half: int = 60):
-    """Crops of test images (N, 480, 640, 3) around the ball with the true (N, 3) and
-    predicted (N, 3) centres projected through the fitted ``camera``; one ax per image;
-    return the axes."""
+#: How each route of ``ball.detector.locate`` is named in the figures.
+ROUTE_NAMES = {"cnn": "CNN (ball in view)", "silhouette": "silhouette fit (ball cut by the border)",
+               "guess": "no ball: mean white-image position"}
+
+
+def plot_test_examples(axes, images, truth, predictions, camera: dict, routes, half: int = 60):
+    """Test images (N, 480, 640, 3) with the true (N, 3) and predicted (N, 3) centres
+    projected through the fitted ``camera``, one ax per image; ``routes`` (N,) says which
+    estimate each is (``ball.detector.image_routes``). A crop around the true centre,
+    widened to show both centres when one lies outside the frame (the frame's border is
+    drawn); a white image is shown whole. Returns the axes."""
+    from matplotlib.patches import Rectangle
+
     from ball.detector import project_labels
 
-    for ax, image, p_true, p_pred in zip(axes, images, truth, predictions):
-        u, v = project_labels(camera, p_true)[0]
-        u0 = int(np.clip(u - half, 0, image.shape[1] - 2 * half))
-        v0 = int(np.clip(v - half, 0, image.shape[0] - 2 * half))
-        ax.imshow(image[v0:v0 + 2 * half, u0:u0 + 2 * half],
-                  extent=(u0 - 0.5, u0 + 2 * half - 0.5, v0 + 2 * half - 0.5, v0 - 0.5))
-        pu, pv = project_labels(camera, p_pred)[0]
-        ax.plot(u, v, "+", color="lime", ms=14, mew=2, label="true centre")
-        ax.plot(pu, pv, "x", color="blue", ms=10, mew=2, label="CNN")
+    height, width = images.shape[1:3]
+    for ax, image, p_true, p_pred, route in zip(axes, images, truth, predictions, routes):
+        (u, v), (pu, pv) = project_labels(camera, p_true)[0], project_labels(camera, p_pred)[0]
         e = (p_pred - p_true) * 100
-        ax.set_title(f"z = {p_true[2]:.2f} m; error (cm)\n"
-                     f"x {e[0]:+.1f}, y {e[1]:+.1f}, z {e[2]:+.1f}", fontsize=9)
+        error = f"error (cm) x {e[0]:+.1f}, y {e[1]:+.1f}, z {e[2]:+.1f}"
+        if route == "guess":
+            ax.imshow(image, extent=(-0.5, width - 0.5, height - 0.5, -0.5))
+            ax.add_patch(Rectangle((-0.5, -0.5), width, height, fill=False, color="gray"))
+            ax.set_title(f"no ball in view (true z = {p_true[2]:.2f} m)\n"
+                         f"guess: error (m) x {e[0] / 100:+.2f}, y {e[1] / 100:+.2f}, "
+                         f"z {e[2] / 100:+.2f}", fontsize=9)
+            ax.plot(np.clip(u, 0, width), np.clip(v, 0, height), "+", color="lime", ms=14,
+                    mew=2, label="true centre (clipped to the frame)")
+        else:
+            u0 = int(np.clip(u - half, 0, width - 2 * half))
+            v0 = int(np.clip(v - half, 0, height - 2 * half))
+            ax.imshow(image[v0:v0 + 2 * half, u0:u0 + 2 * half],
+                      extent=(u0 - 0.5, u0 + 2 * half - 0.5, v0 + 2 * half - 0.5, v0 - 0.5))
+            ax.add_patch(Rectangle((-0.5, -0.5), width, height, fill=False, color="gray",
+                                   ls="--", label="image border"))
+            lo_u, hi_u = min(u0, u, pu) - 8, max(u0 + 2 * half, u, pu) + 8
+            lo_v, hi_v = min(v0, v, pv) - 8, max(v0 + 2 * half, v, pv) + 8
+            ax.set_xlim(lo_u, hi_u)
+            ax.set_ylim(hi_v, lo_v)
+            ax.plot(u, v, "+", color="lime", ms=14, mew=2, label="true centre")
+            ax.plot(pu, pv, "x", color="blue", ms=10, mew=2, label="estimate")
+            ax.set_title(f"{'cut by the border' if route == 'silhouette' else 'in view'}, "
+                         f"z = {p_true[2]:.2f} m\n{error}", fontsize=9)
         ax.set_xlabel("u (px)")
         ax.set_ylabel("v (px)")
     axes[0].legend(loc="lower left", fontsize="x-small")
     return axes
 
 
+def example_indices(routes, whole: int = 3, cut: int = 2, white: int = 1) -> np.ndarray:
+    """Indices of up to ``whole`` "cnn", ``cut`` "silhouette" and ``white`` "guess" images
+    (the first of each in the set's order), in that order."""
+    routes = np.asarray(routes)
+    picks = [np.flatnonzero(routes == route)[:count]
+             for route, count in (("cnn", whole), ("silhouette", cut), ("guess", white))]
+    return np.concatenate(picks).astype(int)
+
+
 def show_test_examples(count: int = 6, start: int = 0, fast: bool = False, model=None):
-    """A figure of ``count`` test images (those whose ball is wholly in view, from the
-    ``start``-th) with the predictions of ``model`` (default: the ``fast`` or full
-    configuration's checkpoint, loaded; for the notebook)."""
+    """A figure of test images with the detector's estimates (``ball.detector.locate``):
+    balls in view (the CNN), balls cut by the border (the silhouette fit) and a white image
+    (the guess), ``count`` in all (half of them in view), from the ``start``-th of each
+    kind; ``model`` defaults to the ``fast`` or full configuration's checkpoint (for the
+    notebook)."""
     import matplotlib.pyplot as plt
 
-    from ball.detector import BallImageDataset, detect, label_masks, load_detector
+    from ball.detector import BallImageDataset, image_routes, load_detector, locate
     from ball.render import read_png
 
     if model is None:
         model, _ = load_detector(checkpoint_path(fast))
     test_set = BallImageDataset.from_folder("test", data_dir=data_dir(), progress=False)
-    in_view, _ = label_masks(test_set.images, test_set.positions.numpy(), model.camera)
-    index = np.flatnonzero(in_view)[start:start + count]
-    predictions, _ = detect(model, test_set.images[index])
+    routes = image_routes(test_set.images)
+    shifted = np.concatenate([routes[start:], routes[:start]])
+    whole = max(count - 3, 1)
+    index = (example_indices(shifted, whole, min(2, count - whole), 1) + start) % len(routes)
+    index = index[:count]
+    predictions, _ = locate(model, test_set.images[index], progress=False)
     paths = _images_of("test")
     images = np.stack([read_png(paths[i]) for i in index])
-    columns = min(count, 3)
-    rows = -(-count // columns)
-    fig, axes = plt.subplots(rows, columns, figsize=(3.6 * columns, 4.1 * rows), squeeze=False)
-    plot_test_examples(axes.ravel()[:count], images, test_set.positions.numpy()[index],
-                       predictions, model.camera)
-    fig.suptitle("Test images whose ball is in view (crops): true centre (+), CNN's estimate (×)")
+    columns = min(len(index), 3)
+    rows = -(-len(index) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(3.8 * columns, 4.2 * rows), squeeze=False)
+    plot_test_examples(axes.ravel()[:len(index)], images, test_set.positions.numpy()[index],
+                       predictions, model.camera, routes[index])
+    for ax in axes.ravel()[len(index):]:
+        ax.set_visible(False)
+    fig.suptitle("Q4A test images: true centre (+) and the detector's estimate (×)")
     fig.tight_layout()
     return fig
+
+
+def plot_partly_visible(ax, fraction, squared_error, label: str, marker: str = "o"):
+    """Squared error (m², mean over x, y, z) (N,) against the visible fraction of the disc
+    (N,) of balls cut by the border, on ``ax`` (log y); returns the scatter."""
+    points = ax.scatter(fraction, np.maximum(squared_error, 1e-8), s=14, marker=marker,
+                        label=label, alpha=0.7)
+    ax.set_yscale("log")
+    ax.set_xlim(0, 1)
+    ax.set_xlabel("visible fraction of the ball's disc")
+    ax.set_ylabel("squared error (m², mean over x, y, z)")
+    ax.grid(alpha=0.3, which="both")
+    return points
+
+
+def partly_visible_errors(ax, model) -> dict:
+    """Figure 4a's partly visible balls: the squared error of ``locate`` against the visible
+    fraction of the disc, training and test sets, on ``ax``; returns their counts and MSEs
+    (``{set}_partly_fraction`` and ``{set}_partly_squared_error`` (N,) too)."""
+    from ball.detector import BallImageDataset, locate, view_parts
+
+    out = {}
+    for name, marker in (("train", "o"), ("test", "s")):
+        data = BallImageDataset.from_folder(name, data_dir=data_dir(), progress=False)
+        truth = data.positions.numpy().astype(float)
+        parts = view_parts(data.images, truth, model.camera)
+        partly = parts["partly_in_view"]
+        predicted, _ = locate(model, data.images[torch_index(partly)])
+        squared = np.mean((predicted - truth[partly]) ** 2, axis=1)
+        plot_partly_visible(ax, parts["fraction"][partly], squared,
+                            f"{name}: {int(partly.sum())} balls, MSE {np.mean(squared):.2g} m²",
+                            marker)
+        out[f"{name}_partly_fraction"] = parts["fraction"][partly]
+        out[f"{name}_partly_squared_error"] = squared
+    ax.axvline(0.25, color="gray", ls="--", lw=0.8, label="a quarter of the disc")
+    ax.set_title("Q4A balls cut by the image border: error of the silhouette fit", fontsize=10)
+    ax.legend(fontsize="small")
+    return out
+
+
+def torch_index(mask):
+    """A numpy bool mask (N,) as a torch tensor, to index image tensors with."""
+    import torch
+
+    return torch.from_numpy(np.asarray(mask, dtype=bool))
 
 
 def y_direction(camera: dict) -> str:
@@ -1011,6 +1115,9 @@ def make_figures(fast: bool = False) -> dict:
     ax.set_title("Q4A: ball detector learning curve (test: balls wholly in view)")
     save_figure(fig, "4a_learning_curve")
     save_figure(show_test_examples(6, model=model), "4a_test_examples")
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    metrics.update(partly_visible_errors(ax, model))
+    save_figure(fig, "4a_partly_visible")
     save_figure(plot_trajectory_b(B, metrics, y_dir), "4b_trajectory")
 
     fig = plt.figure(figsize=(16, 5))

@@ -496,6 +496,12 @@ LABEL_BOX_PAD = 0.02
 QUARTER = 0.25
 
 
+def pure_white(images) -> np.ndarray:
+    """(N,) bool: which uint8 images (N, ...) hold no pixel below 255 (no ball to see)."""
+    images = np.asarray(images)
+    return images.reshape(len(images), -1).min(axis=1) == 255
+
+
 def _channels_last(images) -> np.ndarray:
     """uint8 images (N, 3, h, w) (tensor or array) as a numpy array (N, h, w, 3)."""
     array = images.numpy() if isinstance(images, torch.Tensor) else np.asarray(images)
@@ -510,7 +516,7 @@ def fit_locator(images, positions, camera: dict) -> dict:
     makes silhouette fits match the labels' depths (``silhouette.calibrate_radius``, on
     the first RADIUS_CALIBRATION_IMAGES images whose blob is complete), "lower", "upper":
     the labels' box (3,) m (``silhouette.label_bounds``), "white_guess": (3,) m the mean
-    label of the images without a blob, "white_images": their count}``. A white image
+    label of the pure white images, "white_images": their count}``. A white image
     shows nothing, so under squared error the best guess for it is that mean (the labels'
     mean when the training set holds no white image).
     """
@@ -523,7 +529,7 @@ def fit_locator(images, positions, camera: dict) -> dict:
     radius = silhouette.calibrate_radius(images[whole], p[whole], pinhole,
                                          camera["k"] / abs(camera["fx"]), (lower, upper),
                                          silhouette.image_size_factor(images[0]))
-    white = ~blobs["found"]
+    white = pure_white(images)
     guess = p[white].mean(axis=0) if white.any() else p.mean(axis=0)
     return {"radius": radius, "lower": lower.tolist(), "upper": upper.tolist(),
             "white_guess": guess.tolist(), "white_images": int(white.sum())}
@@ -552,9 +558,10 @@ def checked_locator(locator) -> dict:
 def image_routes(images) -> np.ndarray:
     """Which estimate ``locate`` gives each uint8 image (N, 3, h, w): (N,) str, "cnn" (the
     blob is complete: the CNN sees the whole ball), "silhouette" (the blob touches the
-    border: the ball is partly in view) or "guess" (no blob: nothing to see)."""
-    blobs = blob_measurements(images)
-    return np.where(blobs["complete"], "cnn", np.where(blobs["found"], "silhouette", "guess"))
+    border, or only a sliver too faint for a blob core holds ink: the ball is partly in
+    view) or "guess" (a pure white image: nothing to see)."""
+    complete = blob_measurements(images)["complete"]
+    return np.where(complete, "cnn", np.where(pure_white(images), "guess", "silhouette"))
 
 
 def locate(model: BallNet, images, batch_size: int = 128, device=None,
@@ -604,37 +611,47 @@ def visible_fraction(camera: dict, positions, samples: int = 64) -> np.ndarray:
     return np.where(p[:, 2] > 0, inside.mean(axis=1), 0.0)
 
 
-def mse_breakdown(prefix: str, predictions, truth, images, camera: dict,
-                  white_guess) -> dict:
-    """The handout's MSE over every image and its parts (m², mean over x, y, z).
-
-    ``predictions``, ``truth`` (N, 3) m of uint8 ``images`` (N, 3, h, w). Parts, each
-    with its count (an MSE is None for an empty part):
+def view_parts(images, truth, camera: dict) -> dict:
+    """The parts of a set in ``mse_breakdown`` (each (N,) bool) of uint8 ``images``
+    (N, 3, h, w) with label positions ``truth`` (N, 3) m, and the visible fraction (N,):
 
     * ``not_in_view``: pure white images (no pixel below 255 in the downsampled copy);
     * ``in_view``: the others whose disc lies wholly in the image (``view_status``);
     * ``partly_in_view``: the rest, and ``partly_in_view_quarter`` those of them with at
-      least a quarter of the disc in the image (``visible_fraction``);
-    * ``floor``: the share of the whole MSE that the white images force on any detector
-      guessing ``white_guess`` (3,) m for them (the training set's mean white position):
-      their squared error summed, over N.
+      least a quarter of the disc in the image (``visible_fraction``).
+    """
+    truth = check_shape("truth", truth, (len(images), 3))
+    white = pure_white(images)
+    inside = view_status(camera, truth)[0]
+    fraction = visible_fraction(camera, truth)
+    return {"in_view": inside & ~white, "partly_in_view": ~inside & ~white,
+            "partly_in_view_quarter": ~inside & ~white & (fraction >= QUARTER),
+            "not_in_view": white, "fraction": fraction}
+
+
+def mse_breakdown(prefix: str, predictions, truth, images, camera: dict,
+                  white_guess) -> dict:
+    """The handout's MSE over every image and its parts (m², mean over x, y, z).
+
+    ``predictions``, ``truth`` (N, 3) m of uint8 ``images`` (N, 3, h, w); the parts are
+    ``view_parts``'s, each with its count (an MSE is None for an empty part), and
+    ``floor``: the share of the whole MSE that the white images force on any detector
+    guessing ``white_guess`` (3,) m for them (the training set's mean white position):
+    their squared error summed, over N.
 
     Keys ``{prefix}_mse``, ``{prefix}_images`` and ``{prefix}_mse_<part>``,
     ``{prefix}_<part>_count``, ``{prefix}_mse_floor``.
     """
     truth = check_shape("truth", truth, (None, 3))
     predictions = check_shape("predictions", predictions, truth.shape)
-    white = np.asarray(images).reshape(len(truth), -1).min(axis=1) == 255
-    inside = view_status(camera, truth)[0]
-    fraction = visible_fraction(camera, truth)
+    parts = view_parts(images, truth, camera)
+    parts.pop("fraction")
     squared = np.mean((predictions - truth) ** 2, axis=1)
-    parts = {"in_view": inside & ~white, "partly_in_view": ~inside & ~white,
-             "partly_in_view_quarter": ~inside & ~white & (fraction >= QUARTER),
-             "not_in_view": white}
     out = {f"{prefix}_mse": float(squared.mean()), f"{prefix}_images": len(truth)}
     for part, mask in parts.items():
         out[f"{prefix}_mse_{part}"] = float(squared[mask].mean()) if mask.any() else None
         out[f"{prefix}_{part}_count"] = int(mask.sum())
+    white = parts["not_in_view"]
     forced = np.mean((np.asarray(white_guess, dtype=float) - truth[white]) ** 2, axis=1)
     out[f"{prefix}_mse_floor"] = float(forced.sum() / len(truth))
     return out

@@ -134,12 +134,15 @@ def fit_silhouette(image: np.ndarray, camera: PinholeCamera, radius: float, boun
 
     ``image`` a downsampled uint8 RGB image (h, w, 3) (``factor`` times smaller than 640 x
     480) holding a blob; ``camera`` the fitted label mapping; ``radius`` the calibrated
-    sphere radius m; ``bounds`` = (lower (3,), upper (3,)) label-frame box. A position of
-    NaN when the image holds no blob core.
+    sphere radius m; ``bounds`` = (lower (3,), upper (3,)) label-frame box. The blob is
+    where the normalised ink exceeds ``CORE_INK`` or, for a sliver too faint for that, every
+    pixel with ink; a pure white image gives a position of NaN.
     """
     level = blob_core_level(ink(image[None])[0])
     normalised = ink(image[None])[0] / level
     core = ndimage.binary_fill_holes(normalised > CORE_INK)
+    if not core.any():  # a faint sliver at the border: every pixel that holds ink
+        core = normalised > 0
     if not core.any():
         return np.full(3, np.nan), float("nan")
     rows, cols = np.nonzero(core)

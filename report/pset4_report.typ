@@ -16,6 +16,15 @@
 }
 #let pct(x, d: 1) = str(calc.round(100 * float(x), digits: d)) + " %"
 #let ratio(a, b, d: 2) = num(float(a) / float(b), d: d)
+// A mean squared error (m²) to three significant figures, in powers of ten when small;
+// a dash for an empty part of a set (none).
+#let mse(x) = if x == none [—] else {
+  let x = float(x)
+  if x == 0 or x >= 0.01 [#num(x, d: 3)] else {
+    let e = int(calc.floor(calc.log(x, base: 10)))
+    [#num(x / calc.pow(10.0, e), d: 2) × 10#super[#str(e)]]
+  }
+}
 // A large number rounded to an integer, with thousands separators (215,073).
 #let big(x) = {
   let s = str(int(calc.round(float(x))))
@@ -330,8 +339,7 @@ The images are rendered by this project to match the course's own files in every
 statistic (figure 4a′): a shaded red sphere of radius 0.2 m, darker toward its limb, on an
 exactly white background, 640 × 480, no pixel noise. Training and test positions are uniform
 in $x, y in [-3, 3]$ m and $z in [4, 9]$ m, as the course's, so some balls are partly or
-wholly out of view (#p4.train_excluded of the #p4.train_images training images and
-#p4.test_excluded of the #p4.test_images test images do not show the whole ball). The
+wholly out of view (table below). The
 trajectory is one run of the process model of problem 2 from $p_0$ at rest, 1000 frames;
 `Q4D_data` is the same run with #p4.blank_frames frames pure white (the ball occluded), in 33
 runs of 1 to 14 frames, as in the course's file. Positions are in the labels' frame: x right,
@@ -352,38 +360,71 @@ $f_y = #num(cam.fy, d: 1)$, $c_y = #num(cam.cy, d: 1)$ px and $k = #num(cam.k, d
 The negative $f_y$ is the course's convention ($v = 240 - 500 y \/ z$); a test flips the labels'
 y and the detector reaches the same error.
 
-*The network.* A small CNN on the image downsampled to 160 × 120 predicts a per-pixel map of
-the ball; its weighted mean gives the ball's image position, its area the depth, and the
-fitted mapping the 3D point. A second head says whether a ball is visible at all: it is
-trained on the out-of-view training balls and on white frames, whose positions are not
-regressed (their image does not show the centre). #p4.epochs epochs on #p4.train_images
-images on the #upper(p4.training_device) took #calc.round(p4.training_seconds) s. Mean
-squared error over x, y, z, on the images whose ball is wholly in view (the learning curve's
-training MSE is instead the average of each epoch's mini-batch losses):
+*Every image.* The handout's MSE is over the whole set, so the detector answers for every
+image, by what the image shows:
 
-#align(center, table(columns: 3, align: (left, right, right),
-  [], [*train*], [*test*],
-  [CNN detector, MSE (m²)], [#num(p4.train_mse, d: 5)], [#num(p4.test_mse, d: 5)],
-  [classical baseline, MSE (m²)], [], [#num(p4.baseline_test_mse, d: 5)],
+- *a ball seen whole* (its blob touches no border): a small CNN on the image downsampled to
+  160 × 120 predicts a per-pixel map of the ball; its weighted mean gives the ball's image
+  position, its area the depth, and the fitted mapping the 3D point. A second head says
+  whether a ball is visible at all. #p4.epochs epochs on #p4.training_images_used images on
+  the #upper(p4.training_device) took #calc.round(p4.training_seconds) s;
+- *a ball cut by the border*: its centre may lie outside the frame, which a keypoint inside
+  the image cannot express. The visible arc fixes it: the detector fits the label position of
+  the sphere whose perspective image covers exactly the image's red ink and none of the white
+  around it (pixels outside the frame are not observed), starting from the outline's circle
+  and from a range of depths, and averages the fits that explain the image equally well (a
+  thin sliver leaves a valley of them). The sphere's radius is calibrated on the training
+  images: #num(p4.locator.radius, d: 4) m;
+- *a white image*: nothing can be located, and under squared error the best guess is the mean
+  position of the white training images, (#xyz(p4.locator.white_guess, d: 2)) m. What that
+  guess leaves on the white test images is a *floor* that no detector can go below; the frame
+  is flagged not visible, and the filter treats it as a missing measurement.
+
+Mean squared error over x, y, z (m²), over every image, with its parts (the learning curve's
+training MSE is instead the average of each epoch's mini-batch losses, on balls in view):
+
+#align(center, table(columns: 5, align: (left, right, right, right, right),
+  [], [*train*], [images], [*test*], [images],
+  [*every image (the handout's MSE)*], [*#mse(p4.train_mse)*], [#p4.train_images],
+    [*#mse(p4.test_mse)*], [#p4.test_images],
+  [ball wholly in view (CNN)], [#mse(p4.train_mse_in_view)], [#p4.train_in_view_count],
+    [#mse(p4.test_mse_in_view)], [#p4.test_in_view_count],
+  [ball partly in view], [#mse(p4.train_mse_partly_in_view)], [#p4.train_partly_in_view_count],
+    [#mse(p4.test_mse_partly_in_view)], [#p4.test_partly_in_view_count],
+  [#h(1em) of which ≥ ¼ of the disc in view], [#mse(p4.train_mse_partly_in_view_quarter)],
+    [#p4.train_partly_in_view_quarter_count], [#mse(p4.test_mse_partly_in_view_quarter)],
+    [#p4.test_partly_in_view_quarter_count],
+  [not in view (white image)], [#mse(p4.train_mse_not_in_view)], [#p4.train_not_in_view_count],
+    [#mse(p4.test_mse_not_in_view)], [#p4.test_not_in_view_count],
+  [floor forced by the white images], [#mse(p4.train_mse_floor)], [],
+    [#mse(p4.test_mse_floor)], [],
+  [classical baseline, in view], [], [], [#mse(p4.baseline_test_mse)], [#p4.R_images],
 ))
 
-The test RMSE per axis is #xyz(p4.detector_test_rmse_xyz) m (x, y, z): depth is the hard
-axis. Over all #p4.test_images test images, the out-of-view ones included, the MSE is
-#num(p4.test_mse_all, d: 1) m²: for a ball it cannot see, the network's position is
-meaningless, and its visibility head says so (visibility correct on
-#pct(p4.test_visibility_accuracy, d: 0) of the test images). The baseline (red-pixel
+A white image has an irreducible error: it holds no information about where the ball is, so
+every detector must answer it with one fixed guess, and the mean white training position is
+the guess with the least expected squared error. Of the test MSE, #mse(p4.test_mse_floor) m²
+is that floor; the rest, #mse(p4.test_mse - p4.test_mse_floor) m², is what the detector
+adds on the images that show a ball.
+
+The test RMSE per axis on the balls in view is #xyz(p4.detector_test_rmse_xyz) m (x, y, z):
+depth is the hard axis. The visibility head is right on
+#pct(p4.test_visibility_accuracy, d: 0) of the test images. The baseline (red-pixel
 segmentation, centroid and apparent radius, back-projected through the same fitted
-mapping) reaches #xyz(p4.baseline_test_rmse_xyz) m, #if p4.baseline_test_mse > p4.test_mse [an MSE
-#ratio(p4.baseline_test_mse, p4.test_mse, d: 1) times the CNN's.] else [the CNN's MSE being
-#ratio(p4.test_mse, p4.baseline_test_mse, d: 1) times the baseline's.] In the image both find the
+mapping) reaches #xyz(p4.baseline_test_rmse_xyz) m on the balls in view, #if p4.baseline_test_mse > p4.test_mse_in_view [an MSE
+#ratio(p4.baseline_test_mse, p4.test_mse_in_view, d: 1) times the CNN's.] else [the CNN's MSE being
+#ratio(p4.test_mse_in_view, p4.baseline_test_mse, d: 1) times the baseline's.] In the image both find the
 ball to a fraction of a pixel (RMS error in u, v: CNN
 #num(p4.detector_test_pixel_rmse_uv.at(0), d: 2), #num(p4.detector_test_pixel_rmse_uv.at(1), d: 2)
 px; baseline #num(p4.baseline_test_pixel_rmse_uv.at(0), d: 2),
 #num(p4.baseline_test_pixel_rmse_uv.at(1), d: 2) px), so most of the lateral error is the depth
 error seen along the ray, $x = (u - c_x) z \/ f_x$.
 
-#fig("4a_learning_curve", width: 65%, caption: [4a: training and test MSE per epoch.])
-#fig("4a_test_examples", width: 90%, caption: [4a: test images with the true (+) and the predicted (×) centre.])
+#fig("4a_learning_curve", width: 65%, caption: [4a: training and test MSE per epoch (balls in view).])
+#fig("4a_test_examples", width: 90%, caption: [4a: test images, whole, cut by the border and white,
+  with the true (+) and the estimated (×) centre; a dashed line is the image border.])
+#fig("4a_partly_visible", width: 65%, caption: [4a: balls cut by the image border: squared
+  error of the silhouette fit against the visible fraction of the ball's disc.])
 
 == 4b. Kalman filter on the detections
 

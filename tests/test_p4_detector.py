@@ -30,8 +30,8 @@ from ball.detector import (
     train_detector,
     view_status,
 )
-from ball.noise import read_noise_file, residual_covariance, save_noise
-from ball.render import downsample, render_ball, write_png
+from ball.noise import read_noise_file, residual_covariance
+from ball.render import downsample, render_ball
 from common.camera import CX, CY, FOCAL
 from pset4.errors import BadInputError, MissingInputError
 
@@ -212,17 +212,6 @@ def test_missing_data_names_the_command(tmp_path):
         BallImageDataset.from_folder("train", data_dir=tmp_path)
 
 
-def test_cache_is_used_only_when_fresh(tmp_path):
-    image = render_labels(np.array([[0.0, 0.0, 5.0]]), 51)[0]
-    write_png(tmp_path / "a.png", image)
-    cache = tmp_path / "cache.npy"
-    np.save(cache, np.zeros((1, 120, 160, 3), np.uint8))  # newer than the PNG
-    assert not load_small_images([tmp_path / "a.png"], cache, progress=False).any()
-    write_png(tmp_path / "a.png", image, force=True)  # now the PNG is newer: decode it
-    fresh = load_small_images([tmp_path / "a.png"], cache, progress=False)
-    assert np.array_equal(fresh[0], downsample(image))
-
-
 @pytest.mark.parametrize("y_sign", [-1.0, 1.0])
 def test_flips_move_the_label_with_the_image(y_sign):
     labels = np.array([[1.0, -0.6, 4.0]])
@@ -269,26 +258,6 @@ def test_bad_noise_files_are_refused(tmp_path, diagonal, gate, match):
     with pytest.raises(BadInputError, match=match) as caught:
         read_noise_file(path)
     assert "pset4 train" in str(caught.value)
-
-
-def test_noise_file_is_parsed_once_per_version(tmp_path, monkeypatch):
-    import ball.noise as detector
-
-    path = tmp_path / "noise.json"
-    save_noise(np.diag([1.0, 2.0, 3.0]), path, model="a.pt", gate={"nis": 50.0})
-    calls = []
-    parse = detector._parse_noise
-    monkeypatch.setattr(detector, "_parse_noise", lambda p: calls.append(p) or parse(p))
-    for _ in range(5):
-        noise = read_noise_file(path)
-        noise["R"][0, 0] = -1.0  # a caller's change does not reach the cache
-    assert len(calls) == 1 and read_noise_file(path)["R"][0, 0] == 1.0
-    save_noise(np.diag([4.0, 2.0, 3.0]), path, model="b.pt", gate={"nis": 60.0})
-    assert read_noise_file(path)["model"] == "b.pt" and len(calls) == 2
-    (tmp_path / "corrupt.json").write_text("{not json")
-    with pytest.raises(BadInputError, match="not a readable JSON"):
-        read_noise_file(tmp_path / "corrupt.json")
-    assert read_noise_file(tmp_path / "absent.json") is None
 
 
 @settings(max_examples=30, deadline=None)

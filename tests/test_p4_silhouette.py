@@ -177,3 +177,15 @@ def test_a_damaged_checkpoint_is_a_one_line_error_naming_the_fix(model, tmp_path
         payload["camera"]["fx"] = "wide"
     with pytest.raises(BadInputError, match="pset4 train --force"):
         detector_from_checkpoint(payload, path)
+
+
+def test_a_sliver_too_faint_for_a_blob_core_is_still_fitted_not_guessed():
+    # The disc's edge a pixel or two inside the frame: ink but no core above 1/2.
+    position = np.array([-(320 + 23.0) * 5.0 / 500, 0.0, 5.0])
+    image = small(position)
+    assert 127 < image[..., 1:].min() < 255  # faint: no pixel half covered
+    assert image_routes(channels_first([image]))[0] == "silhouette"
+    fitted, _ = silhouette.fit_silhouette(image, LABEL_CAMERA, BALL_RADIUS, BOX)
+    assert np.isfinite(fitted).all()
+    # The fit keeps the ball at the left border, where the white guess would not be.
+    assert LABEL_CAMERA.project(fitted)[0] < 0 and abs(fitted[0] - position[0]) < 0.5
