@@ -153,6 +153,31 @@ def validation_problems(fast: bool, only=None, function: str = "validate_inputs"
     return problems
 
 
+#: The steps that make or remake inputs of later steps (``pset4 all``, ``python pN.py``).
+MAKING_STEPS = ("data", "train")
+
+
+def _mended_on_the_way(error, force: bool) -> bool:
+    """Whether a step of this run fixes ``error``: its command is ``pset4 data`` or ``pset4
+    train`` (steps of the run), and the file is missing (made) or ``force`` remakes it."""
+    from pset4.errors import MissingInputError
+
+    words = (getattr(error, "command", None) or "").split()
+    step_fixes_it = len(words) > 1 and words[0] == "pset4" and words[1] in MAKING_STEPS
+    return step_fixes_it and (force or isinstance(error, MissingInputError))
+
+
+def early_input_problems(args) -> list:
+    """For a command whose first steps make inputs of its later ones (``pset4 all``,
+    ``python pN.py``): every problem of the selected stages' training and figure inputs
+    (``validate_training_inputs``, ``validate_inputs``) that no step of this run mends, found
+    before its first step writes. Without ``--force`` an existing bad file is kept by every
+    step, so it is reported now; a missing one that ``pset4 data`` or ``train`` makes is not."""
+    problems = (validation_problems(args.fast, args.only, "validate_training_inputs")
+                + validation_problems(args.fast, args.only))
+    return [p for p in problems if not _mended_on_the_way(p, args.force)]
+
+
 def cmd_data(args) -> None:
     paths = _paths()
     _raise_all("pset4 data", preflight_problems([paths.DATA_DIR, *_p1_writes(args)],
@@ -303,7 +328,8 @@ def cmd_all(args) -> None:
     paths = _paths()
     # Every folder that some step writes, checked before the first step writes anything.
     _raise_all("pset4 all", preflight_problems(
-        [paths.DATA_DIR, *_p1_writes(args), paths.OUTPUT_DIR, paths.FIGURE_DIR]))
+        [paths.DATA_DIR, *_p1_writes(args), paths.OUTPUT_DIR, paths.FIGURE_DIR])
+        + early_input_problems(args))
     begin = time.perf_counter()
     for step in ALL_STEPS:
         start = time.perf_counter()
@@ -448,6 +474,7 @@ def stage_main(stage: str, argv=None) -> int:
     trains = any(True for _ in _stage_functions("train", [stage]))
 
     def steps(args) -> None:
+        _raise_all(f"python {STAGE_SCRIPTS[stage]}", early_input_problems(args))
         cmd_data(args)
         if trains:
             cmd_train(args)

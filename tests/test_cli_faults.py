@@ -195,6 +195,54 @@ def test_finite_but_absurd_measurements_stop_figures_before_anything_is_written(
     assert calls(world) == []  # the stage before it did not run either
 
 
+@pytest.mark.parametrize("how", ["all", "script"])
+def test_a_bad_input_stops_all_and_the_stage_script_before_the_data_step_writes(world, how):
+    """Issue 17.4: a command whose first step makes inputs (pset4 all, python p2.py) checks
+    the inputs that exist before that step writes: here a truncated Q2E state file (kept by
+    pset4 data without --force) and a missing measurement file that data would have made."""
+    root = world["root"]
+    (root / "data").mkdir(parents=True)
+    state = root / "data" / "Q2E_state.npy"
+    np.save(state, np.zeros((99, 6)))
+    state.write_bytes(state.read_bytes()[:300])
+    before = old_outputs(root)
+    if how == "all":
+        result = pset4(world, FAKE | {"p2": "p2"}, "all")
+    else:
+        result = subprocess.run([sys.executable, str(REPO / "p2.py")], capture_output=True,
+                                text=True, env=world["env"], cwd=world["cwd"], timeout=120)
+    assert_one_line_error(result, "Q2E_state.npy", "pset4 data --force --only p2")
+    assert snapshot(root) == before  # Q2E_measurement.npy not written, nothing rewritten
+    assert calls(world) == []  # the fake stage listed first made no data either
+
+
+def test_early_checks_leave_what_a_step_of_the_run_mends(monkeypatch):
+    import argparse
+    import types
+
+    from pset4 import cli
+    from pset4.errors import BadInputError, MissingInputError
+
+    found = []
+    stage = types.ModuleType("picky")
+    stage.validate_inputs = lambda fast: (_ for _ in ()).throw(found.pop())
+    monkeypatch.setitem(sys.modules, "picky", stage)
+    monkeypatch.setattr(cli, "STAGES", {"picky": "picky"})
+    cases = [(MissingInputError("missing", path="/d/a", command="pset4 data"), False, 0),
+             (MissingInputError("missing", path="/d/a", command="pset4 train"), False, 0),
+             (MissingInputError("missing", path="/p1/c.pt", command="pset4 train-depth"),
+              False, 1),  # no step of the run trains the depth network
+             (BadInputError("bad", path="/d/a", command="pset4 data --force"), False, 1),
+             (BadInputError("bad", path="/d/a", command="pset4 data --force"), True, 0),
+             (BadInputError("bad", path="/p1/c.pt", command="pset4 train-depth --force"),
+              True, 1),
+             (BadInputError("bad", path="/d/a"), True, 1)]
+    for error, force, kept in cases:
+        found.append(error)
+        args = argparse.Namespace(fast=True, force=force, only=None)
+        assert cli.early_input_problems(args) == [error] * kept, (error, force)
+
+
 def test_the_course_data_passes_the_filter_check(tmp_path, monkeypatch):
     import p2
     import p3
