@@ -85,3 +85,28 @@ def test_figures_check_every_input_before_writing_anything(tmp_path, monkeypatch
     assert "run `pset4 data` for Q2E_state.npy" in result.stdout
     assert "run `pset4 train` for Q4_detector.pt" in result.stdout
     assert not (tmp_path / "outputs").exists()  # no figure, no metrics: nothing half done
+
+
+@pytest.mark.parametrize("name", ORDER)
+@pytest.mark.parametrize("colab", [False, True])
+def test_the_setup_cell_names_what_to_fix_when_the_repository_is_not_found(name, colab,
+                                                                           tmp_path):
+    # The setup cell run outside any repository (locally), or with a wrong
+    # REPOSITORY_IN_COLAB (Colab, Drive not mounted): a FileNotFoundError that says what to
+    # set, not a bare StopIteration.
+    from IPython.core.inputtransformer2 import TransformerManager
+
+    setup = nbformat.read(NOTEBOOKS / name, as_version=4).cells[1].source
+    setup = setup[:setup.index("sys.path.insert")]
+    setup = setup.replace("MOUNT_DRIVE = True", "MOUNT_DRIVE = False")
+    setup = setup.replace('"/content/drive/MyDrive/pset4"', repr(str(tmp_path / "nowhere")))
+    code = TransformerManager().transform_cell(setup)
+    script = tmp_path / "setup.py"
+    fake = "import sys, types; sys.modules['google.colab'] = types.ModuleType('colab')\n"
+    script.write_text((fake if colab else "") + "get_ipython = None\n" + code)
+    result = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                            cwd=tmp_path)
+    assert result.returncode == 1
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith("FileNotFoundError")
+    assert ("REPOSITORY_IN_COLAB" in last) if colab else ("start Jupyter" in last)
