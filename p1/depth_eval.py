@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from common.checks import as_real_array
 from p1.problems import _check_tensor_shape
 from p1.synthetic import StereoRig
 
@@ -33,7 +34,7 @@ INTERIOR = (0.25, 0.75)
 
 def depth_errors(gt: np.ndarray, pred: np.ndarray) -> dict:
     """The seven Monodepth metrics of depths gt (N,) and pred (N,) > 0 (m; flat valid pixels)."""
-    gt, pred = np.asarray(gt, dtype=float), np.asarray(pred, dtype=float)
+    gt, pred = as_real_array("gt", gt), as_real_array("pred", pred)
     if gt.shape != pred.shape or gt.ndim != 1 or gt.size == 0:
         raise ValueError(f"gt, pred: expected the same shape (N,), N > 0, got {gt.shape} and "
                          f"{pred.shape}")
@@ -53,10 +54,10 @@ def disparity_metrics(pred_disp, gt_disp, rig: StereoRig) -> dict:
     """Monodepth metrics of disparities pred (N, H, W) against gt (N, H, W), fractions of W.
 
     Depth is z = rig.focal_fraction * rig.baseline / d; per-image metrics are averaged over
-    the N images.
+    the N images. Pixels whose gt is NaN (or masked, in a masked array) are left out.
     """
-    pred = np.asarray(pred_disp, dtype=float)
-    gt = np.asarray(gt_disp, dtype=float)
+    pred = as_real_array("pred_disp", pred_disp)
+    gt = as_real_array("gt_disp", gt_disp)
     if pred.shape != gt.shape or pred.ndim != 3:
         raise ValueError(f"pred_disp, gt_disp: expected the same shape (N, H, W), got "
                          f"{pred.shape} and {gt.shape}")
@@ -77,8 +78,8 @@ def column_errors(pred_disp, gt_disp) -> dict:
     pred_disp, gt_disp: (N, H, W) fractions of W. Returns {'pixels': (W,) mean |d - d*| W in
     pixels, 'abs_rel': (W,) mean |d - d*| / d, which is the depth's abs rel |z* - z| / z*}.
     """
-    pred = np.asarray(pred_disp, dtype=float)
-    gt = np.asarray(gt_disp, dtype=float)
+    pred = as_real_array("pred_disp", pred_disp)
+    gt = as_real_array("gt_disp", gt_disp)
     if pred.shape != gt.shape or pred.ndim != 3:
         raise ValueError(f"pred_disp, gt_disp: expected the same shape (N, H, W), got "
                          f"{pred.shape} and {gt.shape}")
@@ -92,7 +93,7 @@ def edge_summary(profile: np.ndarray, side: str) -> dict:
     """Means of a per-column profile (W,) in the border band of ``side`` ('left' or 'right'),
     in the band of the opposite border (the mirror-image control: the scenes are symmetric
     in x) and in the interior columns; 'ratio' is edge / interior."""
-    profile = np.asarray(profile, dtype=float)
+    profile = as_real_array("profile", profile)
     if side not in ("left", "right"):
         raise ValueError(f"side: expected 'left' or 'right', got {side!r}")
     width = profile.shape[0]
@@ -136,7 +137,10 @@ def predict(model, images, batch_size: int = 16, device=None) -> dict:
     network's two channels), 'left_flipped' (the left channel of the mirrored image,
     mirrored back) and 'left_post_processed' (:func:`post_process_disparity`).
     """
-    images = torch.as_tensor(np.asarray(images, dtype=np.float32))
+    if isinstance(images, torch.Tensor):  # any device, with or without grad
+        images = images.detach().to(torch.float32)
+    else:
+        images = torch.from_numpy(as_real_array("images", images).astype(np.float32))
     _check_tensor_shape("images", images, (None, 3, None, None))
     device = device or next(model.parameters()).device
     was_training = model.training

@@ -214,6 +214,33 @@ def test_column_errors_and_edge_summary():
     assert edge_summary(profile, "right")["opposite_edge"] == pytest.approx(1.0)
 
 
+def test_metrics_leave_out_masked_ground_truth_and_name_grad_tensors():
+    gt = make_dataset(1, 4, SMALL)["disparities"][:, 0]
+    pred = gt.copy()
+    wrong = np.zeros(gt.shape, bool)
+    wrong[0, :10] = True
+    pred[wrong] *= 2.0  # wrong only where the ground truth is masked: a perfect score
+    masked = np.ma.masked_array(gt, mask=wrong)
+    metrics = disparity_metrics(pred, masked, SMALL)
+    assert metrics["abs_rel"] == pytest.approx(0.0, abs=1e-12) and metrics["a1"] == 1.0
+    # Without the mask, the same pixels count (the reference: the unmasked call).
+    assert disparity_metrics(pred, gt, SMALL)["abs_rel"] > 0.05
+    for call in (lambda t: disparity_metrics(t, gt, SMALL),
+                 lambda t: column_errors(t, gt),
+                 lambda t: depth_errors(gt.flatten(), t.flatten())):
+        with pytest.raises(ValueError, match=r"pred(_disp)?: expected an array of real numbers, "
+                                             r"got Tensor \(.*requires grad"):
+            call(torch.tensor(pred, requires_grad=True))
+
+
+def test_predict_takes_a_tensor_that_requires_grad():
+    torch.manual_seed(3)
+    net = DepthNet(channels=(8, 8, 8, 8, 8)).eval()
+    images = torch.rand(2, 3, 64, 64)
+    out = predict(net, images.clone().requires_grad_())
+    np.testing.assert_array_equal(out["left"], predict(net, images.numpy())["left"])
+
+
 def test_post_processing_ramps():
     torch.manual_seed(0)
     disp = torch.rand(2, 1, 4, 40)
