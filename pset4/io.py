@@ -91,11 +91,11 @@ def _temp_name(name: str) -> str:
     return f".{name}.pset4-{pid}-{process_start_ticks(pid) or 0}.{secrets.token_hex(4)}.tmp"
 
 
-def _unwritable(path: Path, error: OSError, what: str) -> UnwritableError:
-    reason = error.strerror or str(error)
+def _unwritable(path: Path, error: Exception, what: str) -> UnwritableError:
+    reason = getattr(error, "strerror", None) or str(error).strip().splitlines()[0]
     if isinstance(error, (FileExistsError, NotADirectoryError)):
         reason = "a file is in the way of a folder"
-    if error.errno in (errno.ENOSPC, errno.EDQUOT) or error.errno is None:
+    if getattr(error, "errno", None) in (errno.ENOSPC, errno.EDQUOT, None):
         return UnwritableError(f"cannot {what} (no space left on the disk: {reason}); free "
                                "space, or point PSET4_ROOT at another disk", path=path)
     return UnwritableError(f"cannot {what} ({reason}); make it a writable folder or point "
@@ -141,7 +141,7 @@ def atomic_path(path: Path, force: bool = False):
                 os.replace(tmp, path)
             else:
                 _link_without_overwriting(tmp, path)
-        except OSError as error:
+        except (OSError, RuntimeError) as error:  # torch.save's full disk is a RuntimeError
             if isinstance(error, UserError) or not _is_full_or_refused(error, path.parent):
                 raise
             raise _unwritable(path, error, "write this file") from None
@@ -153,12 +153,14 @@ WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACC
 FULL_BELOW = 1 << 20
 
 
-def _is_full_or_refused(error: OSError, folder: Path) -> bool:
+def _is_full_or_refused(error: Exception, folder: Path) -> bool:
     """Whether ``error``, raised while writing in ``folder``, is the disk's or the folder's
-    fault: an errno of :data:`WRITE_ERRNOS`, or no errno (numpy's "N requested and M
-    written") while the file system has less than :data:`FULL_BELOW` bytes free."""
-    if error.errno is not None:
-        return error.errno in WRITE_ERRNOS
+    fault: an ``OSError`` with an errno of :data:`WRITE_ERRNOS`, or an error without one
+    (numpy's "N requested and M written", torch's "unexpected pos") while the file system
+    has less than :data:`FULL_BELOW` bytes free."""
+    code = getattr(error, "errno", None)
+    if code is not None:
+        return code in WRITE_ERRNOS
     try:
         return shutil.disk_usage(folder).free < FULL_BELOW
     except OSError:

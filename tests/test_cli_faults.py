@@ -394,6 +394,22 @@ def test_read_only_p1_refuses_only_what_writes_there(world, args, written):
     assert f"would write {where / written}" in result.stdout
 
 
+def test_a_full_disk_is_one_line(world):
+    """Issue 17.5: a full disk ended in a traceback. The root on an 8 KiB tmpfs."""
+    root = world["root"]
+    root.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8k", "tmpfs", str(root)],
+                             capture_output=True) if os.geteuid() == 0 else None
+    if mounted is None or mounted.returncode != 0:
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    try:
+        result = pset4(world, {"p2": "p2"}, "data")
+        assert_one_line_error(result, "Q2E_", "no space left")
+        assert [p for p in root.rglob("*") if p.name.endswith(".tmp")] == []
+    finally:
+        subprocess.run(["umount", str(root)], capture_output=True)
+
+
 # ---------------------------------------------------------------- environment values
 
 

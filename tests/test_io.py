@@ -194,8 +194,15 @@ def test_a_full_disk_is_a_user_error_and_keeps_the_old_file(tmp_path):
     try:
         old = io.save_npy(disk / "a.npy", np.arange(10.0))
         before = old.read_bytes()
+        import torch
+
+        def torch_save():
+            with io.atomic_path(disk / "c.pt", force=True) as tmp:
+                torch.save({"w": torch.zeros(100_000)}, tmp)  # a RuntimeError when full
+
         for write in (lambda: io.save_npy(disk / "a.npy", np.zeros(100_000), force=True),
-                      lambda: io.update_metrics("p2", {"x": "y" * 400_000}, disk / "m.json")):
+                      lambda: io.update_metrics("p2", {"x": "y" * 400_000}, disk / "m.json"),
+                      torch_save):
             with pytest.raises(UnwritableError, match="no space left") as info:
                 write()
             assert str(disk) in str(info.value) and "\n" not in str(info.value)
@@ -211,6 +218,7 @@ def test_a_full_disk_is_a_user_error_and_keeps_the_old_file(tmp_path):
     (OSError(30, "Read-only file system"), True),
     (OSError(2, "No such file or directory"), False),  # a bug: kept as it is
     (OSError("500000 requested and 121840 written"), None),  # numpy: full disk, or not
+    (RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 832"), None),
 ])
 def test_write_errors_of_the_disk_are_user_errors_and_others_are_not(tmp_path, monkeypatch,
                                                                     error, user):
