@@ -361,7 +361,8 @@ def test_threads_value_accepts_positive_whole_numbers(n, pad):
     assert threads_value(f"{pad}{n}{pad}") == n
 
 
-@pytest.mark.parametrize("text", [str(MAX_THREADS + 1), "99999999999999999999", "9" * 5000])
+@pytest.mark.parametrize("text", [str(MAX_THREADS + 1), "99999999999999999999", "9" * 5000],
+                         ids=["max+1", "1e20", "5000 digits"])
 def test_threads_value_refuses_counts_no_machine_has(text):
     """Issue 17.5: 99999999999999999999 passed the check, then overflowed in torch."""
     with pytest.raises(BadEnvironmentError, match=f"from 1 to {MAX_THREADS}"):
