@@ -29,8 +29,12 @@ def _position_rmse(means, states):
     return np.sqrt(np.mean((means[..., :3] - states[..., :3]) ** 2, axis=(0, 1)))
 
 
-def compare(fast: bool = False, seed: int = SEED) -> dict:
+def compare(mono_model, stereo_model, fast: bool = False, seed: int = SEED) -> dict:
     """Every filter, mono and stereo, against the reference: a JSON-ready dict.
+
+    ``mono_model`` and ``stereo_model`` are problem 2's and 3's model objects (``Q2_solution()``,
+    ``Q3_solution()``: A, Q, h, H, R as their static methods); the stereo model simulates the
+    runs and the mono one sees their first two measurement columns (u_L, v_L).
 
     ``{"mono": {...}, "stereo": {...}, "sizes": {...}}``, each problem holding
     ``reference_mc_fraction`` (x, y, z): one reference run's Monte Carlo variance over
@@ -41,19 +45,16 @@ def compare(fast: bool = False, seed: int = SEED) -> dict:
     over all runs), ``nees_mean``, ``us_per_step`` (the batched filter's wall time per
     trajectory step) and ``nees_per_step`` (list, for the figure).
     """
-    from p2 import Q2_solution
-    from p3 import Q3_solution
-
     sizes = SIZES[bool(fast)]
     rng = np.random.default_rng(seed)
     mean0, cov0 = process.INITIAL_MEAN, process.DEFAULT_INITIAL_COV
     x0 = process.sample_initial_states(rng, sizes["runs"], mean0, cov0)
-    states, measurements = process.simulate(Q3_solution(), rng, 100, x0, batch=(sizes["runs"],))
+    states, measurements = process.simulate(stereo_model, rng, 100, x0, batch=(sizes["runs"],))
     states, measurements = states[:, 1:], measurements[:, 1:]
     k = sizes["reference_runs"]
     out = {"sizes": dict(sizes)}
-    for problem, model, z in (("mono", Q2_solution(), measurements[..., :2]),
-                              ("stereo", Q3_solution(), measurements)):
+    for problem, model, z in (("mono", mono_model, measurements[..., :2]),
+                              ("stereo", stereo_model, measurements)):
         start = time.perf_counter()
         replicas = np.stack([
             rao_blackwellised_filter(model, z[:k], mean0, cov0, sizes["particles"],

@@ -214,7 +214,7 @@ def test_stereo_nees_within_chi_square_bounds(run):
 def test_comparison_fast_shape():
     from common.filter_comparison import compare
 
-    result = compare(fast=True)
+    result = compare(Q2_solution(), Q3_solution(), fast=True)
     for problem in ("mono", "stereo"):
         entry = result[problem]
         assert len(entry["reference_mc_fraction"]) == 3
