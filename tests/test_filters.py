@@ -211,14 +211,20 @@ def test_stereo_nees_within_chi_square_bounds(run):
     assert 0.75 * lo <= nees.mean() <= 1.25 * hi, nees.mean()
 
 
-def test_comparison_fast_shape():
-    from common.filter_comparison import compare
+def test_the_comparison_shows_the_mono_ekf_overconfident_and_inverse_depth_not():
+    from common.filter_comparison import compare, goal_met
 
-    result = compare(Q2_solution(), Q3_solution(), fast=True)
-    for problem in ("mono", "stereo"):
-        entry = result[problem]
-        assert len(entry["reference_mc_fraction"]) == 3
-        for name in ("ekf", "iekf", "ukf", "inverse_depth"):
-            f = entry["filters"][name]
+    mono, stereo = compare(Q2_solution(), fast=True), compare(Q3_solution(), fast=True)
+    for entry in (mono, stereo):
+        assert max(entry["reference_mc_fraction"]) <= 0.05  # the reference is trustworthy
+        assert set(entry["filters"]) == {"ekf", "iekf", "ukf", "inverse_depth"}
+        for f in entry["filters"].values():
             assert len(f["rmse_over_reference"]) == 3 and f["us_per_step"] > 0
-            assert 0 <= f["nees_fraction_in_band"] <= 1 and 0 <= f["nis_fraction_in_band"] <= 1
+    filters = mono["filters"]
+    # Measured on 200 runs: mono EKF 32 % of the steps in band, inverse depth 95 %, stereo
+    # EKF 96 %; the fast run's 40 runs widen the band, so only the order and a floor hold.
+    assert filters["inverse_depth"]["nees_fraction_in_band"] > filters["ekf"][
+        "nees_fraction_in_band"]
+    assert filters["inverse_depth"]["nees_fraction_in_band"] >= 0.8
+    assert stereo["filters"]["ekf"]["nees_fraction_in_band"] >= 0.8
+    assert goal_met(stereo, "ekf", rmse_limit=1.3)
