@@ -84,7 +84,7 @@ def run(fast: bool = False):
         numbers[f"{name}_filterpy_us_per_step"] = ref_us
         numbers[f"{name}_over_filterpy"] = float(mid)
         rows.append((name, pairs[name].__name__.lstrip("_"), us, ref_us, mid, lo, hi))
-    lines = [f"Issue 19 filters, one mono trajectory of {steps} steps ({repeats} interleaved "
+    lines = [f"Filters beyond the EKF, one mono trajectory of {steps} steps ({repeats} interleaved "
              f"repeats)",
              f"{'filter':14s} {'against':14s} {'µs/step':>9s} {'filterpy':>9s} "
              f"{'ratio':>6s} {'spread (p10-p90)':>17s}"]

@@ -39,6 +39,7 @@ STAGES = {
 BENCHMARKS = [
     "benchmarks.bench_sampler",
     "benchmarks.bench_filter",
+    "benchmarks.bench_filters",
 ]
 
 
