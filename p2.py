@@ -308,8 +308,41 @@ def plot_estimated_positions(fig, position, states, means, covs, title, every: i
     return ax
 
 
+def compare_filters(model, fast: bool, name: str, title: str, figure_dir=None) -> dict:
+    """The graded EKF beside an iterated EKF, a UKF and an inverse-depth EKF, against a
+    Rao-Blackwellised reference posterior (``common.filter_comparison.compare``) on Monte
+    Carlo runs of ``model`` (``Q2_solution()`` or ``Q3_solution()``); draws figure ``name``
+    (their mean NEES per step against the 95 % band, titled ``title``).
+
+    Returns ``{"filters": {filter: {"rmse_over_reference", "nees_fraction_in_band",
+    "nis_fraction_in_band", "nees_mean", "us_per_step"}}, "reference_mc_fraction",
+    "reference_rmse", "reference_us_per_step", "reference_sizes"}``, the per-axis values
+    named x, y, z (RMSE in m, cost in µs per trajectory step).
+    """
+    import matplotlib.pyplot as plt
+
+    from common.filter_comparison import compare, plot_comparison
+    from pset4.io import save_figure
+
+    print(f"  {name}: the filters beyond the EKF and the reference posterior", flush=True)
+    entry = compare(model, fast)
+    fig, ax = plt.subplots(figsize=(8.5, 4.8))
+    plot_comparison(ax, entry, title)
+    fig.tight_layout()
+    save_figure(fig, name, figure_dir)
+    filters = {key: {"rmse_over_reference": by_axis(f["rmse_over_reference"]),
+                     **{k: f[k] for k in ("nees_fraction_in_band", "nis_fraction_in_band",
+                                          "nees_mean", "us_per_step")}}
+               for key, f in entry["filters"].items()}
+    return {"filters": filters, "reference_mc_fraction": by_axis(entry["reference_mc_fraction"]),
+            "reference_rmse": by_axis(entry["reference_rmse"]),
+            "reference_us_per_step": entry["reference_us_per_step"],
+            "reference_sizes": entry["sizes"]}
+
+
 def make_figures(fast: bool = False) -> dict:
-    """Draw 2c, 2e and the consistency figure; return the numbers of 2f."""
+    """Draw 2c, 2e, the consistency figure and the filters' comparison; return the numbers
+    of 2f."""
     import matplotlib.pyplot as plt
 
     from common import plotting
@@ -348,8 +381,11 @@ def make_figures(fast: bool = False) -> dict:
     ax_nis.set_xlabel("time (s)")
     fig.suptitle(f"Mono EKF consistency over {runs} Monte Carlo runs")
     save_figure(fig, "2_consistency")
+    comparison = compare_filters(Q2_solution(), fast, "2f_filters",
+                                 "Mono: mean NEES of each filter over Monte Carlo runs")
 
     return {
+        **comparison,
         "data_run": per_axis_errors(states, means, covs),
         "prior_comparison": priors,
         "monte_carlo": per_axis_errors(mc_states, mc_result.means, mc_result.covs) | {"runs": runs},

@@ -21,6 +21,7 @@ from common.metrics import STATE_NAMES, by_axis, posterior_std, rmse
 from p2 import (
     PIXEL_VARIANCE,
     Q2_solution,
+    compare_filters,
     consistency,
     course_simulation,
     data_must_filter,
@@ -514,8 +515,12 @@ def make_figures(fast: bool = False, data_dir=None, figure_dir=None) -> dict:
                                                 "stereo": mc_stereo.means[:pf_runs]},
                                                particles, check_runs)
     save_figure(figure_pf_rmse(times, curves, pf_runs, particles), "3_pf_rmse", figure_dir)
+    comparison = compare_filters(Q3_solution(), fast, "3_filters",
+                                 "Stereo: mean NEES of each filter over Monte Carlo runs",
+                                 figure_dir)
 
     return {
+        **comparison,
         "monte_carlo_runs": runs,
         "steps": int(mc_states.shape[1]),
         "stereo_rmse": by_axis(stereo_rmse),

@@ -90,15 +90,19 @@ def plot_comparison(ax, entry: dict, title: str):
     """Per-step mean NEES of every filter of one problem (:func:`compare`'s ``entry``) with
     the 95 % band (grey) on ``ax``, titled ``title``; returns the lines drawn."""
     drawn = []
+    lo, hi = next(iter(entry["filters"].values()))["nees_band"]
+    top = 20 * hi  # a diverging filter leaves the axes (its legend says so)
     for name, f in entry["filters"].items():
         times = process.DT * np.arange(1, len(f["nees_per_step"]) + 1)
         ratio = max(f["rmse_over_reference"])
+        peak = max(f["nees_per_step"])
+        note = f", peak {peak:.2g} off the axes" if peak > top else ""
         drawn += ax.plot(times, f["nees_per_step"], lw=1.0,
                          label=f"{name}: {100 * f['nees_fraction_in_band']:.0f} % of steps in "
-                               f"band, RMSE ≤ {ratio:.2f}× reference")
-    lo, hi = next(iter(entry["filters"].values()))["nees_band"]
+                               f"band, RMSE ≤ {ratio:.2f}× reference{note}")
     ax.axhspan(lo, hi, color="0.85", zorder=0, label="95 % band of the mean NEES")
     ax.set_yscale("log")
+    ax.set_ylim(lo / 2, top)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("mean NEES over the runs (dimension 6)")
     ax.set_title(title, fontsize=10)

@@ -242,6 +242,44 @@ $sqrt(0.05 \/ (1 - 0.8^2)) approx 0.37$ m/s: it is not observed at all.
   of the steps in band) starts consistent and climbs above its band after a few seconds: depth is
   barely observable, and linearising about a wrong depth makes the filter overconfident.])
 
+*Beyond the EKF.* How far off is the graded EKF, and what fixes it? The yardstick is a
+Rao-Blackwellised particle filter: given the depth track $(p_z, v_z)$, the rest of the state
+is linear-Gaussian (the process keeps depth apart, and $h$ is affine in $(p_x, p_y)$ once
+$p_z$ is known), so particles carry only the depth and each runs an exact Kalman filter for the
+rest. Its own Monte Carlo error is #pct(p2.reference_mc_fraction.x), #pct(p2.reference_mc_fraction.y)
+and #pct(p2.reference_mc_fraction.z) of its MSE (x, y, z), small enough to judge the others by.
+On #p2.reference_sizes.runs Monte Carlo runs drawn from the prior (the RMSE ratios on the
+reference's #p2.reference_sizes.reference_runs):
+
+#let filter-rows(section) = {
+  let names = ("ekf": [EKF (graded)], "iekf": [iterated EKF], "ukf": [unscented KF],
+               "inverse_depth": [inverse-depth EKF])
+  names.pairs().map(((key, label)) => {
+    let f = section.filters.at(key)
+    let r = f.rmse_over_reference
+    (label, [#num(r.x, d: 2), #num(r.y, d: 2), #num(r.z, d: 2)], pct(f.nees_fraction_in_band, d: 0),
+     pct(f.nis_fraction_in_band, d: 0), num(f.us_per_step, d: 1))
+  }).flatten()
+}
+#align(center, table(columns: 5, align: (left, right, right, right, right),
+  [*mono*], [*RMSE / reference (x, y, z)*], [*NEES in band*], [*NIS in band*], [*µs / step*],
+  ..filter-rows(p2),
+))
+
+The EKF linearises $h$ about its predicted depth and so believes the depth it has guessed:
+its NEES leaves the band after a few seconds (overconfident). The iterated EKF moves the
+linearisation point to the posterior *mode*, which for this skewed depth posterior is not its
+mean, and the shift accumulates from step to step: it does worst. The unscented filter spreads
+sigma points along the needle but keeps one Gaussian in Cartesian coordinates, and behaves
+like the EKF. The inverse-depth parametrisation, $y = (p_x\/p_z, p_y\/p_z, 1\/p_z,
+v\/p_z)$, makes the pinhole measurement *linear* in the state, so the update is exact and the
+Gaussian lives where the bearing-only posterior is nearly Gaussian; its NEES stays in band.
+None of them reaches the reference's error: the remaining 20-30 % is what any single Gaussian
+loses on the skewed depth posterior (the reference carries it as particles).
+
+#fig("2f_filters", width: 85%, caption: [Mono: mean NEES per step of each filter over the Monte
+  Carlo runs, with the 95 % band (grey).])
+
 #pagebreak()
 = Problem 3: EKF with a stereo camera
 
@@ -327,6 +365,18 @@ the particle cloud (whose Monte Carlo variance reaches
 #pct(p3.pf_relative_mc_variance_mono.z, d: 0) of its MSE in z), so the true gap may be larger.
 
 #fig("3_pf_rmse", caption: [Position RMSE over time: EKF against the particle filter, mono and stereo.])
+
+*The filters of 2f, stereo.* With the disparity, depth is measured and the posterior is
+close to Gaussian; every filter comes near the Rao-Blackwellised reference (its Monte Carlo
+error #pct(p3.reference_mc_fraction.z) of its MSE in z):
+
+#align(center, table(columns: 5, align: (left, right, right, right, right),
+  [*stereo*], [*RMSE / reference (x, y, z)*], [*NEES in band*], [*NIS in band*], [*µs / step*],
+  ..filter-rows(p3),
+))
+
+#fig("3_filters", width: 85%, caption: [Stereo: mean NEES per step of each filter over the
+  Monte Carlo runs, with the 95 % band (grey).])
 
 #pagebreak()
 = Problem 4: KF with a learned observation model
