@@ -407,7 +407,7 @@ def test_a_full_disk_is_one_line(world):
         assert_one_line_error(result, "Q2E_", "no space left")
         assert [p for p in root.rglob("*") if p.name.endswith(".tmp")] == []
     finally:
-        subprocess.run(["umount", str(root)], capture_output=True)
+        subprocess.run(["umount", "-l", str(root)], capture_output=True, timeout=20)
 
 
 # ---------------------------------------------------------------- environment values

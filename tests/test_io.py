@@ -209,7 +209,7 @@ def test_a_full_disk_is_a_user_error_and_keeps_the_old_file(tmp_path):
         assert old.read_bytes() == before
         assert sorted(p.name for p in disk.iterdir()) == [".m.json.lock", "a.npy"]
     finally:
-        subprocess.run(["umount", str(disk)], capture_output=True, timeout=20)
+        subprocess.run(["umount", "-l", str(disk)], capture_output=True, timeout=20)
 
 
 @pytest.mark.parametrize("error, user", [
