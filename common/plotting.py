@@ -7,7 +7,7 @@ from matplotlib.patches import Ellipse
 from scipy.stats import chi2
 
 from common.camera import HEIGHT, WIDTH
-from common.checks import as_real_array, check_covariance, check_finite
+from common.checks import as_real_array, check_covariance, check_finite, check_shape
 
 #: Probability mass inside the drawn error ellipses and ellipsoids.
 CONFIDENCE = 0.95
@@ -105,8 +105,11 @@ def new_3d_axes(fig, position=111):
 
 
 def plot_trajectory_3d(ax, positions, label="true trajectory", **style):
-    """Plot positions (N, 3) in metres as a line on a 3D ax, marking the start; return the line."""
-    p = np.asarray(positions)
+    """Plot positions (N, 3) in metres as a line on a 3D ax, marking the start; return the line.
+
+    A NaN (or masked) row leaves a gap in the line.
+    """
+    p = check_shape("positions", positions, (None, 3))
     (line,) = ax.plot(p[:, 0], p[:, 1], p[:, 2], label=label, **style)
     ax.scatter(*p[0], color=line.get_color(), marker="o", s=30, label="start (t = 0)")
     return line
@@ -114,8 +117,8 @@ def plot_trajectory_3d(ax, positions, label="true trajectory", **style):
 
 def set_equal_3d(ax, *point_sets):
     """Give a 3D ax equal metres on every axis, spanning all the given (N, 3) point sets."""
-    points = np.concatenate([np.asarray(p).reshape(-1, 3) for p in point_sets])
-    lo, hi = points.min(axis=0), points.max(axis=0)
+    points = np.concatenate([as_real_array("point_sets", p).reshape(-1, 3) for p in point_sets])
+    lo, hi = np.nanmin(points, axis=0), np.nanmax(points, axis=0)  # NaN (masked) rows left out
     centre, half = (lo + hi) / 2, max((hi - lo).max() / 2, 1e-3) * 1.05
     ax.set_xlim(centre[0] - half, centre[0] + half)
     ax.set_ylim(centre[1] - half, centre[1] + half)
@@ -137,8 +140,11 @@ def setup_image_axes(ax, title=None, width=WIDTH, height=HEIGHT):
 
 
 def plot_image_measurements(ax, pixels, label="measurements", **style):
-    """Scatter pixel measurements (N, 2) = (u, v) on an image-plane ax; return the collection."""
-    p = np.asarray(pixels)
+    """Scatter pixel measurements (N, 2) = (u, v) on an image-plane ax; return the collection.
+
+    NaN (or masked) rows, missing measurements, are not drawn.
+    """
+    p = check_shape("pixels", pixels, (None, 2))
     style = {"s": 8, "color": "tab:blue"} | style
     return ax.scatter(p[:, 0], p[:, 1], label=label, **style)
 

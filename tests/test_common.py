@@ -212,3 +212,29 @@ def test_draw_2d_refuses_3d_axes_and_draw_3d_refuses_2d_axes():
     assert draw_2d(flat, cov2, np.zeros(2)) in flat.patches
     assert draw_3d(deep, cov3, np.zeros(3)) in deep.collections
     plt.close(fig)
+
+
+def test_plot_helpers_leave_masked_rows_out_and_check_shapes():
+    from common.plotting import plot_image_measurements, plot_trajectory_3d, set_equal_3d
+
+    fig = plt.figure()
+    flat, deep = fig.add_subplot(121), new_3d_axes(fig, 122)
+    positions = np.array([[0.0, 0.0, 5.0], [1.0, 0.0, 5.0], [99.0, 99.0, 99.0],
+                          [2.0, 1.0, 6.0]])
+    mask = np.zeros_like(positions, bool)
+    mask[2] = True
+    masked = np.ma.masked_array(positions, mask=mask)
+    line = plot_trajectory_3d(deep, masked)
+    xs = np.asarray(line.get_data_3d()[0], dtype=float)
+    assert np.isnan(xs[2]) and not np.isnan(xs[[0, 1, 3]]).any()  # a gap, not 99 m
+    set_equal_3d(deep, masked)
+    assert deep.get_xlim()[1] < 10 and deep.get_zlim()[1] < 10
+    pixels = np.ma.masked_array([[10.0, 20.0], [1e6, 1e6], [30.0, 40.0]],
+                                mask=[[0, 0], [1, 1], [0, 0]])
+    drawn = plot_image_measurements(flat, pixels).get_offsets()
+    assert not np.any(np.asarray(drawn) == 1e6)
+    with pytest.raises(ValueError, match=r"^pixels: expected shape \(N, 2\), got \(3, 3\)"):
+        plot_image_measurements(flat, np.zeros((3, 3)))
+    with pytest.raises(ValueError, match=r"^positions: expected shape \(N, 3\), got \(4, 2\)"):
+        plot_trajectory_3d(deep, np.zeros((4, 2)))
+    plt.close(fig)
