@@ -54,29 +54,53 @@ def ink(images: np.ndarray) -> np.ndarray:
     return 1.0 - (images[..., 1].astype(float) + images[..., 2]) / 510.0
 
 
-def coverage(position, radius: float, camera: PinholeCamera, u, v) -> np.ndarray:
+def coverage(position, radius: float, camera: PinholeCamera, u, v, jacobian: bool = False):
     """Fraction (...) of the full-resolution pixels (u, v) (arrays of one shape, px) that a
-    sphere of ``radius`` m at label position (3,) m covers (the module's model)."""
+    sphere of ``radius`` m at label position (3,) m covers (the module's model); with
+    ``jacobian``, also its derivative (..., 3) with respect to the position (per m).
+
+    With r̂ the pixel's unit ray, a = p · r̂ the range of the ray's closest point to p,
+    q = sqrt(|p|² - a²) its distance from p and m = (radius - q) |fx| |r| / a the margin in
+    pixels: coverage = clip(1/2 + m, 0, 1), and where the clip is inactive
+    dm/dp = |fx| |r| (-(p - a r̂) / (q a) - (radius - q) r̂ / a²).
+    """
     p = np.asarray(position, dtype=float)
-    ray_x = (np.asarray(u, dtype=float) - camera.cx) / camera.fx
-    ray_y = (np.asarray(v, dtype=float) - camera.cy) / camera.fy
+    ray_x, ray_y = np.broadcast_arrays((np.asarray(u, dtype=float) - camera.cx) / camera.fx,
+                                       (np.asarray(v, dtype=float) - camera.cy) / camera.fy)
     length = np.sqrt(ray_x**2 + ray_y**2 + 1.0)
     along = (p[0] * ray_x + p[1] * ray_y + p[2]) / length  # range of the closest point, m
     cross = np.sqrt(np.maximum(p @ p - along**2, 0.0))     # the ray's distance to p, m
-    margin_px = (radius - cross) * abs(camera.fx) * length / np.maximum(along, 1e-6)
-    return np.clip(0.5 + margin_px, 0.0, 1.0) * (along > 0)
+    safe_along = np.maximum(along, 1e-6)
+    scale = abs(camera.fx) * length / safe_along
+    ramp = 0.5 + (radius - cross) * scale
+    front = along > 0
+    value = np.clip(ramp, 0.0, 1.0) * front
+    if not jacobian:
+        return value
+    unit = np.stack([ray_x, ray_y, np.ones_like(ray_x)], axis=-1) / length[..., None]
+    to_p = p - along[..., None] * unit                      # p minus its foot on the ray
+    d_cross = to_p / np.maximum(cross, 1e-12)[..., None]
+    d_ramp = scale[..., None] * (-d_cross - ((radius - cross) / safe_along)[..., None] * unit)
+    active = (front & (ramp > 0.0) & (ramp < 1.0))[..., None]
+    return value, np.where(active, d_ramp, 0.0)
 
 
 def downsampled_coverage(position, radius: float, camera: PinholeCamera, rows, cols,
-                         factor: int) -> np.ndarray:
+                         factor: int, jacobian: bool = False):
     """Model coverage (len(rows), len(cols)) of the downsampled pixels ``rows`` x ``cols``
     (integer indices of a ``factor`` times smaller image): the mean of the full-resolution
-    pixels' ``coverage`` (pixel centres at integers)."""
+    pixels' ``coverage`` (pixel centres at integers); with ``jacobian``, also its
+    derivative (len(rows), len(cols), 3) with respect to the position."""
     offsets = np.arange(factor)
     v = (np.asarray(rows)[:, None] * factor + offsets).reshape(-1)
     u = (np.asarray(cols)[:, None] * factor + offsets).reshape(-1)
-    full = coverage(position, radius, camera, u[None, :], v[:, None])
-    return full.reshape(len(rows), factor, len(cols), factor).mean(axis=(1, 3))
+    shape = (len(rows), factor, len(cols), factor)
+    if not jacobian:
+        full = coverage(position, radius, camera, u[None, :], v[:, None])
+        return full.reshape(shape).mean(axis=(1, 3))
+    full, derivative = coverage(position, radius, camera, u[None, :], v[:, None], True)
+    return (full.reshape(shape).mean(axis=(1, 3)),
+            derivative.reshape(*shape, 3).mean(axis=(1, 3)))
 
 
 def blob_core_level(image_ink: np.ndarray) -> float:
@@ -158,8 +182,12 @@ def fit_silhouette(image: np.ndarray, camera: PinholeCamera, radius: float, boun
         return (downsampled_coverage(p, radius, camera, row_range, col_range, factor)
                 - observed).ravel()
 
-    fits = [optimize.least_squares(residual, start, bounds=(lower, upper),
-                                   x_scale=np.array([0.1, 0.1, 0.3]), diff_step=1e-4)
+    def jacobian(p):
+        return downsampled_coverage(p, radius, camera, row_range, col_range, factor,
+                                    jacobian=True)[1].reshape(-1, 3)
+
+    fits = [optimize.least_squares(residual, start, jac=jacobian, bounds=(lower, upper),
+                                   x_scale=np.array([0.1, 0.1, 0.3]))
             for start in _starts(normalised, core, camera, radius, (lower, upper), factor)]
     costs = np.array([fit.cost for fit in fits])
     # Fits as good as the best (within the pixels' quantisation) are equally likely

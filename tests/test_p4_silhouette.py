@@ -189,3 +189,23 @@ def test_a_sliver_too_faint_for_a_blob_core_is_still_fitted_not_guessed():
     assert np.isfinite(fitted).all()
     # The fit keeps the ball at the left border, where the white guess would not be.
     assert LABEL_CAMERA.project(fitted)[0] < 0 and abs(fitted[0] - position[0]) < 0.5
+
+
+@pytest.mark.parametrize("position", [WHOLE[1], CUT[0], CUT[4]])
+def test_the_coverage_jacobian_matches_central_differences(position):
+    rows, cols = np.arange(0, 120), np.arange(0, 160)
+    _, analytic = silhouette.downsampled_coverage(position, BALL_RADIUS, LABEL_CAMERA, rows,
+                                                  cols, 4, jacobian=True)
+    step = 1e-6
+    for axis in range(3):
+        offset = np.zeros(3)
+        offset[axis] = step
+        plus = silhouette.downsampled_coverage(np.add(position, offset), BALL_RADIUS,
+                                               LABEL_CAMERA, rows, cols, 4)
+        minus = silhouette.downsampled_coverage(np.subtract(position, offset), BALL_RADIUS,
+                                                LABEL_CAMERA, rows, cols, 4)
+        numeric = (plus - minus) / (2 * step)
+        # The ramp's kinks (at coverage 0 and 1) make a few pixels differ where a step
+        # crosses one; everywhere else central differences agree to ~1e-6 relative.
+        close = np.isclose(analytic[..., axis], numeric, rtol=1e-4, atol=1e-3)
+        assert close.mean() > 0.999 and np.abs(numeric).max() > 1
