@@ -23,8 +23,10 @@ so that a renderer whose red is not pure still reads 1 inside.
 
 **Fit.** ``fit_silhouette`` minimises the squared difference of model coverage and ink
 over the pixels of the image near the blob (pixels outside the image are not
-observed), over the label position p within ``bounds`` (the training labels' box: a
-thin sliver constrains the depth little, and the box is where balls are), by
+observed), over the label position p: first anywhere in view at the training labels'
+depths; when the fitted ball shows less than ``WELL_SEEN`` of its disc, again within
+``bounds``, the training labels' box (a thin sliver constrains the position little, and
+the box is where balls are); by
 ``scipy.optimize.least_squares`` (trust region reflective) from a few starts. The
 sphere's radius is calibrated on the training images whose ball is wholly in view
 (``calibrate_radius``).
@@ -42,6 +44,12 @@ from common.camera import HEIGHT, WIDTH, PinholeCamera
 WINDOW_MARGIN = 6
 #: A downsampled pixel is the blob's core above this normalised ink.
 CORE_INK = 0.5
+#: A ball showing at least this fraction of its disc is located by the image alone; one
+#: showing less is held to the prior's box (the training labels').
+WELL_SEEN = 0.5
+#: A fit whose rms ink residual is below this explains the image (a clean render's is
+#: about 0.005); from a well-seen ball's first start it needs no other start.
+EXPLAINED = 0.02
 #: Ink quantisation of a downsampled pixel (of 1): fits within it are equally good.
 QUANTISATION = 1.0 / 255
 #: Starting depths tried, as fractions of the bounds' depth range.
@@ -158,7 +166,8 @@ def fit_silhouette(image: np.ndarray, camera: PinholeCamera, radius: float, boun
 
     ``image`` a downsampled uint8 RGB image (h, w, 3) (``factor`` times smaller than 640 x
     480) holding a blob; ``camera`` the fitted label mapping; ``radius`` the calibrated
-    sphere radius m; ``bounds`` = (lower (3,), upper (3,)) label-frame box. The blob is
+    sphere radius m; ``bounds`` = (lower (3,), upper (3,)) label-frame box, the prior (its
+    depths always bound the fit; its x, y only for a ball that shows little). The blob is
     where the normalised ink exceeds ``CORE_INK`` or, for a sliver too faint for that, every
     pixel with ink; a pure white image gives a position of NaN.
     """
@@ -176,7 +185,7 @@ def fit_silhouette(image: np.ndarray, camera: PinholeCamera, radius: float, boun
     col_range = np.arange(max(cols.min() - WINDOW_MARGIN, 0),
                           min(cols.max() + WINDOW_MARGIN + 1, width))
     observed = np.clip(normalised[np.ix_(row_range, col_range)], 0.0, 1.0)
-    lower, upper = (np.asarray(b, dtype=float) for b in bounds)
+    prior = tuple(np.asarray(b, dtype=float) for b in bounds)
 
     def residual(p):
         return (downsampled_coverage(p, radius, camera, row_range, col_range, factor)
@@ -186,15 +195,57 @@ def fit_silhouette(image: np.ndarray, camera: PinholeCamera, radius: float, boun
         return downsampled_coverage(p, radius, camera, row_range, col_range, factor,
                                     jacobian=True)[1].reshape(-1, 3)
 
-    fits = [optimize.least_squares(residual, start, jac=jacobian, bounds=(lower, upper),
-                                   x_scale=np.array([0.1, 0.1, 0.3]))
-            for start in _starts(normalised, core, camera, radius, (lower, upper), factor)]
-    costs = np.array([fit.cost for fit in fits])
-    # Fits as good as the best (within the pixels' quantisation) are equally likely
-    # balls: their mean is the estimate (a sliver's arc leaves a valley of them).
-    tolerance = 1.5 * costs.min() + observed.size * QUANTISATION**2 / 2
-    accepted = np.array([fit.x for fit in fits])[costs <= tolerance]
-    return accepted.mean(axis=0), float(np.sqrt(2 * costs.min() / observed.size))
+    def fit_one(start, box):
+        return optimize.least_squares(residual, start, jac=jacobian, bounds=box,
+                                      x_scale=np.array([0.1, 0.1, 0.3]))
+
+    def fit_within(box):
+        starts = _starts(normalised, core, camera, radius, box, factor)
+        first = fit_one(starts[0], box)
+        rms = float(np.sqrt(2 * first.cost / observed.size))
+        if rms < EXPLAINED and disc_fraction(first.x, radius, camera) >= WELL_SEEN:
+            return first.x, rms  # the outline's circle led to a ball that explains the image
+        fits = [first] + [fit_one(start, box) for start in starts[1:]]
+        costs = np.array([fit.cost for fit in fits])
+        # Fits as good as the best (within the pixels' quantisation) are equally likely
+        # balls: their mean is the estimate (a sliver's arc leaves a valley of them).
+        tolerance = 1.5 * costs.min() + observed.size * QUANTISATION**2 / 2
+        accepted = np.array([fit.x for fit in fits])[costs <= tolerance]
+        return accepted.mean(axis=0), float(np.sqrt(2 * costs.min() / observed.size))
+
+    # First anywhere in view at the prior's depths: a ball that shows most of its disc is
+    # located by the image alone (a trajectory may leave the training labels' box). Only
+    # a ball that shows little of itself is held to the prior's box.
+    position, rms = fit_within(frustum_box(camera, radius, prior))
+    if disc_fraction(position, radius, camera) < WELL_SEEN:
+        position, rms = fit_within(prior)
+    return position, rms
+
+
+def frustum_box(camera: PinholeCamera, radius: float, bounds) -> tuple[np.ndarray, np.ndarray]:
+    """The box (lower (3,), upper (3,)) m holding every ball of ``radius`` that overlaps the
+    640 x 480 image at the depths of ``bounds`` (x, y: the image's extent at the largest
+    depth, widened by the radius)."""
+    lower, upper = (np.asarray(b, dtype=float) for b in bounds)
+    far = upper[2]
+    xs = sorted(((-0.5 - camera.cx) * far / camera.fx, (WIDTH - 0.5 - camera.cx) * far / camera.fx))
+    ys = sorted(((-0.5 - camera.cy) * far / camera.fy,
+                 (HEIGHT - 0.5 - camera.cy) * far / camera.fy))
+    return (np.array([xs[0] - radius, ys[0] - radius, lower[2]]),
+            np.array([xs[1] + radius, ys[1] + radius, upper[2]]))
+
+
+def disc_fraction(position, radius: float, camera: PinholeCamera, samples: int = 48) -> float:
+    """Fraction of a ball's disc (radius |fx| radius / z px around its projection, label
+    position (3,) m) inside the 640 x 480 image, on a ``samples`` x ``samples`` grid."""
+    p = np.asarray(position, dtype=float)
+    u, v = camera.project(p)
+    r = abs(camera.fx) * radius / p[2]
+    grid = (np.arange(samples) + 0.5) / samples * 2 - 1
+    du, dv = np.meshgrid(grid, grid)
+    disc = du**2 + dv**2 <= 1
+    uu, vv = u + r * du[disc], v + r * dv[disc]
+    return float(np.mean((uu >= -0.5) & (uu <= WIDTH - 0.5) & (vv >= -0.5) & (vv <= HEIGHT - 0.5)))
 
 
 def calibrate_radius(images: np.ndarray, positions: np.ndarray, camera: PinholeCamera,

@@ -209,3 +209,14 @@ def test_the_coverage_jacobian_matches_central_differences(position):
         # crosses one; everywhere else central differences agree to ~1e-6 relative.
         close = np.isclose(analytic[..., axis], numeric, rtol=1e-4, atol=1e-3)
         assert close.mean() > 0.999 and np.abs(numeric).max() > 1
+
+
+def test_a_ball_near_the_border_outside_the_training_box_is_not_clipped_to_it():
+    # A trajectory can leave the training labels' box (ours reaches x = 4.4 m at z = 7.3 m,
+    # a few pixels from the right border): the image, not the box, locates such a ball.
+    position = np.array([4.35, 0.9, 7.35])
+    image = small(position)
+    assert image_routes(channels_first([image]))[0] == "silhouette"
+    fitted, _ = silhouette.fit_silhouette(image, LABEL_CAMERA, BALL_RADIUS, BOX)
+    assert position[0] > BOX[1][0]
+    assert np.abs(fitted - position)[:2].max() < 0.02 and abs(fitted[2] - position[2]) < 0.05
