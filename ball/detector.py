@@ -428,6 +428,31 @@ class DetectorConfig:
     #: Weight of the visibility cross-entropy against the position MSE (m²).
     visibility_weight: float = 0.01
 
+    def __post_init__(self):
+        """Refuse a value of another type or out of its range (ValueError naming the field)."""
+        integers = {"epochs": 1, "batch_size": 1, "width": 1, "seed": 0}
+        for name, least in integers.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueError(f"{name}: expected an integer >= {least}, got {value!r}")
+        limit = self.train_limit
+        if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int)
+                                  or limit < 1):
+            raise ValueError(f"train_limit: expected None or an integer >= 1, got {limit!r}")
+        if not isinstance(self.augment, bool):
+            raise ValueError(f"augment: expected a bool, got {self.augment!r}")
+        ranges = {"learning_rate": (0.0, np.inf, False), "weight_decay": (0.0, np.inf, True),
+                  "coverage_floor": (0.0, 1.0, True), "blank_fraction": (0.0, 1.0, True),
+                  "visibility_weight": (0.0, np.inf, True)}
+        for name, (low, high, closed) in ranges.items():
+            value = getattr(self, name)
+            number = isinstance(value, (int, float)) and not isinstance(value, bool)
+            if not number or not np.isfinite(value) or not (
+                    (low <= value if closed else low < value) and value < high):
+                bracket = "[" if closed else "("
+                raise ValueError(f"{name}: expected a finite number in {bracket}{low}, {high}),"
+                                 f" got {value!r}")
+
 
 def random_flips(images: torch.Tensor, positions: torch.Tensor, generator: torch.Generator,
                  camera: dict):
@@ -745,6 +770,9 @@ def save_detector(path: Path, model: BallNet, config: DetectorConfig, history: d
     Only tensors and plain lists, dicts, numbers and strings: it loads with
     ``torch.load(..., weights_only=True)``.
     """
+    if model.locator is None:
+        raise ValueError("model: expected a detector with a fitted locator (fit_locator), got "
+                         "none")
     payload = {"format": CHECKPOINT_FORMAT, "state_dict": model.state_dict(),
                "config": asdict(config), "history": history, "camera": dict(model.camera),
                "locator": dict(model.locator),

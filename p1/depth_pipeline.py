@@ -210,6 +210,8 @@ def read_checkpoint(path: Path):
                                 "retrain it)", path=path, command=command)
     try:
         return load_depth_checkpoint(path, device="cpu")
+    except UserError:
+        raise  # load_depth_checkpoint's own error already names the entry and the fix
     except (RuntimeError, OSError, EOFError, KeyError, TypeError, ValueError, AttributeError,
             pickle.UnpicklingError) as error:
         # torch's own text can advise weights_only=False, which would run a planted file.

@@ -105,3 +105,13 @@ def test_the_shipped_checkpoint_passes_and_a_bad_one_stops_the_stage_check(tmp_p
     monkeypatch.setattr(depth_pipeline, "ABLATION_CHECKPOINT", tmp_path / "none.pt")
     with pytest.raises(UserError, match="depth_checkpoint.pt"):
         depth_pipeline.validate_inputs(fast=True)
+
+
+def test_the_figures_reader_keeps_the_loaders_precise_error(tmp_path):
+    # p1's figures read the checkpoint through depth_pipeline.read_checkpoint: the entry
+    # and the expected value stay in the message (it used to become a generic one).
+    from p1.depth_pipeline import read_checkpoint
+
+    path = write(tmp_path / "a.pt", _set("config", "dropout", 0.5))
+    with pytest.raises(BadInputError, match="unknown dropout"):
+        read_checkpoint(path)

@@ -162,7 +162,8 @@ def test_a_bad_locator_is_refused_by_name(bad):
 
 
 @pytest.mark.parametrize("damage", ["extra config key", "missing config key", "no locator",
-                                    "camera entry"])
+                                    "camera entry", "NaN coverage floor", "zero epochs",
+                                    "string width", "locator white guess"])
 def test_a_damaged_checkpoint_is_a_one_line_error_naming_the_fix(model, tmp_path, damage):
     path = save_detector(tmp_path / "net.pt", model, DetectorConfig(), {"epoch": []})
     payload = torch.load(path, weights_only=True)
@@ -173,8 +174,16 @@ def test_a_damaged_checkpoint_is_a_one_line_error_naming_the_fix(model, tmp_path
         payload["config"]["bogus"] = 1
     elif damage == "no locator":
         del payload["locator"]
-    else:
+    elif damage == "camera entry":
         payload["camera"]["fx"] = "wide"
+    elif damage == "NaN coverage floor":
+        payload["config"]["coverage_floor"] = float("nan")
+    elif damage == "zero epochs":
+        payload["config"]["epochs"] = 0
+    elif damage == "string width":
+        payload["config"]["width"] = "16"
+    else:
+        payload["locator"]["white_guess"] = [0.0, 1.0]
     with pytest.raises(BadInputError, match="pset4 train --force"):
         detector_from_checkpoint(payload, path)
 
@@ -220,3 +229,9 @@ def test_a_ball_near_the_border_outside_the_training_box_is_not_clipped_to_it():
     fitted, _ = silhouette.fit_silhouette(image, LABEL_CAMERA, BALL_RADIUS, BOX)
     assert position[0] > BOX[1][0]
     assert np.abs(fitted - position)[:2].max() < 0.02 and abs(fitted[2] - position[2]) < 0.05
+
+
+def test_a_model_without_its_locator_is_not_saved(tmp_path):
+    with pytest.raises(ValueError, match="locator"):
+        save_detector(tmp_path / "net.pt", BallNet(camera=CAMERA), DetectorConfig(), {})
+    assert not (tmp_path / "net.pt").exists()
