@@ -502,14 +502,16 @@ white measurement noise.
 
 == 4c. Without outlier rejection
 
-On a blank frame the network still returns a position, and far off: for a white image it
-sees almost no ball area, so it predicts a ball tens of metres away (the raw detections of
-`Q4D_data` have an RMSE of #num(p4.D_detection_rmse_all, d: 1) m over all frames, against
-#num(p4.D_detection_rmse_visible) m over the visible ones). Used as a measurement with the
-small $R$ tuned for real detections, each such frame pulls the estimate most of the way there
-(the gain is large, since $R$ is small) and corrupts the velocity; the estimate needs several
-frames to come back, and a run of blank frames drags it far away, so the filtered RMSE is
-#num(p4.D_no_rejection_filtered_rmse, d: 1) m instead of #num(p4.B_filtered_rmse) m.
+On a blank frame the detector has nothing to see: it returns its best guess for an image
+without a ball, the mean position of the white training images
+(#xyz(p4.locator.white_guess, d: 2) m), and its visibility head says that no ball is visible.
+Part c ignores that flag. Used as a measurement with the small $R$ tuned for real detections,
+each blank frame pulls the estimate most of the way to that fixed point (the gain is large,
+since $R$ is small) and corrupts the velocity; the estimate needs several frames to come back,
+and a run of blank frames holds it there. The raw detections of `Q4D_data` have an RMSE of
+#num(p4.D_detection_rmse_all, d: 2) m over all frames against
+#num(p4.D_detection_rmse_visible) m over the visible ones, and the filtered RMSE is
+#num(p4.D_no_rejection_filtered_rmse, d: 2) m instead of #num(p4.B_filtered_rmse) m.
 
 #fig("4c_no_rejection", caption: [4c: filter on `Q4D_data` without rejection: 3D, x–z and y–z views.])
 
@@ -530,8 +532,11 @@ that largest error] else [the chi-square level $chi^2_3(1 - 10^(-6)) =
 #num(p4.gate_chi2_floor, d: 1)$, which is larger than #num(p4.gate_calibration.margin, d: 0)
 times the largest error]: an NIS of #num(p4.gate_threshold_nis, d: 0). On the clean sequence
 the largest NIS is #num(p4.B_max_nis, d: 1) (#p4.B_frames_failing_gate frames above the gate);
-on `Q4D_data` the visible frames reach #num(p4.D_max_visible_nis, d: 1) while the blank frames'
-detections start at #big(p4.D_min_blank_nis), so the two are far apart.
+on `Q4D_data` the visible frames reach #num(p4.D_max_visible_nis, d: 1), while the blank frames'
+guesses start at #num(p4.D_min_blank_nis, d: 1)#if p4.D_min_blank_nis > p4.gate_threshold_nis [,
+so the two are far apart.] else [: the guess is a plausible position, inside the gate whenever
+the ball passes near it, so what tells a blank frame is the detector's visibility flag; the gate
+remains for wrong detections of frames that show a ball.]
 
 Of the #p4.rejected_frames frames not used, #p4.D_frames_missing_not_visible were missing
 (no ball visible) and #p4.D_frames_over_gate failed the gate; against the known blank frames
@@ -548,7 +553,7 @@ visible frames reaches #num(p4.D_bound_exact_detections_rmse) m, and ours is
 #num(p4.D_with_rejection_to_bound_ratio, d: 2) times that bound.
 
 #fig("4d_with_rejection", caption: [4d: the same with `remove_outliers=True`: the estimate on the
-  frames where no ball is seen is marked; those frames' detections lie far outside the axes.])
+  frames where no ball is seen (a missing measurement: the filter only predicts) is marked.])
 
 The code (`p4.py`: visibility to missing rows, the gate's calibration, the filter call; and
 the update of the shared loop `common/kalman.py`):
