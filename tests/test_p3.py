@@ -252,7 +252,8 @@ def test_make_figures_fast(tmp_path):
     metrics = p3.make_figures(fast=True, data_dir=tmp_path, figure_dir=tmp_path / "figures")
     names = {path.name for path in (tmp_path / "figures").glob("*.png")}
     assert names == {"3d_predicted_measurements.png", "3d_estimated_positions.png",
-                     "3_mono_vs_stereo_std.png", "3_consistency.png", "3_pf_rmse.png"}
+                     "3_mono_vs_stereo_std.png", "3_consistency.png", "3_pf_rmse.png",
+                     "3_filters.png"}
     for key in ("stereo_rmse", "stereo_mean_std", "mono_over_stereo_rmse",
                 "mono_over_stereo_mean_std", "ekf_over_pf_rmse_mono", "ekf_over_pf_rmse_stereo"):
         assert set(metrics[key]) == {"x", "y", "z", "vx", "vy", "vz"}

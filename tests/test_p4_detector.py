@@ -124,7 +124,8 @@ def tiny_sets(course_like):
 
 def test_tiny_training_lowers_the_loss_and_round_trips_weights_only(course_like, tmp_path):
     train_set, test_set = tiny_sets(course_like)
-    config = DetectorConfig(epochs=3, batch_size=16, seed=1)
+    # Five epochs: the one-cycle schedule's warm-up takes the first two of them.
+    config = DetectorConfig(epochs=5, batch_size=16, seed=1)
     model, history = train_detector(train_set, test_set, config, device="cpu", progress=False)
     torch.manual_seed(config.seed)
     initial = BallNet(config.width, camera=model.camera)
@@ -132,13 +133,13 @@ def test_tiny_training_lowers_the_loss_and_round_trips_weights_only(course_like,
     _, before = detection_mse(initial, *train_set.tensors(), in_view)
     _, after = detection_mse(model, *train_set.tensors(), in_view)
     assert after < 0.8 * before
-    assert len(history["train_mse"]) == len(history["epoch_seconds"]) == 3
+    assert len(history["train_mse"]) == len(history["epoch_seconds"]) == 5
     path = save_detector(tmp_path / "net.pt", model, config, history)
     torch.load(path, weights_only=True)  # only tensors and plain data
     loaded, info = load_detector(path)
     images = test_set.tensors()[0]
     assert np.array_equal(detect(loaded, images)[0], detect(model, images)[0])
-    assert info["config"]["epochs"] == 3 and info["history"] == history
+    assert info["config"]["epochs"] == 5 and info["history"] == history
     assert info["camera"]["fy"] < 0 and loaded.camera == model.camera
 
 
@@ -168,7 +169,7 @@ def test_a_checkpoint_with_a_pickled_callable_is_refused_and_not_run(tmp_path):
 def test_old_or_corrupt_checkpoints_name_the_command(tmp_path):
     old = tmp_path / "old.pt"
     torch.save({"state_dict": {}, "config": {}, "input_size": [160, 120]}, old)
-    with pytest.raises(BadInputError, match="format 2"):
+    with pytest.raises(BadInputError, match="format 3"):
         load_detector(old)
     broken = tmp_path / "broken.pt"
     broken.write_bytes(b"not a checkpoint")

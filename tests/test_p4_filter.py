@@ -235,14 +235,17 @@ def test_visibility_and_gate_together_find_the_blank_frames(known_noise):
     assert m["D_with_rejection_filtered_rmse"] < 0.5 * m["D_no_rejection_filtered_rmse"]
 
 
-# ----------------------------------------------------------------------------- issue 13.1
+# ----------------------------------------------------------------------------- checkpoints
 
 
 def _fake_checkpoint(path, config):
     from ball.detector import BallNet, save_detector
 
     camera = {"fx": 500.0, "cx": 320.0, "fy": -500.0, "cy": 240.0, "k": 100.0}
-    save_detector(path, BallNet(config.width, camera=camera), config, {"epoch": []})
+    locator = {"radius": 0.2, "lower": [-3.0, -3.0, 4.0], "upper": [3.0, 3.0, 9.0],
+               "white_guess": [0.0, 0.0, 6.5]}
+    save_detector(path, BallNet(config.width, camera=camera, locator=locator), config,
+                  {"epoch": []})
 
 
 @pytest.mark.parametrize("present", ["none", "fast", "full", "both"])
@@ -310,21 +313,22 @@ def test_train_refuses_a_read_only_data_folder(tmp_path, monkeypatch):
         data.chmod(0o755)
 
 
-# ----------------------------------------------------------------------------- issue 12.5
+# ----------------------------------------------------------------------------- inputs of the figures
 
 
 @pytest.fixture
 def data_root(tmp_path, monkeypatch):
-    """A complete, valid set of make_figures' inputs in tmp_path (empty PNG files)."""
+    """A complete, valid set of make_figures' inputs in tmp_path (white 640 x 480 PNGs)."""
     from ball import render as ball_render
     from ball.noise import save_noise
 
+    white = ball_render.encode_png(ball_render.blank_image())
     layout = ball_render.dataset_layout(tmp_path)
     for name in ("test", "B", "D"):
         paths, positions_path, _ = layout[name]
         positions_path.parent.mkdir(parents=True, exist_ok=True)
         for path in paths:
-            path.touch()
+            path.write_bytes(white)
         np.save(positions_path, np.ones((len(paths), 3)))
     monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
     _fake_checkpoint(p4.checkpoint_path(False), p4.config_for(False))
