@@ -149,7 +149,8 @@ def missing_inputs(fast: bool = False) -> list[tuple[Path, str]]:
 def load_data(state_path=None, measurement_path=None):
     """The problem-2e data: ``(states (N, 6), measurements (N, 2))`` float64, rows t = 1..N.
 
-    Both files are checked (real-valued, finite, the shapes, N >= 1 rows in both):
+    Both files are checked (real-valued, finite, the shapes, N >= 1 rows in both; a
+    measurement row may be all NaN, a missing measurement: the filter only predicts there):
     ``pset4.errors.MissingInputError`` or ``BadInputError`` naming the file and
     ``pset4 data`` otherwise.
     """
@@ -161,7 +162,8 @@ def load_data(state_path=None, measurement_path=None):
     states = load_array(state_path, (None, 6), command="pset4 data --force --only p2",
                         what="Q2E state file")
     measurements = load_array(measurement_path, (len(states), 2),
-                              command="pset4 data --force --only p2", what="Q2E measurement file")
+                              command="pset4 data --force --only p2", allow_nan_rows=True,
+                              what="Q2E measurement file")
     if len(states) == 0:
         from pset4.errors import BadInputError
 

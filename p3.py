@@ -193,6 +193,7 @@ def load_data(directory=None) -> tuple[np.ndarray, np.ndarray]:
     command = "pset4 data --force --only p3"
     states = load_array(paths[0], (None, 6), command=command, what="Q3D state file")
     measurements = load_array(paths[1], (len(states), 3), command=command,
+                              allow_nan_rows=True,
                               what="Q3D measurement file")
     if len(states) == 0:
         raise BadInputError("expected at least one row (t = 1..N), got 0", path=paths[0],

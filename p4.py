@@ -297,7 +297,9 @@ def _checkpoint_matches(path: Path, config: DetectorConfig) -> bool:
         return False
     try:
         info = read_checkpoint(path)
-    except BadInputError:
+    except BadInputError as error:  # a derived file: retrained, but said
+        print(f"  {path} is not a usable detector checkpoint ({error.message}); training a new "
+              "one in its place", flush=True)
         return False
     return info.get("format") == CHECKPOINT_FORMAT and info.get("config") == asdict(config)
 

@@ -196,7 +196,8 @@ def update(model, mean, cov, z, missing, R, threshold):
         _check_finite_innovation(mean, z_hat, S, residual, batched)
         raise
     gain, S_inv_residual = solved[:, :-1].swapaxes(0, 1), solved[:, -1]
-    nis = (residual * S_inv_residual).sum(axis=0)
+    with np.errstate(over="ignore"):  # an absurd detection's NIS is inf: over any gate
+        nis = (residual * S_inv_residual).sum(axis=0)
     used = nis <= threshold
     if missing is not None:
         used &= ~missing

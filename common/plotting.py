@@ -65,6 +65,8 @@ def draw_2d(ax, covariance, mean, **style):
     """Draw the 95 % error ellipse of N(mean (2,), covariance (2, 2)) on ``ax``; return it.
 
     ``ax`` is a 2-D matplotlib Axes; 3-D axes raise ``ValueError`` (see :func:`draw_3d`).
+    A longer ``mean`` is taken as a vector whose first two entries the covariance is of
+    (a stereo measurement (u, v, d) with the covariance of (u, v), or a state (p, v)).
     """
     _check_axes(ax, 2)
     radii, vectors = ellipse_axes(covariance, 2)
@@ -79,7 +81,8 @@ def draw_3d(ax, covariance, mean, resolution: int = 16, **style):
     """Draw the 95 % error ellipsoid of N(mean (3,), covariance (3, 3)) as a 3D wireframe.
 
     ``ax`` is a 3-D matplotlib Axes (``fig.add_subplot(projection="3d")``); 2-D axes raise
-    ``ValueError``. Returns the wireframe.
+    ``ValueError``. A longer ``mean`` is taken as a vector whose first three entries the
+    covariance is of (a state (p, v) with the position's covariance). Returns the wireframe.
     """
     _check_axes(ax, 3)
     radii, vectors = ellipse_axes(covariance, 3)

@@ -326,7 +326,7 @@ def generate_image_left(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
     out[x] = img[x - disp W] (a left pixel x sees the right pixel x - d). Shapes as
     :func:`bilinear_sampler`; disp >= 0 as a fraction of W.
     """
-    _check_sampler_inputs(img, disp)  # before negating: a bad disp gets the sampler's message
+    _check_disparity(img, disp)
     return bilinear_sampler(img, -disp)
 
 
@@ -336,7 +336,19 @@ def generate_image_right(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
     out[x] = img[x + disp W] (a right pixel x sees the left pixel x + d). Shapes as
     :func:`bilinear_sampler`; disp >= 0 as a fraction of W.
     """
+    _check_disparity(img, disp)
     return bilinear_sampler(img, disp)
+
+
+def _check_disparity(img: torch.Tensor, disp: torch.Tensor) -> None:
+    """The sampler's checks, and ValueError for a negative disparity (a view synthesis
+    shifts one way: disp >= 0; NaN stays allowed and samples outside the image)."""
+    _check_sampler_inputs(img, disp)
+    negative = disp.detach() < 0
+    if bool(negative.any()):
+        raise ValueError(f"disp: expected disparities >= 0 (fractions of the width), got "
+                         f"{int(negative.sum())} negative, the smallest "
+                         f"{float(disp.detach().min()):.3g}")
 
 
 if __name__ == "__main__":

@@ -316,9 +316,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _stage_list(text: str) -> list[str]:
     """``--only p2,p3`` -> ["p2", "p3"]; an unknown stage is a usage error."""
-    names = [name.strip() for name in text.split(",") if name.strip()]
-    unknown = [name for name in names if name not in STAGES]
-    if unknown or not names:
+    names = [name.strip() for name in text.split(",")]
+    unknown = [repr(name) if not name else name for name in names if name not in STAGES]
+    if unknown:
         raise argparse.ArgumentTypeError(f"unknown stage {', '.join(unknown) or repr(text)}; "
                                          f"the stages are {', '.join(STAGES)}")
     return names

@@ -66,3 +66,14 @@ def test_each_scripts_main_block_is_stage_main_and_reads_no_argv(script, stage):
     source = ast.unparse(main[0])
     assert f"stage_main('{stage}')" in source
     assert "argv" not in (ROOT / script).read_text()  # no problem parses options itself
+
+
+@pytest.mark.parametrize("text", ["p2,,p3", "", ",", "p2,"])
+def test_only_refuses_an_empty_stage_name(text):
+    import argparse
+
+    from pset4.cli import _stage_list
+
+    with pytest.raises(argparse.ArgumentTypeError, match="unknown stage ''"):
+        _stage_list(text)
+    assert _stage_list(" p2 ,p3") == ["p2", "p3"]

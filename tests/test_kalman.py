@@ -36,3 +36,18 @@ def test_a_bad_hook_is_refused():
     with pytest.raises(ValueError, match="filter_steps: expected a FilterSteps"):
         run_filter(Q2_solution(), _z(), process.INITIAL_MEAN, process.DEFAULT_INITIAL_COV,
                    filter_steps=(predict, update))
+
+
+def test_an_absurd_measurement_gives_an_infinite_nis_without_an_overflow_warning():
+    import warnings
+
+    import p4
+
+    q = p4.Q4_solution()
+    z = np.full((5, 3), 1e200)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # no noise file here: the default R
+        warnings.simplefilter("error", RuntimeWarning)
+        result = q.filter(z, np.r_[0.0, 0.0, 5.0, 0.0, 0.0, 0.0], np.eye(6) * 0.01, True)
+    assert np.isinf(result.nis).all() and not result.accepted.any()
+    assert np.isfinite(result.means).all()  # gated: the filter only predicted

@@ -428,3 +428,13 @@ def test_the_sampler_runs_each_grid_sample_kernel_once_per_pass():
                      "aten::view", "aten::select", "aten::as_strided", "aten::to",
                      "aten::_to_copy", "aten::empty_strided", "aten::lift_fresh",
                      "aten::detach_"}, extra
+
+
+@pytest.mark.parametrize("generate", [generate_image_left, generate_image_right])
+def test_a_negative_disparity_is_refused_by_the_view_synthesis(generate):
+    # disp >= 0 (the conventions): a negative one would shift the wrong way, silently.
+    img = torch.rand(1, 3, 4, 8)
+    with pytest.raises(ValueError, match="disp: expected disparities >= 0"):
+        generate(img, torch.full((1, 1, 4, 8), -0.1))
+    out = generate(img, torch.full((1, 1, 4, 8), float("nan")))  # NaN samples outside: 0
+    assert torch.equal(out, torch.zeros_like(out))

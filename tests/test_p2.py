@@ -333,3 +333,27 @@ def test_python_p2_refuses_a_bad_input_before_writing(tmp_path):
         f"[pset4] error: {tmp_path / 'data' / 'Q2E_state.npy'}: expected shape (N, 6), got "
         "(99, 3) (run `pset4 data --force --only p2`)"]
     assert not result.stderr and not (tmp_path / "outputs").exists()
+
+
+def test_a_data_file_with_missing_measurements_filters_and_plots(tmp_path):
+    # A row of NaN in Q2E_measurement.npy is a missing measurement (the README's rule for the
+    # filters): the data loads, the EKF predicts across it, the 2e figure draws the rest.
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    states, observations = p2.Q2_solution(402).simulation()
+    observations = observations[1:].copy()
+    observations[3::10] = np.nan
+    np.save(tmp_path / "s.npy", states[1:])
+    np.save(tmp_path / "m.npy", observations)
+    loaded_states, loaded = p2.load_data(tmp_path / "s.npy", tmp_path / "m.npy")
+    assert np.isnan(loaded[3]).all() and np.isfinite(loaded[4]).all()
+    means, covs, obs_means, obs_covs = p2.Q2_solution().EKF(loaded)
+    assert np.isfinite(means).all()
+    # Predicting across a gap widens the covariance: the step after it is the widest nearby.
+    assert np.trace(covs[3, :3, :3]) > np.trace(covs[2, :3, :3])
+    fig, ax = plt.subplots()
+    p2.plot_predicted_measurements(ax, loaded, obs_means, obs_covs)
+    plt.close(fig)

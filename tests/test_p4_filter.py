@@ -313,7 +313,7 @@ def test_train_refuses_a_read_only_data_folder(tmp_path, monkeypatch):
         data.chmod(0o755)
 
 
-# ----------------------------------------------------------------------------- inputs of the figures
+# ------------------------------------------------------------------------- inputs of the figures
 
 
 @pytest.fixture
@@ -442,3 +442,11 @@ def test_train_checks_its_inputs_before_training(data_root, monkeypatch):
     np.save(positions, np.ones((len(paths), 3)))
     with pytest.raises(errors.MissingInputError, match="img_000_train.png"):
         p4.train(fast=False)
+
+
+def test_a_corrupt_checkpoint_is_retrained_with_a_word(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
+    path = p4.checkpoint_path(True)
+    path.write_bytes(b"not a checkpoint")
+    assert not p4._checkpoint_matches(path, p4.config_for(True))
+    assert "is not a usable detector checkpoint" in capsys.readouterr().out
