@@ -266,16 +266,24 @@ reference's #p2.reference_sizes.reference_runs):
   ..filter-rows(p2),
 ))
 
-The EKF linearises $h$ about its predicted depth and so believes the depth it has guessed:
-its NEES leaves the band after a few seconds (overconfident). The iterated EKF moves the
-linearisation point to the posterior *mode*, which for this skewed depth posterior is not its
-mean, and the shift accumulates from step to step: it does worst. The unscented filter spreads
-sigma points along the needle but keeps one Gaussian in Cartesian coordinates, and behaves
-like the EKF. The inverse-depth parametrisation, $y = (p_x\/p_z, p_y\/p_z, 1\/p_z,
-v\/p_z)$, makes the pinhole measurement *linear* in the state, so the update is exact and the
-Gaussian lives where the bearing-only posterior is nearly Gaussian; its NEES stays in band.
-None of them reaches the reference's error: the remaining 20-30 % is what any single Gaussian
-loses on the skewed depth posterior (the reference carries it as particles).
+#let worst(f) = calc.max(f.rmse_over_reference.x, f.rmse_over_reference.y, f.rmse_over_reference.z)
+#let mono-f = p2.filters
+The EKF linearises $h$ about its predicted depth and so believes the depth it has guessed: its
+NEES leaves the band after a few seconds (overconfident; #pct(mono-f.ekf.nees_fraction_in_band, d: 0)
+of the steps in band). The iterated EKF moves the linearisation point to the posterior *mode*,
+which for this skewed depth posterior is not its mean, and the shift accumulates from step to
+step: it does worst (RMSE #num(worst(mono-f.iekf), d: 1) times the reference's on its worst
+axis). The unscented filter spreads sigma points along the needle but keeps one Gaussian in
+Cartesian coordinates and behaves like the EKF. The inverse-depth parametrisation,
+$y = (p_x\/p_z, p_y\/p_z, 1\/p_z, v\/p_z)$, makes the pinhole measurement *linear* in the
+state, so the update is exact and the Gaussian lives where the bearing-only posterior is
+nearly Gaussian: its NEES stays in band on #pct(mono-f.inverse_depth.nees_fraction_in_band, d: 0)
+of the steps, at #ratio(mono-f.inverse_depth.us_per_step, mono-f.ekf.us_per_step, d: 1) times
+the EKF's cost. Consistent is not optimal, though: its RMSE is
+#num(worst(mono-f.inverse_depth), d: 2) times the reference's on its worst axis, against
+#num(worst(mono-f.ekf), d: 2) for the EKF, so no filter here is both consistent and within
+5 % of the reference. What remains is what one Gaussian, in either coordinate system, cannot
+hold of the skewed depth posterior that the reference carries as particles.
 
 #fig("2f_filters", width: 85%, caption: [Mono: mean NEES per step of each filter over the Monte
   Carlo runs, with the 95 % band (grey).])
