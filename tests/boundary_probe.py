@@ -29,6 +29,7 @@ traceback, and leaves the root's files byte-for-byte and mtime-for-mtime unchang
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import math
 import os
@@ -258,14 +259,16 @@ def sampler_cases() -> list[Case]:
         inf = disp.clone()
         inf[1, 0, 2, 3] = float("inf")
         good("+inf disparity", img, inf)
-        good("-inf disparity", img, -inf)
+        # A view synthesis shifts one way (disp >= 0); the sampler takes either sign.
+        negative = good if name == "bilinear_sampler" else functools.partial(bad, names=("disp",))
+        negative("-inf disparity", img, -inf)
         good("disparity 1e-300", img, torch.full_like(disp, 1e-300))
         good("disparity 1e300", img, torch.full_like(disp, 1e300))
-        good("disparity -1e300", img, torch.full_like(disp, -1e300))
+        negative("disparity -1e300", img, torch.full_like(disp, -1e300))
         good("float32 disparity 3e38", img.float(), torch.full_like(disp, 3e38).float())
         good("zero disparity", img, torch.zeros_like(disp), 0, 0)
         good("whole-pixel disparity 2/W", img, torch.full_like(disp, 2 / 8), 0, 0)
-        good("negative disparity -0.3", img, -disp)
+        negative("negative disparity -0.3", img, -disp)
         good("img scale 1e300", img * 1e300, disp, 1e-9, 0)
         good("img scale 1e-300", img * 1e-300, disp, 1e-9, 0)
         nan_img = img.clone()
