@@ -622,18 +622,14 @@ def locate(model: BallNet, images, batch_size: int = 128, device=None,
 
 def visible_fraction(camera: dict, positions, samples: int = 64) -> np.ndarray:
     """Fraction (N,) of each ball's disc (radius k / z around its projection through the
-    fitted ``camera``) that lies inside the 640 x 480 image, of label positions (N, 3) m;
-    measured on a ``samples`` x ``samples`` grid over the disc (error < 1 / samples)."""
+    fitted ``camera``) that lies inside the 640 x 480 image, of label positions (N, 3) m
+    (``silhouette.disc_in_image``; 0 behind the camera)."""
     p = check_shape("positions", positions, (None, 3))
     uv, r = project_labels(camera, p)
-    grid = (np.arange(samples) + 0.5) / samples * 2 - 1
-    du, dv = np.meshgrid(grid, grid)
-    disc = du**2 + dv**2 <= 1
-    du, dv = du[disc], dv[disc]
-    u = uv[:, :1] + r[:, None] * du
-    v = uv[:, 1:] + r[:, None] * dv
-    inside = (u >= -0.5) & (u <= WIDTH - 0.5) & (v >= -0.5) & (v <= HEIGHT - 0.5)
-    return np.where(p[:, 2] > 0, inside.mean(axis=1), 0.0)
+    front = p[:, 2] > 0
+    fraction = np.zeros(len(p))
+    fraction[front] = silhouette.disc_in_image(uv[front], r[front], samples)
+    return fraction
 
 
 def view_parts(images, truth, camera: dict) -> dict:

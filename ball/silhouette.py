@@ -235,17 +235,25 @@ def frustum_box(camera: PinholeCamera, radius: float, bounds) -> tuple[np.ndarra
             np.array([xs[1] + radius, ys[1] + radius, upper[2]]))
 
 
-def disc_fraction(position, radius: float, camera: PinholeCamera, samples: int = 48) -> float:
-    """Fraction of a ball's disc (radius |fx| radius / z px around its projection, label
-    position (3,) m) inside the 640 x 480 image, on a ``samples`` x ``samples`` grid."""
-    p = np.asarray(position, dtype=float)
-    u, v = camera.project(p)
-    r = abs(camera.fx) * radius / p[2]
+def disc_in_image(centres, radii, samples: int = 48) -> np.ndarray:
+    """Fraction (N,) of each disc (centres (N, 2) px, radii (N,) px) inside the 640 x 480
+    image (pixel centres at integers, edges at -0.5 and 639.5 / 479.5), on a ``samples`` x
+    ``samples`` grid over the disc (error about 1 / samples)."""
+    centres, radii = np.asarray(centres, dtype=float), np.asarray(radii, dtype=float)
     grid = (np.arange(samples) + 0.5) / samples * 2 - 1
     du, dv = np.meshgrid(grid, grid)
     disc = du**2 + dv**2 <= 1
-    uu, vv = u + r * du[disc], v + r * dv[disc]
-    return float(np.mean((uu >= -0.5) & (uu <= WIDTH - 0.5) & (vv >= -0.5) & (vv <= HEIGHT - 0.5)))
+    u = centres[:, :1] + radii[:, None] * du[disc]
+    v = centres[:, 1:] + radii[:, None] * dv[disc]
+    inside = (u >= -0.5) & (u <= WIDTH - 0.5) & (v >= -0.5) & (v <= HEIGHT - 0.5)
+    return inside.mean(axis=1)
+
+
+def disc_fraction(position, radius: float, camera: PinholeCamera) -> float:
+    """``disc_in_image`` of a sphere of ``radius`` m at label position (3,) m: its disc of
+    radius |fx| radius / z px around its projection."""
+    p = np.asarray(position, dtype=float)
+    return float(disc_in_image(camera.project(p)[None], [abs(camera.fx) * radius / p[2]])[0])
 
 
 def calibrate_radius(images: np.ndarray, positions: np.ndarray, camera: PinholeCamera,
