@@ -371,17 +371,16 @@ def detector_metrics(model, test_set: BallImageDataset, train_set: BallImageData
     from ball.noise import residual_covariance
 
     camera, guess = model.camera, model.locator["white_guess"]
-    out = {}
+    out, located = {}, {}
     for name, data in (("train", train_set), ("test", test_set)):
         truth = data.positions.numpy().astype(float)
         predicted, visibility = locate(model, data.images)
-        _, visible = label_masks(data.images, truth, camera)
+        in_view, visible = label_masks(data.images, truth, camera)
+        located[name] = predicted, truth, in_view
         out.update(mse_breakdown(name, predicted, truth, data.images, camera, guess))
         out[f"{name}_visibility_accuracy"] = float(np.mean((visibility > VISIBLE_THRESHOLD)
                                                            == visible))
-        if name == "test":
-            test_pred, truth_test = predicted, truth
-    in_view, _ = label_masks(test_set.images, truth_test, camera)
+    test_pred, truth_test, in_view = located["test"]
     error = test_pred - truth_test
     R = residual_covariance(test_pred[in_view], truth_test[in_view])
     gate = calibrate_gate(test_pred[in_view], truth_test[in_view], R)
