@@ -26,8 +26,8 @@ over the pixels of the image near the blob (pixels outside the image are not
 observed), over the label position p: first anywhere in view at the training labels'
 depths; when the fitted ball shows less than ``WELL_SEEN`` of its disc, again within
 ``bounds``, the training labels' box (a thin sliver constrains the position little, and
-the box is where balls are); by
-``scipy.optimize.least_squares`` (trust region reflective) from a few starts. The
+the box is where balls are); by ``scipy.optimize.least_squares`` (trust region
+reflective, the coverage's analytic Jacobian) from a few starts. The
 sphere's radius is calibrated on the training images whose ball is wholly in view
 (``calibrate_radius``).
 """
@@ -265,11 +265,11 @@ def calibrate_radius(images: np.ndarray, positions: np.ndarray, camera: PinholeC
     by s about the camera is that of a sphere s times larger, so the fitted depth is
     proportional to the assumed radius.
     """
-    lower, upper = (np.asarray(b, dtype=float) for b in bounds)
-    wide = (lower * np.array([3, 3, 0.5]), upper * np.array([3, 3, 2]))  # room for scale
+    lower, upper = (np.array(b, dtype=float) for b in bounds)
+    lower[2], upper[2] = lower[2] / 2, upper[2] * 2  # depth room for a wrong radius
     ratios = []
     for image, label in zip(images, np.asarray(positions, dtype=float)):
-        fitted, _ = fit_silhouette(image, camera, radius, wide, factor)
+        fitted, _ = fit_silhouette(image, camera, radius, (lower, upper), factor)
         if np.isfinite(fitted).all():
             ratios.append(label[2] / fitted[2])
     if not ratios:
