@@ -396,9 +396,127 @@ def make_figures(fast: bool = False) -> dict:
     }
 
 
-if __name__ == "__main__":  # `python p2.py [--fast] [--force]`, as `pset4` runs it
+# --- The starter's main: ``python p2.py`` beside the course's data/ ----------------------
+
+
+def read_main_inputs(script, files: dict) -> list[np.ndarray]:
+    """The arrays of ``files`` ({file name: trailing shape}) in the data/ folder beside
+    ``script``, in order; only numpy and ``common``, as in the autograder's archive.
+
+    Raises ``FileNotFoundError`` (a missing file) or ``ValueError`` (an unreadable one, or
+    one of another shape), each with a one-line message naming the file.
+    """
+    folder = Path(script).resolve().parent / "data"
+    arrays = []
+    for name, shape in files.items():
+        path = folder / name
+        if not path.is_file():
+            raise FileNotFoundError(f"{path} is missing: the course's data files go in "
+                                    f"{folder} (`pset4 data` makes them)")
+        try:
+            array = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as error:
+            raise ValueError(f"{path}: not a readable .npy file ({error})") from None
+        arrays.append(check_shape(str(path), array, shape))
+    return arrays
+
+
+def check_rows(name: str, states: np.ndarray, measurements: np.ndarray) -> None:
+    """``ValueError`` unless ``states`` has a row for each of the N measurements (t = 1..N)."""
+    if len(states) != len(measurements):
+        raise ValueError(f"{name}: expected {len(measurements)} rows (one per measurement), "
+                         f"got {len(states)}")
+
+
+def write_main_figures(script, figures: dict) -> list[Path]:
+    """Save each figure of ``figures`` ({name: matplotlib Figure}) as outputs/<name>.png
+    beside ``script`` (the folder is made when missing); return the paths.
+
+    A name already taken by anything but a regular file (a folder, a link) is refused with
+    ``ValueError`` before anything is written.
+    """
+    folder = Path(script).resolve().parent / "outputs"
+    paths = [folder / f"{name}.png" for name in figures]
+    for path in paths:
+        if path.is_symlink() or (path.exists() and not path.is_file()):
+            raise ValueError(f"{path}: expected a PNG file or nothing there, got a "
+                             f"{'link' if path.is_symlink() else 'folder or device'}")
+    folder.mkdir(parents=True, exist_ok=True)
+    for path, fig in zip(paths, figures.values()):
+        fig.savefig(path, dpi=120)
+    return paths
+
+
+if __name__ == "__main__":  # the starter's main: 2c's simulation, 2e's filter on data/Q2E_*
     import sys
 
-    from pset4.cli import stage_main
+    import matplotlib.pyplot as plt
 
-    sys.exit(stage_main("p2"))
+    from plot_helper import draw_2d, draw_3d
+
+    def image_axes(ax, title):
+        """A 640 x 480 image plane, v (the row) pointing down."""
+        ax.set_xlim(0, 640)
+        ax.set_ylim(480, 0)
+        ax.set_aspect("equal")
+        ax.set_xlabel("u (px)")
+        ax.set_ylabel("v (px)")
+        ax.set_title(title)
+
+    def trajectory_figure(states, observations, title):
+        fig = plt.figure(figsize=(12, 5))
+        ax = fig.add_subplot(121, projection="3d")
+        ax.plot(*states[:, :3].T, color="black", label="true trajectory")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_zlabel("z (m)")
+        ax.set_title(title)
+        ax.legend()
+        ax = fig.add_subplot(122)
+        ax.plot(*observations[:, :2].T, ".", ms=4, label="measurement")
+        image_axes(ax, "measurements")
+        ax.legend()
+        return fig
+
+    def predicted_measurements_figure(measurements, obs_means, obs_covs, title):
+        fig, ax = plt.subplots(figsize=(8, 6))
+        ax.plot(*measurements[:, :2].T, ".", color="black", ms=4, label="measurement")
+        ax.plot(*obs_means[:, :2].T, color="tab:blue", label="predicted measurement")
+        for mean, cov in zip(obs_means, obs_covs):
+            draw_2d(ax, cov[:2, :2], mean[:2])
+        image_axes(ax, title)
+        ax.legend()
+        return fig
+
+    def estimated_positions_figure(states, means, covs, title, every=5):
+        fig = plt.figure(figsize=(8, 7))
+        ax = fig.add_subplot(projection="3d")
+        ax.plot(*states[:, :3].T, color="black", label="true trajectory")
+        ax.plot(*means[:, :3].T, color="tab:blue", label="EKF estimate")
+        for t in range(0, len(means), every):
+            draw_3d(ax, covs[t, :3, :3], means[t, :3])
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_zlabel("z (m)")
+        ax.set_title(f"{title} (95 % ellipsoids every {every} steps)")
+        ax.legend()
+        return fig
+
+    np.random.seed(DATA_SEED)  # noqa: NPY002 (the starter seeds the global generator)
+    sim_states, sim_observations = Q2_solution().simulation()
+    figures = {"2c_simulation": trajectory_figure(
+        sim_states, sim_observations, f"2c: simulated fly, {len(sim_states)} steps")}
+    try:
+        measurements, states = read_main_inputs(
+            __file__, {"Q2E_measurement.npy": (None, 2), "Q2E_state.npy": (None, 6)})
+        check_rows("Q2E_state.npy", states, measurements)
+        means, covs, obs_means, obs_covs = Q2_solution().EKF(measurements)
+        figures["2e_predicted_measurements"] = predicted_measurements_figure(
+            measurements, obs_means, obs_covs, "2e: predicted measurements, 95 % ellipses")
+        figures["2e_estimated_positions"] = estimated_positions_figure(
+            states, means, covs, "2e: EKF position estimates")
+        for path in write_main_figures(__file__, figures):
+            print(f"wrote {path}")
+    except (OSError, ValueError, np.linalg.LinAlgError) as error:
+        print(f"p2.py: error: {' '.join(str(error).split())}", file=sys.stderr)
+        sys.exit(2)
