@@ -1142,9 +1142,77 @@ def make_figures(fast: bool = False) -> dict:
     return metrics
 
 
-if __name__ == "__main__":  # `python p4.py [--fast] [--force]`, as `pset4` runs it
+# --- The starter's main: ``python p4.py`` beside the course's data/ ----------------------
+
+#: ``ball.detector.VISIBLE_THRESHOLD``, here so that the main runs without ``ball/``.
+MAIN_VISIBLE_THRESHOLD = 0.5
+
+
+def main_measurements(detections, visible, remove_outliers: bool) -> np.ndarray:
+    """:func:`measurements_for_filter` without ``ball/``: detections (N, 3) m, with each
+    frame of visibility (N,) at most ``MAIN_VISIBLE_THRESHOLD`` a row of NaN when
+    ``remove_outliers`` and ``visible`` is not None."""
+    z = np.array(detections, dtype=float)
+    if remove_outliers and visible is not None:
+        z[np.asarray(visible) <= MAIN_VISIBLE_THRESHOLD] = np.nan
+    return z
+
+
+if __name__ == "__main__":  # the starter's main: 4b, 4c and 4d on data/Q4B_*, data/Q4D_*
     import sys
 
-    from pset4.cli import stage_main
+    import matplotlib.pyplot as plt
 
-    sys.exit(stage_main("p4"))
+    from p2 import read_main_inputs, write_main_figures
+
+    def tracks_figure(truth, detections, means, title):
+        """3D, x-z and y-z views of the truth, the detections and the estimates (N, 3) m."""
+        fig = plt.figure(figsize=(16, 5))
+        ax = fig.add_subplot(131, projection="3d")
+        ax.plot(*truth.T, color="black", label="ground truth")
+        ax.plot(*detections.T, ".", color="tab:orange", ms=2, label="detections")
+        ax.plot(*means[:, :3].T, color="tab:blue", label="Kalman filter")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_zlabel("z (m)")
+        ax.legend()
+        for position, axis, name in ((132, 0, "x"), (133, 1, "y")):
+            ax = fig.add_subplot(position)
+            ax.plot(truth[:, axis], truth[:, 2], color="black")
+            ax.plot(detections[:, axis], detections[:, 2], ".", color="tab:orange", ms=2)
+            ax.plot(means[:, axis], means[:, 2], color="tab:blue")
+            ax.set_xlabel(f"{name} (m)")
+            ax.set_ylabel("z (m)")
+            ax.set_title(f"{name} vs z")
+        fig.suptitle(title)
+        return fig
+
+    def filtered(detections, visible, remove_outliers):
+        z = main_measurements(detections, visible, remove_outliers)
+        means, _, _, _ = Q4_solution().KF(z[1:], process.INITIAL_MEAN, process.INITIAL_COV,
+                                          remove_outliers)
+        return means
+
+    try:
+        files = {"Q4B_predictions.npy": (TRAJECTORY_FRAMES, 3),
+                 "Q4B_data/Q4B_positions_gt.npy": (TRAJECTORY_FRAMES, 3),
+                 "Q4D_predictions.npy": (TRAJECTORY_FRAMES, 3),
+                 "Q4D_data/Q4D_positions_gt.npy": (TRAJECTORY_FRAMES, 3)}
+        b_detections, b_truth, d_detections, d_truth = read_main_inputs(__file__, files)
+        visibility = Path(__file__).resolve().parent / "data" / "Q4D_visible.npy"
+        d_visible = (read_main_inputs(__file__, {visibility.name: (TRAJECTORY_FRAMES,)})[0]
+                     if visibility.exists() else None)
+        figures = {
+            "4b_trajectory": tracks_figure(b_truth, b_detections,
+                                           filtered(b_detections, None, False), "4b: Q4B"),
+            "4c_no_rejection": tracks_figure(d_truth, d_detections,
+                                             filtered(d_detections, d_visible, False),
+                                             "4c: Q4D without outlier rejection"),
+            "4d_with_rejection": tracks_figure(d_truth, d_detections,
+                                               filtered(d_detections, d_visible, True),
+                                               "4d: Q4D with outlier rejection")}
+        for path in write_main_figures(__file__, figures):
+            print(f"wrote {path}")
+    except (OSError, ValueError, np.linalg.LinAlgError) as error:
+        print(f"p4.py: error: {' '.join(str(error).split())}", file=sys.stderr)
+        sys.exit(2)

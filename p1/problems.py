@@ -351,11 +351,44 @@ def _check_disparity(img: torch.Tensor, disp: torch.Tensor) -> None:
                          f"{float(disp.detach().min()):.3g}")
 
 
-if __name__ == "__main__":
+def _as_image(tensor: torch.Tensor) -> np.ndarray:
+    """A (3, H, W) tensor in [0, 1] as the (H, W, 3) array ``plt.imsave`` takes."""
+    return tensor.detach().clamp(0, 1).permute(1, 2, 0).numpy()
+
+
+if __name__ == "__main__":  # the starter's main: figures 1a, 1c, 1d from data.npz beside it
     import sys
     from pathlib import Path
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from p1.pipeline import main
+    import matplotlib.pyplot as plt
 
-    main()
+    here = Path(__file__).resolve().parent
+    try:
+        with np.load(here / "data.npz", allow_pickle=False) as data:
+            left, right = (torch.from_numpy(data[key]) for key in ("left_image", "right_image"))
+            disparities = torch.from_numpy(data["disparities"])
+        flipped_left, flipped_right = StereoRandomFlip()._flip(left[0], right[0])
+        disp_l, disp_r = disparities[:1, :1], disparities[:1, 1:2]
+        with torch.no_grad():
+            images = {
+                "a_flipped_left": flipped_left, "a_flipped_right": flipped_right,
+                "b_shift_left_half": bilinear_sampler(left, torch.ones_like(left) * 0.5)[0],
+                "b_shift_right_half": bilinear_sampler(left, torch.ones_like(left) * -0.5)[0],
+                "c_shift_image_left": generate_image_left(right, disp_l)[0],
+                "c_shift_image_right": generate_image_right(left, disp_r)[0]}
+            disparity_maps = {
+                "c_input_disp_left": disp_l[0, 0], "c_input_disp_right": disp_r[0, 0],
+                "c_shift_disp_left": generate_image_left(disp_r, disp_l)[0, 0],
+                "c_shift_disp_right": generate_image_right(disp_l, disp_r)[0, 0]}
+    except (OSError, KeyError, ValueError) as error:
+        message = " ".join(str(error).split())
+        print(f"problems.py: error: {here / 'data.npz'}: {message}", file=sys.stderr)
+        sys.exit(2)
+    outputs = here / "outputs"
+    outputs.mkdir(exist_ok=True)
+    for name, image in images.items():
+        plt.imsave(outputs / f"{name}.png", _as_image(image))
+        print(f"wrote {outputs / name}.png")
+    for name, disparity in disparity_maps.items():
+        plt.imsave(outputs / f"{name}.png", disparity.numpy(), cmap="plasma")
+        print(f"wrote {outputs / name}.png")
