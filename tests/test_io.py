@@ -438,3 +438,41 @@ def test_sweep_removes_exactly_the_temporaries_of_gone_writers(entries):
         assert removed == expected
         left = {p for p in Path(folder).rglob("*") if p.is_file()}
         assert not (left & expected) and len(left) == len(entries) - len(expected)
+
+
+def test_save_npy_refuses_to_overwrite(tmp_path):
+    path = tmp_path / "a.npy"
+    io.save_npy(path, np.arange(3))
+    with pytest.raises(FileExistsError, match="--force"):
+        io.save_npy(path, np.arange(4))
+    np.testing.assert_array_equal(np.load(path), np.arange(3))
+    io.save_npy(path, np.arange(4), force=True)
+    np.testing.assert_array_equal(np.load(path), np.arange(4))
+    assert [p.name for p in tmp_path.iterdir()] == ["a.npy"]  # no temporary left behind
+
+
+def test_failed_write_leaves_the_old_file(tmp_path):
+    path = tmp_path / "m.json"
+    path.write_text("old")
+    with pytest.raises(RuntimeError), io.atomic_path(path, force=True) as tmp:
+        tmp.write_text("half")
+        raise RuntimeError("crash")
+    assert path.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["m.json"]
+
+
+def test_update_metrics_merges(tmp_path):
+    path = tmp_path / "metrics.json"
+    io.update_metrics("p2", {"a": np.float64(1.5), "b": np.arange(2)}, path)
+    io.update_metrics("p2", {"c": 3}, path)
+    assert io.load_metrics(path) == {"p2": {"a": 1.5, "b": [0, 1], "c": 3}}
+
+
+def test_atomic_write_gets_the_usual_permissions(tmp_path):
+    import os
+
+    path = io.save_npy(tmp_path / "p.npy", np.zeros(2))
+    mask = os.umask(0)
+    os.umask(mask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~mask
+

@@ -1,4 +1,6 @@
-"""Problem 2: the mono model and EKF against independent references."""
+"""Problem 2: the mono model and EKF against independent references; the 2e data files."""
+
+import hashlib
 
 import numpy as np
 import pytest
@@ -357,3 +359,32 @@ def test_a_data_file_with_missing_measurements_filters_and_plots(tmp_path):
     fig, ax = plt.subplots()
     p2.plot_predicted_measurements(ax, loaded, obs_means, obs_covs)
     plt.close(fig)
+
+
+def digest(paths):
+    return [hashlib.sha256(p.read_bytes()).hexdigest() for p in paths]
+
+
+def test_p2_data_is_byte_identical_and_kept(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(pset4.paths, "DATA_DIR", tmp_path)
+    p2.generate_data()
+    paths = p2.data_paths()
+    first = digest(paths)
+    states, measurements = p2.load_data()
+    assert states.shape == (99, 6) and measurements.shape == (99, 2)
+    assert states.dtype == measurements.dtype == np.float64
+    paths[1].write_bytes(b"user data")
+    paths[0].unlink()
+    p2.generate_data()
+    assert "kept" in capsys.readouterr().out
+    assert paths[1].read_bytes() == b"user data"  # kept although its sibling was missing
+    assert digest(paths[:1]) == first[:1]
+    p2.generate_data(force=True)
+    assert digest(paths) == first
+
+
+def test_missing_data_names_the_command(tmp_path, monkeypatch):
+    monkeypatch.setattr(pset4.paths, "DATA_DIR", tmp_path)
+    with pytest.raises(FileNotFoundError, match="pset4 data"):
+        p2.load_data()
+
