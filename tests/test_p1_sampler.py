@@ -363,50 +363,6 @@ def test_zero_size_inputs_give_zero_size_outputs(img_shape, disp_shape, out_shap
     assert img.grad.shape == img.shape and disp.grad.shape == disp.shape
 
 
-def test_problems_imports_alone_inside_p1_without_common(tmp_path):
-    """The course's notebook: ``from problems import ...`` from inside p1/, with a clean
-    path (-I: no PYTHONPATH, no user site) and a ``common`` that refuses to be imported."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    blocker = tmp_path / "common"
-    blocker.mkdir()
-    (blocker / "__init__.py").write_text("raise ImportError('problems.py imported common')\n")
-    script = (
-        "import sys; sys.path.insert(0, '.'); sys.path.insert(0, sys.argv[1])\n"
-        "import torch\n"
-        "from problems import (StereoRandomFlip, bilinear_sampler, generate_image_left,\n"
-        "                      generate_image_right)\n"
-        "img = torch.rand(2, 3, 4, 8)\n"
-        "out = bilinear_sampler(img, torch.ones_like(img) * 0.5)\n"
-        "assert torch.equal(out[..., :4], img[..., 4:]) and torch.all(out[..., 4:] == 0)\n"
-        "disp = torch.full((2, 1, 4, 8), 0.25)\n"
-        "assert torch.equal(generate_image_left(img, disp)[..., 2:], img[..., :6])\n"
-        "assert torch.equal(generate_image_right(img, disp)[..., :6], img[..., 2:])\n"
-        "left, right = StereoRandomFlip._flip(img[0], img[1])\n"
-        "assert torch.equal(left, img[1].flip(-1)) and torch.equal(right, img[0].flip(-1))\n"
-        "out = StereoRandomFlip(probability=1.0)({'left_image': img[0], 'right_image': img[1]})\n"
-        "assert torch.equal(out['left_image'], img[1].flip(-1))\n"
-        "try:\n"
-        "    bilinear_sampler(img, torch.zeros(2, 2, 4, 8))\n"
-        "except ValueError as error:\n"
-        "    assert 'disp: expected shape' in str(error), error\n"
-        "else:\n"
-        "    raise AssertionError('no ValueError')\n"
-        "print('calls ok')\n"
-        "try:\n"
-        "    import common  # the blocker is first on the path, so problems never imported it\n"
-        "except ImportError as error:\n"
-        "    print('blocked:', error)\n"
-    )
-    p1 = Path(__file__).resolve().parents[1] / "p1"
-    result = subprocess.run([sys.executable, "-I", "-c", script, str(tmp_path)], cwd=p1,
-                            capture_output=True, text=True, timeout=120)
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert result.stdout.split("\n")[:2] == ["calls ok", "blocked: problems.py imported common"]
-
-
 def test_the_sampler_runs_each_grid_sample_kernel_once_per_pass():
     """The profile behind the benchmark's floor: the sampler's forward + backward calls
     grid_sample's two kernels once each, as a bare grid_sample does, and its extra ops are

@@ -221,18 +221,28 @@ torch.manual_seed(0)
 img = torch.rand(2, 3, 4, 8)
 out = bilinear_sampler(img, torch.ones_like(img) * 0.5)  # the starter's own test
 assert out.shape == img.shape, out.shape
-assert torch.allclose(out[..., :4], img[..., 4:], atol=1e-6), "half a width to the left"
+assert torch.equal(out[..., :4], img[..., 4:]), "half a width to the left"
 assert torch.all(out[..., 4:] == 0), "zeros enter from the border"
 disp = torch.full((2, 1, 4, 8), 0.25)
-assert torch.allclose(generate_image_right(img, disp)[..., :6], img[..., 2:], atol=1e-6)
-assert torch.allclose(generate_image_left(img, disp)[..., 2:], img[..., :6], atol=1e-6)
+assert torch.equal(generate_image_right(img, disp)[..., :6], img[..., 2:])
+assert torch.equal(generate_image_left(img, disp)[..., 2:], img[..., :6])
 left, right = StereoRandomFlip._flip(img[0], img[1])
 assert torch.equal(left, img[1].flip(-1)) and torch.equal(right, img[0].flip(-1))
+out = StereoRandomFlip(probability=1.0)({"left_image": img[0], "right_image": img[1]})
+assert torch.equal(out["left_image"], img[1].flip(-1))
+try:
+    bilinear_sampler(img, torch.zeros(2, 2, 4, 8))
+except ValueError as error:
+    assert "disp: expected shape" in str(error), error
+else:
+    raise AssertionError("no ValueError for a disparity of 2 channels")
 print("ok")
 """
 
 
 def test_p1_problems_imports_inside_p1_without_common():
+    """The course's notebook: ``from problems import ...`` from inside p1/, with no
+    PYTHONPATH and a ``common`` that cannot be imported."""
     env = {"PATH": os.environ.get("PATH", ""), "PYTHONDONTWRITEBYTECODE": "1",
            "OMP_NUM_THREADS": "1"}
     result = subprocess.run([sys.executable, "-c", P1_SCRIPT], cwd=ROOT / "p1",
