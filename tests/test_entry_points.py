@@ -1,19 +1,14 @@
-"""Issue 13.7: ``python pN.py`` runs that problem's stage through the ``pset4`` command's path.
-
-Each script's ``__main__`` is ``pset4.cli.stage_main``: the commands ``data``, ``train``
-(where the stage trains) and ``figures`` with ``--only`` that stage, the same options
-(``--fast``/``--force`` parsed by the CLI's parser, nothing parsed by a problem) and the
-same error handling.
+"""``pset4.cli.stage_main`` runs one stage as the ``pset4`` command does: the commands
+``data``, ``train`` (where the stage trains) and ``figures`` with ``--only`` that stage, the
+same options (``--fast``/``--force``) and the same error handling. The graded files' own
+mains are the starter's (tests/test_archive_mains.py).
 """
 
-import ast
 from pathlib import Path
 
 import pytest
 
 from pset4 import cli
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
@@ -55,17 +50,6 @@ def test_a_user_error_is_one_line_and_status_2(monkeypatch, capsys):
     assert cli.stage_main("p2", []) == 2
     assert capsys.readouterr().out.strip().splitlines() == [
         "[pset4] error: x.npy: expected shape (N, 6), got (99, 3)"]
-
-
-@pytest.mark.parametrize("script, stage", [("p2.py", "p2"), ("p3.py", "p3"), ("p4.py", "p4")])
-def test_each_scripts_main_block_is_stage_main_and_reads_no_argv(script, stage):
-    tree = ast.parse((ROOT / script).read_text())
-    main = [node for node in tree.body if isinstance(node, ast.If)
-            and "__main__" in ast.unparse(node.test)]
-    assert len(main) == 1
-    source = ast.unparse(main[0])
-    assert f"stage_main('{stage}')" in source
-    assert "argv" not in (ROOT / script).read_text()  # no problem parses options itself
 
 
 @pytest.mark.parametrize("text", ["p2,,p3", "", ",", "p2,"])

@@ -1,0 +1,131 @@
+"""The graded files' mains run from the unpacked autograder archive, with data/ beside them.
+
+Each main runs in a fresh interpreter (``python -I``) whose path holds the script's folder
+and site-packages only: the editable install's finder, which maps ``pset4`` and ``ball``
+to the repository, is removed, so an import of either fails as it would for a student.
+"""
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+import p2
+import p3
+import p4
+from pset4.autograder import build_zip
+
+#: Runs ``sys.argv[1]`` as ``python <file>`` would, without the editable install's finder.
+RUN_AS_STUDENT = """
+import importlib.util, runpy, sys
+from pathlib import Path
+script = Path(sys.argv[1]).resolve()
+sys.path.insert(0, str(script.parent))
+sys.meta_path[:] = [f for f in sys.meta_path
+                    if not getattr(f, "__module__", "").startswith("__editable__")]
+assert importlib.util.find_spec("pset4") is None and importlib.util.find_spec("ball") is None
+sys.argv = [str(script)]
+runpy.run_path(str(script), run_name="__main__")
+"""
+
+#: The PNGs each main writes, in the outputs/ folder beside it.
+WRITES = {"p2.py": ["2c_simulation", "2e_predicted_measurements", "2e_estimated_positions"],
+          "p3.py": ["3_simulation", "3d_predicted_measurements", "3d_estimated_positions"],
+          "p4.py": ["4b_trajectory", "4c_no_rejection", "4d_with_rejection"],
+          "p1/problems.py": ["a_flipped_left", "a_flipped_right", "b_shift_left_half",
+                             "b_shift_right_half", "c_shift_image_left", "c_shift_image_right",
+                             "c_input_disp_left", "c_input_disp_right", "c_shift_disp_left",
+                             "c_shift_disp_right"]}
+
+
+def run_main(folder: Path, script: str):
+    return subprocess.run([sys.executable, "-I", "-c", RUN_AS_STUDENT, script], cwd=folder,
+                          capture_output=True, text=True, timeout=120,
+                          env={"PATH": "", "MPLBACKEND": "Agg"})
+
+
+def write_data(folder: Path) -> None:
+    """data/ as the course hands it out: Q2E/Q3D from the course's seeds, Q4 files of the
+    course's shapes (a straight track with detections 0.1 m off, one frame in ten wild and
+    marked invisible), and a small p1/data.npz."""
+    data = folder / "data"
+    (data / "Q4B_data").mkdir(parents=True)
+    (data / "Q4D_data").mkdir()
+    for module, model, stem in ((p2, p2.Q2_solution, "Q2E"), (p3, p3.Q3_solution, "Q3D")):
+        states, observations = p2.course_simulation(model, module.DATA_SEED, 100)
+        np.save(data / f"{stem}_state.npy", states[1:])
+        np.save(data / f"{stem}_measurement.npy", observations[1:])
+    rng = np.random.default_rng(0)
+    truth = np.c_[np.linspace(-1, 2, 1000), np.linspace(-2, 0, 1000), np.linspace(5, 8, 1000)]
+    detections = (truth + rng.normal(scale=0.1, size=truth.shape)).astype(np.float32)
+    visible = np.ones(1000, np.float32)
+    detections[::10], visible[::10] = (0.0, 0.0, 0.2), 0.0
+    for name in ("B", "D"):
+        np.save(data / f"Q4{name}_data" / f"Q4{name}_positions_gt.npy", truth)
+        np.save(data / f"Q4{name}_predictions.npy", detections)
+    np.save(data / "Q4D_visible.npy", visible)
+    image = rng.random((1, 3, 12, 16), dtype=np.float32)
+    disparities = np.full((1, 2, 12, 16), 0.1, np.float32)
+    np.savez(folder / "p1" / "data.npz", left_image=image, right_image=image[..., ::-1],
+             disparities=disparities, disparities_known=disparities > 0)
+
+
+@pytest.fixture(scope="module")
+def archive(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("archive")
+    zipfile.ZipFile(build_zip(folder / "autograder.zip")).extractall(folder / "code")
+    return folder / "code"
+
+
+@pytest.mark.parametrize("script", list(WRITES))
+def test_each_main_writes_its_figures_from_the_archive(archive, script, tmp_path):
+    code = tmp_path / "code"
+    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
+    write_data(code)
+    result = run_main(code, script)
+    assert result.returncode == 0, result.stderr
+    outputs = code / Path(script).parent / "outputs"
+    assert sorted(p.name for p in outputs.iterdir()) == sorted(f"{n}.png" for n in WRITES[script])
+    for name in WRITES[script]:
+        with Image.open(outputs / f"{name}.png") as png:
+            assert png.format == "PNG" and min(png.size) > 10
+            pixels = np.asarray(png.convert("RGB"))
+        assert pixels.std() > 0, name  # something was drawn
+        assert str(outputs / name) in result.stdout
+
+
+@pytest.mark.parametrize("script, missing", [("p2.py", "Q2E_measurement.npy"),
+                                             ("p3.py", "Q3D_measurement.npy"),
+                                             ("p4.py", "Q4B_predictions.npy"),
+                                             ("p1/problems.py", "data.npz")])
+def test_each_main_without_its_data_says_so_in_one_line_and_exits_2(archive, script, missing):
+    result = run_main(archive, script)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and missing in lines[0] and "error" in lines[0], result.stderr
+    assert not (archive / Path(script).parent / "outputs").exists()
+
+
+def test_a_state_file_of_another_shape_is_one_line_naming_it(archive, tmp_path):
+    code = tmp_path / "code"
+    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
+    write_data(code)
+    np.save(code / "data" / "Q2E_state.npy", np.zeros((99, 3)))
+    result = run_main(code, "p2.py")
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        f"p2.py: error: {code / 'data' / 'Q2E_state.npy'}: expected shape (N, 6), got (99, 3)"]
+
+
+def test_the_mains_visibility_threshold_is_the_detectors():
+    from ball.detector import VISIBLE_THRESHOLD
+
+    assert p4.MAIN_VISIBLE_THRESHOLD == VISIBLE_THRESHOLD
+    detections, visible = np.ones((4, 3)), np.array([0.0, 0.5, 0.51, 1.0])
+    for remove in (False, True):
+        np.testing.assert_array_equal(p4.main_measurements(detections, visible, remove),
+                                      p4.measurements_for_filter(detections, visible, remove))
