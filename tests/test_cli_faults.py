@@ -680,6 +680,45 @@ def test_missing_inputs_are_named_per_folder_and_command(tmp_path, monkeypatch):
     assert cli.missing_problem("pset4 figures", fast=False) is None
 
 
+#: The stages, by the name the CLI gives them (read here, not from the CLI under test).
+STAGE_MODULES = {"p1": "p1.pipeline", "p1_depth": "p1.depth_pipeline", "p2": "p2", "p3": "p3",
+                 "p4": "p4"}
+
+
+@pytest.mark.parametrize("fast", [False, True], ids=["full", "fast"])
+@pytest.mark.parametrize("stage", sorted(STAGE_MODULES))
+def test_each_stage_lists_its_missing_inputs_until_they_exist(stage, fast, tmp_path,
+                                                              monkeypatch):
+    """In an empty root, a stage's ``missing_inputs`` names absent files with a ``pset4``
+    command that makes them; once those files exist it names none of them again (problem 4
+    names one image of each data set, the first one missing, so it may name the next)."""
+    import importlib
+
+    import pset4.paths
+
+    module = importlib.import_module(STAGE_MODULES[stage])
+    monkeypatch.setattr(pset4.paths, "DATA_DIR", tmp_path / "data")
+    if hasattr(module, "DATA_PATH"):  # p1's pair lives beside the code, in p1/
+        monkeypatch.setattr(module, "DATA_PATH", tmp_path / "p1" / module.DATA_PATH.name)
+    if hasattr(module, "SHIPPED_CHECKPOINT"):  # the depth network ships in p1/
+        moved = tmp_path / "p1" / module.SHIPPED_CHECKPOINT.name
+        monkeypatch.setitem(module.CHECKPOINT_COMMANDS, moved,
+                            module.CHECKPOINT_COMMANDS[module.SHIPPED_CHECKPOINT])
+        monkeypatch.setattr(module, "SHIPPED_CHECKPOINT", moved)
+    listed = module.missing_inputs(fast)
+    assert listed
+    for path, command in listed:
+        assert isinstance(path, Path) and path.is_relative_to(tmp_path) and not path.exists()
+        assert isinstance(command, str) and command.startswith("pset4 "), command
+    for path, _ in listed:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.touch()
+    again = module.missing_inputs(fast)
+    assert not {path for path, _ in again} & {path for path, _ in listed}
+    if stage != "p4":
+        assert again == []
+
+
 def test_train_checks_training_inputs_of_every_stage_first(world):
     stage = world["tmp"] / "stages" / "picky_stage.py"
     stage.write_text("from pset4.errors import BadInputError\n"

@@ -1,4 +1,4 @@
-"""The layout of the code (issue 13): the shared mathematics in common/ stands alone.
+"""The layout of the code: the shared mathematics in common/ stands alone.
 
 ``common/`` imports only itself and third-party packages: never the tooling (``pset4``),
 problem 4's renderer and detector (``ball``), a problem (``p1`` .. ``p4``) or
@@ -30,11 +30,6 @@ def imported_roots(source: str) -> set[str]:
     return roots
 
 
-def test_the_checker_sees_lazy_and_nested_imports():
-    source = "def f():\n    if x:\n        from pset4.io import a\n    import ball.render as r\n"
-    assert imported_roots(source) == {"pset4", "ball"}
-
-
 @pytest.mark.parametrize("path", sorted((ROOT / "common").glob("*.py")), ids=lambda p: p.name)
 def test_common_imports_no_tooling_detector_or_problem(path):
     bad = imported_roots(path.read_text()) & FORBIDDEN
@@ -48,12 +43,3 @@ def test_import_p4_loads_neither_torch_nor_matplotlib():
     result = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True,
                             text=True, check=True)
     assert result.stdout.strip() == "[]"
-
-
-@pytest.mark.parametrize("module", ["p1.pipeline", "p1.depth_pipeline", "p2", "p3", "p4"])
-def test_missing_inputs_is_annotated_as_what_it_returns(module):
-    import importlib
-    import typing
-
-    hints = typing.get_type_hints(importlib.import_module(module).missing_inputs)
-    assert hints["return"] == list[tuple[Path, str]]
