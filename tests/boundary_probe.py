@@ -1,4 +1,4 @@
-"""The boundary probe of issue 12: bad inputs, numerically hard runs and CLI faults, classified.
+"""The boundary probe: bad inputs, numerically hard runs and CLI faults, classified.
 
 ``python -m tests.boundary_probe`` (from the repository root) runs every case and prints a
 table of counts per category and per function, then every case that is not "good" with

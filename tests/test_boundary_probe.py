@@ -1,12 +1,12 @@
-"""The boundary probe of issue 12 (``tests/boundary_probe.py``), run quickly.
+"""The boundary probe (``tests/boundary_probe.py``), run quickly.
 
 Every bad or boundary input of the probe is tried; the long filter runs are shortened to
-500 steps (the covariance asymmetry of issue 12.1 broke S at step 363); a subset of the
-CLI scenarios covers each kind of fault. Asserted: no silent acceptance, no silent wrong
-result, no error on valid input (beyond ``OPEN_FINDINGS``, the probe's open findings,
-which are reported to the lead: a fixed one must leave the list, so it cannot hide a
-regression), no crash and no silently bad covariance in the hard runs, and for the CLI
-one line, no traceback, a non-zero exit and nothing written.
+500 steps (a covariance that drifted from symmetry used to break S by step 363); a subset
+of the CLI scenarios covers each kind of fault. Asserted: no silent acceptance, no silent
+wrong result, no error on valid input (beyond ``OPEN_FINDINGS``, the probe's known open
+findings: a fixed one must leave the list, so it cannot hide a regression), no crash and
+no silently bad covariance in the hard runs, and for the CLI one line, no traceback, a
+non-zero exit and nothing written.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ probe = importlib.util.module_from_spec(_spec)
 sys.modules.setdefault("boundary_probe", probe)
 _spec.loader.exec_module(probe)
 
-#: Silent acceptances the probe found and the lead is fixing: (function, input).
+#: Silent acceptances the probe found that are not fixed yet: (function, input).
 #: Each must still be a silent acceptance (a fixed one must be removed from here).
 OPEN_FINDINGS: set = set()
 
@@ -40,10 +40,24 @@ def cases():
     return probe.run_cases()
 
 
-def test_the_probe_is_as_large_as_issue_12_asks(cases):
-    assert sum(c.expect == "error" for c in cases) >= 350
-    assert len(probe.hard_runs(10)) >= 30
-    assert len(probe.scenarios()) >= 16
+#: The public calls the probe must try, each with a bad input refused clearly and a valid one
+#: checked against its reference (the flip's constructor takes no data to check).
+PROBED = ("bilinear_sampler", "generate_image_left", "generate_image_right",
+          "StereoRandomFlip._flip", "StereoRandomFlip.__call__", "Q2_solution.observation",
+          "Q2_solution.observation_state_jacobian", "Q2_solution.simulation",
+          "Q2_solution.EKF", "Q3_solution.observation", "Q3_solution.observation_state_jacobian",
+          "Q3_solution.simulation", "Q3_solution.EKF", "Q4_solution.KF", "Q4_solution.observation",
+          "Q4_solution.observation_state_jacobian", "run_filter", "draw_2d", "draw_3d")
+
+
+def test_each_public_call_is_refused_bad_input_and_checked_on_valid_input(cases):
+    """The probe cannot pass by trying nothing: every call of ``PROBED`` met at least one
+    bad input it refused clearly and one valid input whose result matched the reference."""
+    refused = {c.function for c in cases if c.expect == "error" and c.outcome == probe.GOOD}
+    checked = {c.function for c in cases if c.expect == "value" and c.outcome == probe.GOOD}
+    assert not set(PROBED) - refused, sorted(set(PROBED) - refused)
+    assert not set(PROBED) - checked, sorted(set(PROBED) - checked)
+    assert "StereoRandomFlip.__init__" in refused
 
 
 def test_the_classifier_can_fail():
