@@ -2,7 +2,9 @@
 
 The model (camera frame: x right, y down, z forward; metres, pixels):
 x_{t+1} = A x_t + w,  w ~ N(0, Q);  z_t = h(x_t) + v,  v ~ N(0, R = diag(5, 5) px²),
-with h the pinhole projection through K. Run ``python p2.py`` for the figures.
+with h the pinhole projection through K. ``python p2.py`` simulates and filters as the
+starter's main does (PNGs into outputs/ beside it); ``pset4 figures --only p2`` draws the
+report's figures.
 """
 
 from __future__ import annotations

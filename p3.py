@@ -4,7 +4,8 @@ The measurement is z = (u_L, v_L, d_L) in pixels: the fly's pixel in the left im
 its disparity d_L = u_L - u_R = f b / z > 0 (b = 0.2 m, the right camera at +b along x;
 states in the left camera's frame: x right, y down, z forward, metres). The process and
 the filter loop are those of problem 2; :class:`Q3_solution` overrides only the model.
-Run ``pset4 data`` then ``pset4 figures`` (or ``python p3.py``) for the figures and metrics.
+``python p3.py`` simulates and filters as the starter's main does (PNGs into outputs/
+beside it); ``pset4 data`` then ``pset4 figures`` draw the report's figures and metrics.
 """
 
 from __future__ import annotations

@@ -8,7 +8,8 @@ A left pixel x therefore sees the same scene point as the right pixel x - d W:
     img'_l = generate_image_left(img_r, disp_l)   # rebuilds the left view
     img'_r = generate_image_right(img_l, disp_r)  # rebuilds the right view
 
-Run ``python p1/problems.py`` (or ``python problems.py`` inside p1/) for figures 1a, 1c, 1d.
+``python p1/problems.py`` (or ``python problems.py`` inside p1/) saves the starter's images
+of 1a, 1c and 1d into p1/outputs/.
 """
 
 from __future__ import annotations
