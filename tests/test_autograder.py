@@ -63,8 +63,8 @@ def project_copy(tmp_path) -> Path:
 
 
 def test_zip_takes_no_stray_hidden_or_linked_file(tmp_path):
-    """Issue 17.2: an untracked common/creds_local.py, a hidden common/.secret.py and a link
-    common/zz_link.py -> /etc/hostname (followed) went into the archive."""
+    """An untracked common/creds_local.py, a hidden common/.secret.py and a link
+    common/zz_link.py -> /etc/hostname (which used to be followed) stay out of the archive."""
     root = project_copy(tmp_path)
     secret = tmp_path / "outside.txt"
     secret.write_text("SECRET-CONTENT\n")

@@ -172,8 +172,9 @@ def test_truncated_state_file_stops_figures_before_anything_is_written(world):
 @pytest.mark.parametrize("stage, scale", [("p2", 1e3), ("p2", 1e300), ("p3", 1e6)])
 def test_finite_but_absurd_measurements_stop_figures_before_anything_is_written(world, stage,
                                                                                scale):
-    """Issue 17.5: a Q2E file of finite but absurd values ended in a FilterDivergenceError
-    traceback, after 2c_simulation.png was written. The course's own data, scaled."""
+    """A Q2E file of finite but absurd values is one line before anything is written (it
+    used to end in a FilterDivergenceError traceback after 2c_simulation.png was written).
+    The course's own data, scaled."""
     import p2
     import p3
 
@@ -197,7 +198,7 @@ def test_finite_but_absurd_measurements_stop_figures_before_anything_is_written(
 
 @pytest.mark.parametrize("how", ["all", "script"])
 def test_a_bad_input_stops_all_and_the_stage_script_before_the_data_step_writes(world, how):
-    """Issue 17.4: a command whose first step makes inputs (pset4 all, python p2.py) checks
+    """A command whose first step makes inputs (pset4 all, python p2.py) checks
     the inputs that exist before that step writes: here a truncated Q2E state file (kept by
     pset4 data without --force) and a missing measurement file that data would have made."""
     root = world["root"]
@@ -377,8 +378,9 @@ sys.exit(cli.main(sys.argv[1:]))
     (["train-depth"], "p1/depth_checkpoint.pt"),  # exists: run keeps it, nothing written
     (["train-depth", "--force"], None)])  # writes p1/: refused in one line
 def test_read_only_p1_refuses_only_what_writes_there(world, args, written):
-    """Issue 17.10: a read-only p1/ refused `pset4 train-depth --fast`, which writes only
-    under outputs/depth/. The repository's p1/ is made read-only for the command alone."""
+    """A read-only p1/ refuses only what writes there: `pset4 train-depth --fast` writes
+    only under outputs/depth/ and runs. The repository's p1/ is made read-only for the
+    command alone."""
     if os.geteuid() != 0:
         pytest.skip("needs a private read-only mount: chmod would change the shared p1/")
     prefix, _ = read_only_prefix(REPO / "p1")
@@ -395,7 +397,7 @@ def test_read_only_p1_refuses_only_what_writes_there(world, args, written):
 
 
 def test_a_full_disk_is_one_line(world):
-    """Issue 17.5: a full disk ended in a traceback. The root on an 8 KiB tmpfs."""
+    """A full disk is one line, not a traceback. The root on an 8 KiB tmpfs."""
     root = world["root"]
     root.mkdir()
     mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8k", "tmpfs", str(root)],

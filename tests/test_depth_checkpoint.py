@@ -1,4 +1,4 @@
-"""Reading a problem-1 depth checkpoint (issue 17.5): a configuration with an extra or a
+"""Reading a problem-1 depth checkpoint: a configuration with an extra or a
 missing key, a bad rig (camera) entry, weights of another network or a corrupt file is
 one ``BadInputError`` naming the file, the entry, the expected and the actual value and
 the command that remakes it; never a TypeError, KeyError or ValueError of the loader."""

@@ -1,5 +1,6 @@
-"""Issue 19's filters and reference against independent references (filterpy, finite
-differences, the exact Kalman posterior of a linear-Gaussian case, chi-square bounds)."""
+"""The UKF, the iterated EKF, the inverse-depth EKF and the Rao-Blackwellised reference
+against independent references (filterpy, finite differences, the exact Kalman posterior of
+a linear-Gaussian case, chi-square bounds)."""
 
 from __future__ import annotations
 

@@ -107,7 +107,7 @@ def test_sweep_treats_a_zombie_writer_as_gone(tmp_path):
 
 
 def test_sweep_never_removes_a_users_hidden_tmp_files(tmp_path):
-    """Issue 17.1: ordinary hidden files, however old, and names of the earlier mkstemp
+    """Ordinary hidden files, however old, and names of the earlier mkstemp
     naming or of a pid without the project's marker, are the user's: the sweep keeps them."""
     files = [tmp_path / "data" / ".backup.20240101.tmp",
              tmp_path / "outputs" / ".draft.20240101.tmp",
@@ -185,7 +185,7 @@ def _mount_tmpfs(folder: Path, size: str) -> bool:
 
 
 def test_a_full_disk_is_a_user_error_and_keeps_the_old_file(tmp_path):
-    """Issue 17.5: a full disk ended in a traceback ("OSError: 500000 requested and 121840
+    """A full disk used to end in a traceback ("OSError: 500000 requested and 121840
     written" from numpy, no errno). On a real 256 KiB tmpfs: one user error naming the
     file, the old file kept whole, no temporary left."""
     disk = tmp_path / "disk"
@@ -303,8 +303,8 @@ for i in range(300):
 
 
 def test_concurrent_metrics_updates_are_all_kept(tmp_path):
-    """Issue 17.7: two processes, 300 updates each to their own section; before the lock
-    only 176 and 142 keys survived."""
+    """Two processes, 300 updates each to their own section: all are kept (without the
+    lock only 176 and 142 keys survived)."""
     path, go = tmp_path / "metrics.json", tmp_path / "go"
     writers = [subprocess.Popen([sys.executable, "-c", METRICS_WRITER, str(path), section,
                                  str(go)]) for section in ("a", "b")]
@@ -345,7 +345,7 @@ def test_work_root_expands_home_and_refuses_empty_and_files(tmp_path, monkeypatc
 
 
 def test_work_root_expands_no_environment_variables(tmp_path, monkeypatch):
-    """Issue 17.9: a folder literally named "... $HOME" led to writes under the home folder."""
+    """A folder literally named "... $HOME" is that folder, never the home folder."""
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
     monkeypatch.setenv("PSET4_TEST_VAR", str(tmp_path / "elsewhere"))
     monkeypatch.chdir(tmp_path)
@@ -364,7 +364,8 @@ def test_threads_value_accepts_positive_whole_numbers(n, pad):
 @pytest.mark.parametrize("text", [str(MAX_THREADS + 1), "99999999999999999999", "9" * 5000],
                          ids=["max+1", "1e20", "5000 digits"])
 def test_threads_value_refuses_counts_no_machine_has(text):
-    """Issue 17.5: 99999999999999999999 passed the check, then overflowed in torch."""
+    """Counts beyond MAX_THREADS are refused (99999999999999999999 used to pass the check
+    and then overflow in torch)."""
     with pytest.raises(BadEnvironmentError, match=f"from 1 to {MAX_THREADS}"):
         threads_value(text)
 

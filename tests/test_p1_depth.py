@@ -1,5 +1,5 @@
 """Tests of the synthetic stereo generator, the disparity network, its training, evaluation and
-post-processing (issue 6). References: the analytic disparity of a plane, sub-pixel ray
+post-processing. References: the analytic disparity of a plane, sub-pixel ray
 casting, hand-computed metrics, torch's own flips."""
 
 from __future__ import annotations

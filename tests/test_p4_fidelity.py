@@ -1,4 +1,4 @@
-"""Problem 4 on course-format data: the label convention is learned, not assumed (issue 11.5)."""
+"""Problem 4 on course-format data: the label convention is learned, not assumed."""
 
 from __future__ import annotations
 
@@ -160,7 +160,7 @@ def test_train_and_figures_run_on_course_files_and_never_write_over_them(tmp_pat
     monkeypatch.setattr(torch, "load", lambda *a, **k: loads.append(a) or real_load(*a, **k))
     with pytest.warns(UserWarning) if _no_ball_stats() else contextlib.nullcontext():
         figures = p4.make_figures(fast=True)
-    assert len(loads) == 1  # make_figures reads the checkpoint once (issue 13.8)
+    assert len(loads) == 1  # make_figures reads the checkpoint once
     after = {p: digest(p) for p in data.rglob("*") if p.is_file()}
     assert all(after[p] == h for p, h in before.items())  # no course file changed
     written = {p.relative_to(data).as_posix() for p in set(after) - set(before)}

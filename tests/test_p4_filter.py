@@ -181,7 +181,7 @@ def test_stored_gate_is_used_and_its_absence_warned(monkeypatch, tmp_path):
     np.testing.assert_allclose(p4.Q4_solution.observation_noise_covariance(), R_TEST)
 
 
-# ----------------------------------------------------------------------------- issue 12.8, 11.5
+# ------------------------------------------------------------ batches and blank frames
 
 
 def test_kf_refuses_a_batch_before_filtering(monkeypatch):
