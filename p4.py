@@ -398,7 +398,7 @@ def detector_metrics(model, test_set: BallImageDataset, train_set: BallImageData
         "baseline_test_pixel_rmse_uv": _pixel_rmse(camera, baseline[in_view],
                                                    truth_test[in_view]),
         "camera_fit": dict(camera),
-        "locator": dict(model.locator),
+        "locator_fit": dict(model.locator),
         "R_diagonal_m2": np.diag(R),
         "R_images": int(in_view.sum()),
         "R": R,

@@ -210,8 +210,10 @@ def read_checkpoint(path: Path):
                                 "retrain it)", path=path, command=command)
     try:
         return load_depth_checkpoint(path, device="cpu")
-    except UserError:
-        raise  # load_depth_checkpoint's own error already names the entry and the fix
+    except UserError as error:  # the loader's own words name the entry; add the restore
+        raise BadInputError(f"{error.message}; restore the shipped one with `git checkout -- "
+                            f"{_shown(path)}` or retrain it", path=path,
+                            command=command) from None
     except (RuntimeError, OSError, EOFError, KeyError, TypeError, ValueError, AttributeError,
             pickle.UnpicklingError) as error:
         # torch's own text can advise weights_only=False, which would run a planted file.

@@ -432,9 +432,9 @@ image, by what the image shows:
   around it (pixels outside the frame are not observed), starting from the outline's circle
   and from a range of depths, and averages the fits that explain the image equally well (a
   thin sliver leaves a valley of them). The sphere's radius is calibrated on the training
-  images: #num(p4.locator.radius, d: 4) m;
+  images: #num(p4.locator_fit.radius, d: 4) m;
 - *a white image*: nothing can be located, and under squared error the best guess is the mean
-  position of the white training images, (#xyz(p4.locator.white_guess, d: 2)) m. What that
+  position of the white training images, (#xyz(p4.locator_fit.white_guess, d: 2)) m. What that
   guess leaves on the white test images is a *floor* that no detector can go below; the frame
   is flagged not visible, and the filter treats it as a missing measurement.
 
@@ -512,7 +512,7 @@ white measurement noise.
 
 On a blank frame the detector has nothing to see: it returns its best guess for an image
 without a ball, the mean position of the white training images
-(#xyz(p4.locator.white_guess, d: 2) m), and its visibility head says that no ball is visible.
+(#xyz(p4.locator_fit.white_guess, d: 2) m), and its visibility head says that no ball is visible.
 Part c ignores that flag. Used as a measurement with the small $R$ tuned for real detections,
 each blank frame pulls the estimate most of the way to that fixed point (the gain is large,
 since $R$ is small) and corrupts the velocity; the estimate needs several frames to come back,

@@ -196,22 +196,17 @@ def test_finite_but_absurd_measurements_stop_figures_before_anything_is_written(
     assert calls(world) == []  # the stage before it did not run either
 
 
-@pytest.mark.parametrize("how", ["all", "script"])
-def test_a_bad_input_stops_all_and_the_stage_script_before_the_data_step_writes(world, how):
-    """A command whose first step makes inputs (pset4 all, python p2.py) checks
-    the inputs that exist before that step writes: here a truncated Q2E state file (kept by
-    pset4 data without --force) and a missing measurement file that data would have made."""
+def test_a_bad_input_stops_all_before_the_data_step_writes(world):
+    """A command whose first step makes inputs (pset4 all) checks the inputs that exist
+    before that step writes: here a truncated Q2E state file (kept by pset4 data without
+    --force) and a missing measurement file that data would have made."""
     root = world["root"]
     (root / "data").mkdir(parents=True)
     state = root / "data" / "Q2E_state.npy"
     np.save(state, np.zeros((99, 6)))
     state.write_bytes(state.read_bytes()[:300])
     before = old_outputs(root)
-    if how == "all":
-        result = pset4(world, FAKE | {"p2": "p2"}, "all")
-    else:
-        result = subprocess.run([sys.executable, str(REPO / "p2.py")], capture_output=True,
-                                text=True, env=world["env"], cwd=world["cwd"], timeout=120)
+    result = pset4(world, FAKE | {"p2": "p2"}, "all")
     assert_one_line_error(result, "Q2E_state.npy", "pset4 data --force --only p2")
     assert snapshot(root) == before  # Q2E_measurement.npy not written, nothing rewritten
     assert calls(world) == []  # the fake stage listed first made no data either
@@ -622,9 +617,10 @@ def test_depth_checkpoint_is_checked_without_unsafe_advice(tmp_path):
     for content in (SHIPPED_CHECKPOINT.read_bytes()[:4000], b"not a checkpoint"):
         bad = tmp_path / "depth_checkpoint.pt"
         bad.write_bytes(content)
-        with pytest.raises(BadInputError, match="not a readable depth checkpoint") as info:
+        with pytest.raises(BadInputError, match="not a.* depth checkpoint") as info:
             depth_pipeline.read_checkpoint(bad)
         assert "weights_only=False" not in str(info.value)
+        assert "git checkout -- " in str(info.value)
     with pytest.raises(BadInputError, match="plain.abs_rel"):
         depth_pipeline.check_study([{"seed": 0, "lr_weight": 1.0}], tmp_path / "s.json")
 

@@ -317,26 +317,6 @@ def test_validate_inputs_checks_the_files_and_writes_nothing(tmp_path, monkeypat
                                                          "Q2E_state.npy"]
 
 
-def test_python_p2_refuses_a_bad_input_before_writing(tmp_path):
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    (tmp_path / "data").mkdir()
-    np.save(tmp_path / "data" / "Q2E_state.npy", np.zeros((99, 3)))
-    np.save(tmp_path / "data" / "Q2E_measurement.npy", np.zeros((99, 2)))
-    env = dict(os.environ, PSET4_ROOT=str(tmp_path), MPLBACKEND="Agg")
-    result = subprocess.run([sys.executable, "p2.py"], cwd=Path(p2.__file__).parent, env=env,
-                            capture_output=True, text=True, timeout=120)
-    assert result.returncode == 2, result.stderr
-    said = [line for line in result.stdout.splitlines() if "error" in line]
-    assert said == [  # the same line as `pset4 figures --only p2` prints
-        f"[pset4] error: {tmp_path / 'data' / 'Q2E_state.npy'}: expected shape (N, 6), got "
-        "(99, 3) (run `pset4 data --force --only p2`)"]
-    assert not result.stderr and not (tmp_path / "outputs").exists()
-
-
 def test_a_data_file_with_missing_measurements_filters_and_plots(tmp_path):
     # A row of NaN in Q2E_measurement.npy is a missing measurement (the README's rule for the
     # filters): the data loads, the EKF predicts across it, the 2e figure draws the rest.

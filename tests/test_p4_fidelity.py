@@ -149,7 +149,8 @@ def test_train_and_figures_run_on_course_files_and_never_write_over_them(tmp_pat
     before = {p: digest(p) for p in data.rglob("*") if p.is_file()}
     metrics = p4.train(fast=True)
     assert metrics["kept_predictions"] == ["B"]
-    assert metrics["camera_fit"]["fy"] < 0 and metrics["test_excluded"] >= 1
+    assert metrics["camera_fit"]["fy"] < 0
+    assert metrics["test_in_view_count"] < metrics["test_images"]  # some balls out of view
     assert p4.load_trajectory_inputs("D")[1].shape == (sizes["trajectory"], 3)
     import torch
 
