@@ -340,14 +340,3 @@ def make_figures(fast: bool) -> dict:
         save_figure(figure_rebuilt_disparities(pair, rebuilt, metrics), "1d_rebuilt_disparities",
                     dpi=100)
     return metrics
-
-
-def main() -> None:
-    """``python p1/problems.py [--fast] [--force]``: the problem-1 stage as ``pset4`` runs
-    it (``pset4.cli.stage_main``: data kept if present, every input checked first, the
-    figures, a user error printed as one line and exit status 2)."""
-    from pset4.cli import stage_main
-
-    status = stage_main("p1")
-    if status:
-        raise SystemExit(status)

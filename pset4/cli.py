@@ -455,36 +455,5 @@ def main(argv=None) -> int:
     return run(build_parser().parse_args(argv))
 
 
-#: The script of each stage that ``python <script>`` runs through :func:`stage_main`.
-STAGE_SCRIPTS = {"p1": "p1/problems.py", "p2": "p2.py", "p3": "p3.py", "p4": "p4.py"}
-
-
-def stage_main(stage: str, argv=None) -> int:
-    """``python pN.py [--fast] [--force]``: that problem's stage through ``pset4``'s own path.
-
-    ``pset4 data``, ``pset4 train`` (where the stage trains) and ``pset4 figures``, each
-    ``--only`` this stage, with the same checks, options (:func:`add_run_options`) and
-    error handling (:func:`run`); then the stage's headline numbers. Returns the exit
-    status.
-    """
-    parser = argparse.ArgumentParser(
-        prog=f"python {STAGE_SCRIPTS[stage]}",
-        description=f"pset4 data, train and figures of stage {stage} alone")
-    add_run_options(parser)
-    args = parser.parse_args(argv)
-    trains = any(True for _ in _stage_functions("train", [stage]))
-
-    def steps(args) -> None:
-        _raise_all(f"python {STAGE_SCRIPTS[stage]}", early_input_problems(args))
-        cmd_data(args)
-        if trains:
-            cmd_train(args)
-        cmd_figures(args)
-        print(summary(stage), flush=True)
-
-    args.only, args.function = [stage], steps
-    return run(args)
-
-
 if __name__ == "__main__":
     sys.exit(main())
