@@ -199,27 +199,32 @@ def fit_silhouette(image: np.ndarray, camera: PinholeCamera, radius: float, boun
         return optimize.least_squares(residual, start, jac=jacobian, bounds=box,
                                       x_scale=np.array([0.1, 0.1, 0.3]))
 
-    def fit_within(box):
-        starts = _starts(normalised, core, camera, radius, box, factor)
-        first = fit_one(starts[0], box)
-        rms = float(np.sqrt(2 * first.cost / observed.size))
-        if rms < EXPLAINED and disc_fraction(first.x, radius, camera) >= WELL_SEEN:
-            return first.x, rms  # the outline's circle led to a ball that explains the image
-        fits = [first] + [fit_one(start, box) for start in starts[1:]]
+    def rms_of(fit):
+        return float(np.sqrt(2 * fit.cost / observed.size))
+
+    def mean_of_best(fits):
         costs = np.array([fit.cost for fit in fits])
         # Fits as good as the best (within the pixels' quantisation) are equally likely
         # balls: their mean is the estimate (a sliver's arc leaves a valley of them).
         tolerance = 1.5 * costs.min() + observed.size * QUANTISATION**2 / 2
         accepted = np.array([fit.x for fit in fits])[costs <= tolerance]
-        return accepted.mean(axis=0), float(np.sqrt(2 * costs.min() / observed.size))
+        return accepted.mean(axis=0), rms_of(fits[int(np.argmin(costs))])
 
-    # First anywhere in view at the prior's depths: a ball that shows most of its disc is
-    # located by the image alone (a trajectory may leave the training labels' box). Only
-    # a ball that shows little of itself is held to the prior's box.
-    position, rms = fit_within(frustum_box(camera, radius, prior))
-    if disc_fraction(position, radius, camera) < WELL_SEEN:
-        position, rms = fit_within(prior)
-    return position, rms
+    # First anywhere in view at the prior's depths, from the outline's circle: a ball that
+    # shows most of its disc is located by the image alone (a trajectory may leave the
+    # training labels' box). Only a ball that shows little of itself is held to the
+    # prior's box, from every start.
+    anywhere = frustum_box(camera, radius, prior)
+    starts = _starts(normalised, core, camera, radius, anywhere, factor)
+    first = fit_one(starts[0], anywhere)
+    if disc_fraction(first.x, radius, camera) >= WELL_SEEN:
+        if rms_of(first) < EXPLAINED:
+            return first.x, rms_of(first)
+        position, rms = mean_of_best([first] + [fit_one(s, anywhere) for s in starts[1:]])
+        if disc_fraction(position, radius, camera) >= WELL_SEEN:
+            return position, rms
+    return mean_of_best([fit_one(s, prior) for s in
+                         _starts(normalised, core, camera, radius, prior, factor)])
 
 
 def frustum_box(camera: PinholeCamera, radius: float, bounds) -> tuple[np.ndarray, np.ndarray]:
