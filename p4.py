@@ -853,6 +853,7 @@ def plot_test_examples(axes, images, truth, predictions, camera: dict, routes, h
                          f"z {e[2] / 100:+.2f}", fontsize=9)
             ax.plot(np.clip(u, 0, width), np.clip(v, 0, height), "+", color="lime", ms=14,
                     mew=2, label="true centre (clipped to the frame)")
+            ax.plot(pu, pv, "x", color="blue", ms=10, mew=2, label="the guess")
         else:
             u0 = int(np.clip(u - half, 0, width - 2 * half))
             v0 = int(np.clip(v - half, 0, height - 2 * half))
