@@ -47,6 +47,7 @@ import numpy as np
 
 from common import process
 from common.checks import as_real_array, check_shape
+from common.consistency import normalized_squared
 from common.kalman import gate_threshold, run_filter
 from common.metrics import posterior_std, rms_norm, rmse
 
@@ -718,8 +719,7 @@ def detection_nis(detections, result) -> np.ndarray:
     """NIS (N,) of each raw detection (N, 3) m against the filter's prediction of its step,
     also where the filter did not use it (a frame without a ball: what the gate would see)."""
     r = np.asarray(detections, dtype=float) - result.predicted_obs_means
-    solved = np.linalg.solve(result.predicted_obs_covs, r[..., None])[..., 0]
-    return np.einsum("ni,ni->n", r, solved)
+    return normalized_squared(r, result.predicted_obs_covs)
 
 
 def occlusion_bound(truth: np.ndarray, blank: np.ndarray) -> float:

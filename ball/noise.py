@@ -16,6 +16,7 @@ import numpy as np
 
 from common import noise_file
 from common.checks import check_shape
+from common.consistency import normalized_squared
 from pset4.errors import BadInputError
 from pset4.io import atomic_path
 
@@ -40,7 +41,7 @@ def residual_covariance(predictions, truth) -> np.ndarray:
 def normalized_errors(predictions, truth, R) -> np.ndarray:
     """rᵀ R⁻¹ r (N,) of the residuals r = predictions - truth (N, 3) m; R (3, 3) m²."""
     r = np.asarray(predictions, dtype=float) - np.asarray(truth, dtype=float)
-    return np.einsum("ni,in->n", r, np.linalg.solve(R, r.T))
+    return normalized_squared(r, np.broadcast_to(np.asarray(R, dtype=float), (len(r), 3, 3)))
 
 
 def save_noise(R: np.ndarray, path: Path, note: str = "", model: str = "",
