@@ -450,3 +450,14 @@ def test_a_corrupt_checkpoint_is_retrained_with_a_word(tmp_path, monkeypatch, ca
     path.write_bytes(b"not a checkpoint")
     assert not p4._checkpoint_matches(path, p4.config_for(True))
     assert "is not a usable detector checkpoint" in capsys.readouterr().out
+
+
+def test_normalized_errors_are_r_transpose_r_inverse_r_row_by_row():
+    from ball.noise import normalized_errors
+
+    rng = np.random.default_rng(8)
+    predictions, truth = rng.normal(size=(20, 3)), rng.normal(size=(20, 3))
+    A = rng.normal(size=(3, 3))
+    R = A @ A.T + 0.1 * np.eye(3)
+    expected = [r @ np.linalg.inv(R) @ r for r in predictions - truth]
+    assert np.allclose(normalized_errors(predictions, truth, R), expected, rtol=1e-10)
