@@ -132,10 +132,18 @@ def generate_data(force: bool = False, fast: bool = False) -> None:
 
     They are the starter's simulation after ``np.random.seed(DATA_SEED)`` (402), rows
     t = 1..99 (t = 0 is the known start). Re-running gives identical bytes; existing files
-    are kept unless ``force``.
+    are kept unless ``force``; a kept file that ``load_data`` would refuse is refused first
+    (``BadInputError`` naming ``pset4 data --force --only p2``), before anything is written.
     """
-    from pset4.io import keep_existing, save_npy
+    from pset4.io import keep_existing, load_array, save_npy
 
+    if not force:
+        for path, width, what in zip(data_paths(), (6, 2), ("state", "measurement")):
+            if path.exists():
+                load_array(path, (None, width), command="pset4 data --force --only p2",
+                           allow_nan_rows=width == 2, what=f"Q2E {what} file")
+        if all(path.exists() for path in data_paths()):
+            load_data()
     states, observations = course_simulation(Q2_solution, DATA_SEED, 100)
     for path, rows in zip(data_paths(), (states[1:], observations[1:])):
         if not keep_existing(path, force):

@@ -159,12 +159,21 @@ def generate_data(force: bool = False, fast: bool = False, directory=None) -> No
     """Write ``Q3D_state.npy`` (99, 6) and ``Q3D_measurement.npy`` (99, 3) into ``directory``.
 
     Deterministic (seed ``DATA_SEED``), so a rerun writes identical bytes; existing files
-    are kept unless ``force``; the writes are atomic. ``fast`` changes nothing (it is small).
+    are kept unless ``force``; a kept file that ``load_data`` would refuse is refused first
+    (``BadInputError`` naming ``pset4 data --force --only p3``), before anything is written;
+    the writes are atomic. ``fast`` changes nothing (it is small).
     """
-    from pset4.io import keep_existing, save_npy
+    from pset4.io import keep_existing, load_array, save_npy
 
     directory = _data_dir(directory)
     paths = (directory / STATE_FILE, directory / MEASUREMENT_FILE)
+    if not force:
+        for path, width, what in zip(paths, (6, 3), ("state", "measurement")):
+            if path.exists():
+                load_array(path, (None, width), command="pset4 data --force --only p3",
+                           allow_nan_rows=width == 3, what=f"Q3D {what} file")
+        if all(path.exists() for path in paths):
+            load_data(directory)
     if all(keep_existing(path, force) for path in paths):
         return
     states, measurements = simulate_data_set()

@@ -353,12 +353,20 @@ def test_p2_data_is_byte_identical_and_kept(tmp_path, monkeypatch, capsys):
     states, measurements = p2.load_data()
     assert states.shape == (99, 6) and measurements.shape == (99, 2)
     assert states.dtype == measurements.dtype == np.float64
-    paths[1].write_bytes(b"user data")
+    edited = measurements + 1.0  # a user's own, valid measurements: kept
+    np.save(paths[1], edited)
     paths[0].unlink()
     p2.generate_data()
     assert "kept" in capsys.readouterr().out
-    assert paths[1].read_bytes() == b"user data"  # kept although its sibling was missing
+    assert np.array_equal(np.load(paths[1]), edited)  # kept although its sibling was missing
     assert digest(paths[:1]) == first[:1]
+    paths[1].write_bytes(b"user data")  # not a data file: refused, kept, nothing written
+    paths[0].unlink()
+    from pset4.errors import BadInputError
+
+    with pytest.raises(BadInputError, match="--force"):
+        p2.generate_data()
+    assert paths[1].read_bytes() == b"user data" and not paths[0].exists()
     p2.generate_data(force=True)
     assert digest(paths) == first
 
@@ -368,3 +376,16 @@ def test_missing_data_names_the_command(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError, match="pset4 data"):
         p2.load_data()
 
+
+
+def test_pset4_data_refuses_a_kept_file_it_would_not_read_before_writing(tmp_path, monkeypatch):
+    from pset4.errors import BadInputError
+
+    monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
+    states_path, measurements_path = p2.data_paths()
+    np.save(measurements_path, np.zeros((2, 99)))  # transposed
+    with pytest.raises(BadInputError, match="pset4 data --force --only p2"):
+        p2.generate_data()
+    assert not states_path.exists()  # nothing written before the refusal
+    p2.generate_data(force=True)  # what the message names works
+    assert np.load(measurements_path).shape == (99, 2)

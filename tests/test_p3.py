@@ -233,10 +233,17 @@ def test_generate_data_is_deterministic_and_keeps_existing_files(tmp_path, capsy
     np.testing.assert_array_equal(z, expected_z[1:])
     first = (state_path.read_bytes(), meas_path.read_bytes())
 
-    meas_path.write_bytes(b"user's file")
+    edited = z + 1.0  # a user's own, valid measurements: kept
+    np.save(meas_path, edited)
     p3.generate_data(force=False, fast=False, directory=tmp_path)
-    assert meas_path.read_bytes() == b"user's file"
+    assert np.array_equal(np.load(meas_path), edited)
     assert "kept" in capsys.readouterr().out
+    meas_path.write_bytes(b"user's file")  # not a data file: refused and kept
+    from pset4.errors import BadInputError
+
+    with pytest.raises(BadInputError, match="pset4 data --force --only p3"):
+        p3.generate_data(force=False, fast=False, directory=tmp_path)
+    assert meas_path.read_bytes() == b"user's file"
     p3.generate_data(force=True, fast=False, directory=tmp_path)
     assert (state_path.read_bytes(), meas_path.read_bytes()) == first
     assert not list(tmp_path.glob(".*tmp"))
