@@ -305,21 +305,25 @@ def _checkpoint_matches(path: Path, config: DetectorConfig) -> bool:
     return info.get("format") == CHECKPOINT_FORMAT and info.get("config") == asdict(config)
 
 
-def train_and_save(config: DetectorConfig, progress: bool = True, path=None) -> dict:
+def train_and_save(config: DetectorConfig, progress: bool = True, path=None, train_set=None,
+                   test_set=None) -> dict:
     """Train the detector with ``config`` on Q4A_data and save the checkpoint at ``path``.
 
     ``path`` defaults to ``checkpoint_path(config == config_for(True))``. Returns the
     history (per-epoch ``train_mse``, ``test_mse`` in m², ``seconds``,
     ``epoch_seconds``) with ``device`` and ``load_average`` (1 min, at the end) added.
-    For the notebook: shows a tqdm bar.
+    For the notebook: shows a tqdm bar. ``train_set``, ``test_set``: the Q4A data sets
+    already read (default: read them here).
     """
     from ball.detector import BallImageDataset, save_detector, train_detector
     from pset4.device import choose_device
 
     path = checkpoint_path(config == config_for(True)) if path is None else Path(path)
     check_writable([path])
-    train_set = BallImageDataset.from_folder("train", data_dir=data_dir(), progress=progress)
-    test_set = BallImageDataset.from_folder("test", data_dir=data_dir(), progress=progress)
+    if train_set is None:
+        train_set = BallImageDataset.from_folder("train", data_dir=data_dir(), progress=progress)
+    if test_set is None:
+        test_set = BallImageDataset.from_folder("test", data_dir=data_dir(), progress=progress)
     device = choose_device()
     print(f"  training the ball detector on {device} ({config.epochs} epochs, "
           f"{config.train_limit or len(train_set)} images)", flush=True)
@@ -331,8 +335,10 @@ def train_and_save(config: DetectorConfig, progress: bool = True, path=None) -> 
     return history
 
 
-def fit_or_reuse(fast: bool = False, force: bool = False) -> tuple[Path, bool, float]:
-    """Train the configuration's detector unless its checkpoint matches; (path, reused, s)."""
+def fit_or_reuse(fast: bool = False, force: bool = False, train_set=None,
+                 test_set=None) -> tuple[Path, bool, float]:
+    """Train the configuration's detector unless its checkpoint matches; (path, reused, s).
+    ``train_set``, ``test_set``: the data sets already read (default: read them)."""
     config, path = config_for(fast), checkpoint_path(fast)
     start = time.perf_counter()
     reused = not force and _checkpoint_matches(path, config)
@@ -340,7 +346,7 @@ def fit_or_reuse(fast: bool = False, force: bool = False) -> tuple[Path, bool, f
         print(f"  {path} was trained with this configuration; reusing it "
               "(pass --force to retrain)", flush=True)
     else:
-        train_and_save(config, path=path)
+        train_and_save(config, path=path, train_set=train_set, test_set=test_set)
     return path, reused, time.perf_counter() - start
 
 
@@ -452,8 +458,10 @@ def foreign_predictions(name: str) -> bool:
     return recorded is not None and recorded.get(name) != _sha256(path)
 
 
-def write_detections(model, force: bool = False) -> dict:
+def write_detections(model, force: bool = False, images: dict | None = None) -> dict:
     """The detector's (1000, 3) float32 positions and (1000,) visibility of Q4B and Q4D.
+
+    ``images``: {name: uint8 images (1000, 3, h, w)} already read (default: read them).
 
     A predictions file that ``train`` did not write (``foreign_predictions``) is kept,
     and no visibility is written beside it (the filter then gates alone), unless
@@ -471,8 +479,9 @@ def write_detections(model, force: bool = False) -> dict:
                   "replace it)", flush=True)
             visibility_path(name).unlink(missing_ok=True)  # ours, of other detections
             continue
-        images = BallImageDataset.from_folder(name, data_dir=data_dir()).images
-        positions, visible = locate(model, images)
+        frames = (images[name] if images is not None
+                  else BallImageDataset.from_folder(name, data_dir=data_dir()).images)
+        positions, visible = locate(model, frames)
         save_npy(predictions, positions.astype(np.float32), force=True)
         save_npy(visibility_path(name), visible.astype(np.float32), force=True)
         written[name] = _sha256(predictions)
@@ -483,13 +492,13 @@ def write_detections(model, force: bool = False) -> dict:
 def validate_training_inputs(fast: bool = False) -> None:
     """Check what ``train`` needs before it trains (minutes) or writes anything: the outputs
     can be written (``UnwritableError``), every positions file (Q4A, Q4B, Q4D) is (N, 3)
-    and finite, and every image of Q4A, Q4B and Q4D exists and is an 8-bit RGB PNG of
+    and finite with z > 0, and every image of Q4A, Q4B and Q4D exists and is an 8-bit RGB PNG of
     640 x 480 by its header (``ball.render.check_image_formats``). A missing file is a
     ``MissingInputError`` naming the command that makes it (``ball.render.data_command``),
     a bad one a ``BadInputError`` naming ``pset4 data --force --only p4``. ``pset4 train``
     calls it first."""
     from ball.render import RERENDER, check_image_formats, data_command, dataset_layout
-    from pset4.errors import MissingInputError
+    from pset4.errors import BadInputError, MissingInputError
     from pset4.io import load_array
 
     check_writable(train_outputs(fast))
@@ -499,7 +508,14 @@ def validate_training_inputs(fast: bool = False) -> None:
         if not positions_path.exists():
             raise MissingInputError(f"{name} positions file is missing", path=positions_path,
                                     command=data_command(data_dir()))
-        load_array(positions_path, (len(paths), 3), command=RERENDER, what=f"{name} positions")
+        positions = load_array(positions_path, (len(paths), 3), command=RERENDER,
+                               what=f"{name} positions")
+        behind = np.flatnonzero(positions[:, 2] <= 0)
+        if len(behind):
+            raise BadInputError(f"expected every ball in front of the camera (z > 0 m), got "
+                                f"z = {positions[behind[0], 2]:.3g} at row {behind[0]} "
+                                f"({len(behind)} such rows)", path=positions_path,
+                                command=RERENDER)
     for name, (paths, _, _) in layout.items():
         missing = next((p for p in paths if not p.exists()), None)
         if missing is not None:
@@ -524,12 +540,15 @@ def train(force: bool = False, fast: bool = False) -> dict:
     from ball.detector import BallImageDataset, load_detector
 
     validate_training_inputs(fast)
-    path, reused, seconds = fit_or_reuse(fast, force)
+    # Every image is read (its current cache, or the PNG decoded) before anything is
+    # written: a truncated frame stops the command before minutes of training.
+    sets = {name: BallImageDataset.from_folder(name, data_dir=data_dir())
+            for name in ("train", "test", *TRAJECTORIES)}
+    train_set, test_set = sets["train"], sets["test"]
+    path, reused, seconds = fit_or_reuse(fast, force, train_set, test_set)
     model, info = load_detector(path)
-    train_set = BallImageDataset.from_folder("train", data_dir=data_dir())
-    test_set = BallImageDataset.from_folder("test", data_dir=data_dir())
     metrics = detector_metrics(model, test_set, train_set)
-    written = write_detections(model, force)
+    written = write_detections(model, force, {name: sets[name].images for name in TRAJECTORIES})
     save_calibration(metrics.pop("R"), metrics, path.name, written)
     kept = sorted(set(TRAJECTORIES) - set(written))
     return {**metrics, **training_summary(info, len(train_set)), "train_step_seconds": seconds,

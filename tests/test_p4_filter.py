@@ -260,7 +260,7 @@ def test_one_function_decides_where_each_checkpoint_lives(tmp_path, monkeypatch,
     before = {p: p.read_bytes() for p in (full_path, fast_path) if p.exists()}
     trained = []
 
-    def fake_train(config, progress=True, path=None):
+    def fake_train(config, progress=True, path=None, train_set=None, test_set=None):
         trained.append((config, path))
         _fake_checkpoint(path, config)
         return {}

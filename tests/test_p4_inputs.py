@@ -371,3 +371,25 @@ def test_bad_detections_name_the_configurations_training(tiny):
         p4.checked_checkpoint(fast=True)
     assert caught.value.path == p4.noise_path()
     assert caught.value.command == "pset4 train --fast --force"
+
+
+def test_a_label_behind_the_camera_is_refused_before_training(tiny):
+    course_data(tiny)
+    positions_path = br.dataset_layout(tiny)["train"][1]
+    positions = np.load(positions_path)
+    positions[2, 2] = -1.0
+    np.save(positions_path, positions)
+    before = snapshot(tiny)
+    with pytest.raises(BadInputError, match=r"z > 0 m\), got z = -1 at row 2"):
+        p4.train(fast=True)
+    assert snapshot(tiny) == before
+
+
+def test_a_truncated_frame_stops_train_before_it_trains(tiny):
+    course_data(tiny)
+    frame = br.dataset_layout(tiny)["B"][0][-1]
+    frame.write_bytes(frame.read_bytes()[:-200])  # header intact, image data cut
+    before = snapshot(tiny)
+    with pytest.raises(BadInputError, match="img_011.png"):
+        p4.train(fast=True)
+    assert snapshot(tiny) == before  # no checkpoint, no detections

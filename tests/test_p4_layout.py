@@ -395,7 +395,7 @@ def test_train_checks_every_positions_file_before_writing(tmp_path, monkeypatch)
     monkeypatch.setattr(paths, "DATA_DIR", tmp_path)
     for images, positions, _ in dataset_layout(tmp_path).values():
         positions.parent.mkdir(parents=True, exist_ok=True)
-        np.save(positions, np.zeros((len(images), 3)))
+        np.save(positions, np.tile([0.0, 0.0, 6.0], (len(images), 1)))  # in front of it
     broken = dataset_layout(tmp_path)["D"][1]
     broken.write_bytes(broken.read_bytes()[:60])
     with pytest.raises(BadInputError, match="Q4D_positions_gt.npy"):
