@@ -462,69 +462,23 @@ if __name__ == "__main__":  # the starter's main: 2c's simulation, 2e's filter o
 
     import matplotlib.pyplot as plt
 
-    from plot_helper import draw_2d, draw_3d
-
-    def image_axes(ax, title):
-        """A 640 x 480 image plane, v (the row) pointing down."""
-        ax.set_xlim(0, 640)
-        ax.set_ylim(480, 0)
-        ax.set_aspect("equal")
-        ax.set_xlabel("u (px)")
-        ax.set_ylabel("v (px)")
-        ax.set_title(title)
-
-    def trajectory_figure(states, observations, title):
-        fig = plt.figure(figsize=(12, 5))
-        ax = fig.add_subplot(121, projection="3d")
-        ax.plot(*states[:, :3].T, color="black", label="true trajectory")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.set_zlabel("z (m)")
-        ax.set_title(title)
-        ax.legend()
-        ax = fig.add_subplot(122)
-        ax.plot(*observations[:, :2].T, ".", ms=4, label="measurement")
-        image_axes(ax, "measurements")
-        ax.legend()
-        return fig
-
-    def predicted_measurements_figure(measurements, obs_means, obs_covs, title):
-        fig, ax = plt.subplots(figsize=(8, 6))
-        ax.plot(*measurements[:, :2].T, ".", color="black", ms=4, label="measurement")
-        ax.plot(*obs_means[:, :2].T, color="tab:blue", label="predicted measurement")
-        for mean, cov in zip(obs_means, obs_covs):
-            draw_2d(ax, cov[:2, :2], mean[:2])
-        image_axes(ax, title)
-        ax.legend()
-        return fig
-
-    def estimated_positions_figure(states, means, covs, title, every=5):
-        fig = plt.figure(figsize=(8, 7))
-        ax = fig.add_subplot(projection="3d")
-        ax.plot(*states[:, :3].T, color="black", label="true trajectory")
-        ax.plot(*means[:, :3].T, color="tab:blue", label="EKF estimate")
-        for t in range(0, len(means), every):
-            draw_3d(ax, covs[t, :3, :3], means[t, :3])
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.set_zlabel("z (m)")
-        ax.set_title(f"{title} (95 % ellipsoids every {every} steps)")
-        ax.legend()
-        return fig
+    from common import plotting
 
     np.random.seed(DATA_SEED)  # noqa: NPY002 (the starter seeds the global generator)
     sim_states, sim_observations = Q2_solution().simulation()
-    figures = {"2c_simulation": trajectory_figure(
-        sim_states, sim_observations, f"2c: simulated fly, {len(sim_states)} steps")}
+    figures = {"2c_simulation": plot_simulation(sim_states, sim_observations)}
     try:
         measurements, states = read_main_inputs(
             __file__, {"Q2E_measurement.npy": (None, 2), "Q2E_state.npy": (None, 6)})
         check_rows("Q2E_state.npy", states, measurements)
         means, covs, obs_means, obs_covs = Q2_solution().EKF(measurements)
-        figures["2e_predicted_measurements"] = predicted_measurements_figure(
-            measurements, obs_means, obs_covs, "2e: predicted measurements, 95 % ellipses")
-        figures["2e_estimated_positions"] = estimated_positions_figure(
-            states, means, covs, "2e: EKF position estimates")
+        fig, ax = plt.subplots(figsize=(8, 6))
+        plotting.setup_image_axes(ax, "2e: predicted measurements (95 % ellipses)")
+        plot_predicted_measurements(ax, measurements, obs_means, obs_covs)
+        figures["2e_predicted_measurements"] = fig
+        fig = plt.figure(figsize=(8, 7))
+        plot_estimated_positions(fig, 111, states, means, covs, "2e: EKF position estimates")
+        figures["2e_estimated_positions"] = fig
         for path in write_main_figures(__file__, figures):
             print(f"wrote {path}")
     except (OSError, ValueError, np.linalg.LinAlgError) as error:

@@ -554,62 +554,21 @@ if __name__ == "__main__":  # the starter's main: 3d's stereo filter on data/Q3D
 
     import matplotlib.pyplot as plt
 
+    from common import plotting
     from p2 import check_rows, read_main_inputs, write_main_figures
-    from plot_helper import draw_2d, draw_3d
-
-    def image_panel(ax, measurements, obs_means, obs_covs, title):
-        """Measurements (N, 2), predicted means (N, 2) with 95 % ellipses of covs (N, 2, 2)."""
-        ax.plot(*measurements.T, ".", color="black", ms=4, label="measurement")
-        ax.plot(*obs_means.T, color="tab:blue", label="predicted measurement")
-        for mean, cov in zip(obs_means, obs_covs):
-            draw_2d(ax, cov, mean)
-        ax.set_xlim(0, 640)
-        ax.set_ylim(480, 0)  # v (the row) points down
-        ax.set_aspect("equal")
-        ax.set_xlabel("u (px)")
-        ax.set_ylabel("v (px)")
-        ax.set_title(title)
-        ax.legend()
-
-    def predicted_measurements_figure(measurements, obs_means, obs_covs):
-        fig, (left, right) = plt.subplots(1, 2, figsize=(14, 5.5))
-        image_panel(left, measurements[:, :2], obs_means[:, :2], obs_covs[:, :2, :2],
-                    "3d: left image")
-        image_panel(right, to_right_image(measurements), *to_right_image(obs_means, obs_covs),
-                    "3d: right image")
-        return fig
 
     def simulation_figure(states, observations):
         """The simulated trajectory in 3D and its measurements in the left and right images."""
         fig = plt.figure(figsize=(16, 5))
-        ax = fig.add_subplot(131, projection="3d")
-        ax.plot(*states[:, :3].T, color="black")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.set_zlabel("z (m)")
+        ax = plotting.new_3d_axes(fig, 131)
+        plotting.plot_trajectory_3d(ax, states[:, :3], color="black")
         ax.set_title(f"simulated fly, {len(states)} steps")
         for position, pixels, title in ((132, observations[:, :2], "left image"),
                                         (133, to_right_image(observations), "right image")):
             ax = fig.add_subplot(position)
-            ax.plot(*pixels.T, ".", ms=4)
-            ax.set_xlim(0, 640)
-            ax.set_ylim(480, 0)
-            ax.set_aspect("equal")
-            ax.set_title(f"its measurements, {title}")
-        return fig
-
-    def estimated_positions_figure(states, means, covs, title, every=5):
-        fig = plt.figure(figsize=(8, 7))
-        ax = fig.add_subplot(projection="3d")
-        ax.plot(*states[:, :3].T, color="black", label="true trajectory")
-        ax.plot(*means[:, :3].T, color="tab:blue", label="EKF estimate")
-        for t in range(0, len(means), every):
-            draw_3d(ax, covs[t, :3, :3], means[t, :3])
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.set_zlabel("z (m)")
-        ax.set_title(f"{title} (95 % ellipsoids every {every} steps)")
-        ax.legend()
+            plotting.setup_image_axes(ax, f"its measurements, {title}")
+            plotting.plot_image_measurements(ax, pixels, label="measurement")
+        fig.subplots_adjust(wspace=0.4)
         return fig
 
     np.random.seed(DATA_SEED)  # noqa: NPY002 (the starter seeds the global generator)
@@ -620,10 +579,9 @@ if __name__ == "__main__":  # the starter's main: 3d's stereo filter on data/Q3D
             __file__, {MEASUREMENT_FILE: (None, 3), STATE_FILE: (None, 6)})
         check_rows(STATE_FILE, states, measurements)
         means, covs, obs_means, obs_covs = Q3_solution().EKF(measurements)
-        figures["3d_predicted_measurements"] = predicted_measurements_figure(
+        figures["3d_predicted_measurements"] = figure_predicted_measurements(
             measurements, obs_means, obs_covs)
-        figures["3d_estimated_positions"] = estimated_positions_figure(
-            states, means, covs, "3d: stereo EKF position estimates")
+        figures["3d_estimated_positions"] = figure_estimated_positions(states, means, covs)
         for path in write_main_figures(__file__, figures):
             print(f"wrote {path}")
     except (OSError, ValueError, np.linalg.LinAlgError) as error:

@@ -353,7 +353,7 @@ HEADLINES = {
                   f"{m['p2']['monte_carlo']['mean_std']['z']:.3f}",
     "3e  position RMSE z, mono / stereo EKF (m)":
         lambda m: f"{m['p3']['mono_rmse']['z']:.3f} / {m['p3']['stereo_rmse']['z']:.3f}",
-    "4a  detector MSE, train / test (m²)":
+    "4a  detector MSE over every image, train / test (m²)":
         lambda m: f"{m['p4']['train_mse']:.5f} / {m['p4']['test_mse']:.5f}",
     "4d  filtered RMSE on D, without / with rejection (m)":
         lambda m: f"{m['p4']['D_no_rejection_filtered_rmse']:.3f} / "
