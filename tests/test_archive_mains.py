@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from archive_only import ARCHIVE_ONLY
 from PIL import Image
 
 import p2
@@ -25,10 +26,7 @@ import importlib.util, runpy, sys
 from pathlib import Path
 script = Path(sys.argv[1]).resolve()
 sys.path.insert(0, str(script.parent))
-sys.meta_path[:] = [f for f in sys.meta_path
-                    if not getattr(f, "__module__", "").startswith("__editable__")]
-assert importlib.util.find_spec("pset4") is None and importlib.util.find_spec("ball") is None
-sys.argv = [str(script)]
+""" + ARCHIVE_ONLY + """sys.argv = [str(script)]
 runpy.run_path(str(script), run_name="__main__")
 """
 

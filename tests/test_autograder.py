@@ -13,6 +13,7 @@ import zipfile
 from pathlib import Path
 
 import pytest
+from archive_only import ARCHIVE_ONLY
 
 from pset4.autograder import build_zip
 from pset4.errors import BadInputError
@@ -97,12 +98,7 @@ import importlib, importlib.util, pathlib, sys, warnings
 import numpy as np
 root = pathlib.Path(sys.argv[1]).resolve()
 sys.path.insert(0, str(root))
-# The project's editable install maps its packages to the repository through a finder on
-# sys.meta_path, which -I keeps: without it only the archive and site-packages remain.
-sys.meta_path[:] = [f for f in sys.meta_path
-                    if not getattr(f, "__module__", "").startswith("__editable__")]
-assert importlib.util.find_spec("ball") is None and importlib.util.find_spec("pset4") is None
-for name in ["p1.problems", "p2", "p3", "p4", "common"]:
+""" + ARCHIVE_ONLY + """for name in ["p1.problems", "p2", "p3", "p4", "common"]:
     module = importlib.import_module(name)
     assert root in pathlib.Path(module.__file__).resolve().parents, module.__file__
 heavy = [m for m in ("matplotlib", "ball", "pset4") if m in sys.modules]

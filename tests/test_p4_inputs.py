@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from archive_only import ARCHIVE_ONLY
 from PIL import Image
 
 import ball.render as br
@@ -272,10 +273,7 @@ import importlib.util, json, pathlib, sys, warnings
 import numpy as np
 root = pathlib.Path(sys.argv[1]).resolve()
 sys.path.insert(0, str(root))
-sys.meta_path[:] = [f for f in sys.meta_path
-                    if not getattr(f, "__module__", "").startswith("__editable__")]
-assert importlib.util.find_spec("ball") is None and importlib.util.find_spec("pset4") is None
-from p4 import Q4_solution
+""" + ARCHIVE_ONLY + """from p4 import Q4_solution
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
     try:
