@@ -381,17 +381,18 @@ def detector_metrics(model, test_set: BallImageDataset, train_set: BallImageData
     out, located = {}, {}
     for name, data in (("train", train_set), ("test", test_set)):
         truth = data.positions.numpy().astype(float)
-        predicted, visibility = locate(model, data.images)
-        in_view, visible = label_masks(data.images, truth, camera)
-        located[name] = predicted, truth, in_view
+        blobs = blob_measurements(data.images)
+        predicted, visibility = locate(model, data.images, blobs=blobs)
+        in_view, visible = label_masks(data.images, truth, camera, blobs)
+        located[name] = predicted, truth, in_view, blobs
         out.update(mse_breakdown(name, predicted, truth, data.images, camera, guess))
         out[f"{name}_visibility_accuracy"] = float(np.mean((visibility > VISIBLE_THRESHOLD)
                                                            == visible))
-    test_pred, truth_test, in_view = located["test"]
+    test_pred, truth_test, in_view, test_blobs = located["test"]
     error = test_pred - truth_test
     R = residual_covariance(test_pred[in_view], truth_test[in_view])
     gate = calibrate_gate(test_pred[in_view], truth_test[in_view], R)
-    baseline = classical_estimate(blob_measurements(test_set.images), camera)
+    baseline = classical_estimate(test_blobs, camera)
     baseline_error = (baseline - truth_test)[in_view]
     return {
         **out,

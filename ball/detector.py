@@ -500,14 +500,16 @@ def detection_mse(model: nn.Module, images: torch.Tensor, positions, in_view=Non
     return predictions, float(np.mean(error**2)) if len(error) else float("nan")
 
 
-def label_masks(images: torch.Tensor, positions, camera: dict) -> tuple[np.ndarray, np.ndarray]:
+def label_masks(images: torch.Tensor, positions, camera: dict,
+                blobs: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Training targets (in view (N,), visible (N,)) of uint8 images (N, 3, h, w) with labels.
 
     In view: ``view_status``'s wholly-in-view disc and a complete blob in the image.
-    Visible: the disc overlaps the image and the image has a blob core.
+    Visible: the disc overlaps the image and the image has a blob core. ``blobs``: the
+    images' ``blob_measurements`` when already made.
     """
     inside, overlap = view_status(camera, np.asarray(positions, dtype=float))
-    blobs = blob_measurements(images)
+    blobs = blob_measurements(images) if blobs is None else blobs
     return inside & blobs["complete"], overlap & blobs["found"]
 
 
@@ -533,7 +535,7 @@ def _channels_last(images) -> np.ndarray:
     return np.ascontiguousarray(array.transpose(0, 2, 3, 1))
 
 
-def fit_locator(images, positions, camera: dict) -> dict:
+def fit_locator(images, positions, camera: dict, blobs: dict | None = None) -> dict:
     """What ``locate`` needs beyond the CNN, fitted on training images (N, 3, h, w) uint8
     with their label positions (N, 3) m and the fitted ``camera``.
 
@@ -546,7 +548,7 @@ def fit_locator(images, positions, camera: dict) -> dict:
     mean when the training set holds no white image).
     """
     p = check_shape("positions", positions, (len(images), 3))
-    blobs = blob_measurements(images)
+    blobs = blob_measurements(images) if blobs is None else blobs
     images = _channels_last(images)
     pinhole = PinholeCamera.from_mapping(camera)
     lower, upper = silhouette.label_bounds(p, pad=LABEL_BOX_PAD)
@@ -580,17 +582,18 @@ def checked_locator(locator) -> dict:
     return out
 
 
-def image_routes(images) -> np.ndarray:
+def image_routes(images, blobs: dict | None = None) -> np.ndarray:
     """Which estimate ``locate`` gives each uint8 image (N, 3, h, w): (N,) str, "cnn" (the
     blob is complete: the CNN sees the whole ball), "silhouette" (the blob touches the
     border, or only a sliver too faint for a blob core holds ink: the ball is partly in
-    view) or "guess" (a pure white image: nothing to see)."""
-    complete = blob_measurements(images)["complete"]
+    view) or "guess" (a pure white image: nothing to see). ``blobs``: the images'
+    ``blob_measurements`` when already made."""
+    complete = (blob_measurements(images) if blobs is None else blobs)["complete"]
     return np.where(complete, "cnn", np.where(pure_white(images), "guess", "silhouette"))
 
 
 def locate(model: BallNet, images, batch_size: int = 128, device=None,
-           progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
+           progress: bool = True, blobs: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The detector on every image: (positions (N, 3) float32 m, visibility (N,) float32).
 
     uint8 images (N, 3, h, w). A ball seen whole (``image_routes`` "cnn") is the CNN's
@@ -599,12 +602,13 @@ def locate(model: BallNet, images, batch_size: int = 128, device=None,
     lie outside the frame); an image without a ball ("guess") gets the training set's
     mean white-image position, the MSE-optimal guess. The visibility is the CNN's head
     on every image (a filter makes a frame without a visible ball a missing measurement).
+    ``blobs``: the images' ``blob_measurements`` when already made.
     """
     if model.locator is None:
         raise ValueError("model: expected a detector with a fitted locator (fit_locator), "
                          "got none")
     positions, visible = detect(model, images, batch_size, device)
-    routes = image_routes(images)
+    routes = image_routes(images, blobs)
     cut = np.flatnonzero(routes == "silhouette")
     if len(cut):
         small = _channels_last(images[cut])
@@ -699,8 +703,8 @@ def train_detector(train_set: BallImageDataset, test_set: BallImageDataset | Non
         images, positions = images[:config.train_limit], positions[:config.train_limit]
     blobs = blob_measurements(images)
     camera = fit_label_camera(blobs, positions.numpy().astype(float))
-    locator = fit_locator(images, positions.numpy().astype(float), camera)
-    in_view, visible = label_masks(images, positions.numpy(), camera)
+    locator = fit_locator(images, positions.numpy().astype(float), camera, blobs)
+    in_view, visible = label_masks(images, positions.numpy(), camera, blobs)
     in_view_t, visible_t = torch.from_numpy(in_view), torch.from_numpy(visible).float()
     test_in_view = None
     if test_set is not None:
