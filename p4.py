@@ -963,7 +963,7 @@ def partly_visible_errors(ax, model) -> dict:
         truth = data.positions.numpy().astype(float)
         parts = view_parts(data.images, truth, model.camera)
         partly = parts["partly_in_view"]
-        predicted, _ = locate(model, data.images[torch_index(partly)])
+        predicted, _ = locate(model, data.images[np.flatnonzero(partly)])
         squared = np.mean((predicted - truth[partly]) ** 2, axis=1)
         plot_partly_visible(ax, parts["fraction"][partly], squared,
                             f"{name}: {int(partly.sum())} balls, MSE {np.mean(squared):.2g} m²",
@@ -974,13 +974,6 @@ def partly_visible_errors(ax, model) -> dict:
     ax.set_title("Q4A balls cut by the image border: error of the silhouette fit", fontsize=10)
     ax.legend(fontsize="small")
     return out
-
-
-def torch_index(mask):
-    """A numpy bool mask (N,) as a torch tensor, to index image tensors with."""
-    import torch
-
-    return torch.from_numpy(np.asarray(mask, dtype=bool))
 
 
 def y_direction(camera: dict) -> str:
