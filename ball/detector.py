@@ -54,18 +54,17 @@ from ball.render import DETECTOR_SIZE, dataset_layout, downsample, read_checked,
 from common.camera import HEIGHT, WIDTH, PinholeCamera, fit_pinhole, robust_line
 from common.checks import check_shape
 from common.progress import progress_bar
+from pset4.atomic import atomic_path
 from pset4.device import choose_device, free_cpu_threads
 from pset4.errors import BadInputError, MissingInputError
-from pset4.io import atomic_path, load_array
 from pset4.paths import DATA_DIR
+from pset4.reads import load_array
 
 #: Printed when data is missing.
 MAKE_DATA = "run `pset4 data` to render it"
 #: Version of the checkpoint's contents; older checkpoints (no fitted camera, no
 #: ``locator`` for the balls the CNN does not see whole) are refused.
 CHECKPOINT_FORMAT = 3
-#: A detection counts as "ball visible" when the head's probability exceeds this.
-VISIBLE_THRESHOLD = 0.5
 
 
 # ----------------------------------------------------------------------------- data
@@ -123,7 +122,7 @@ class BallImageDataset(torch.utils.data.Dataset):
                     progress: bool = True) -> BallImageDataset:
         """The data set ``name`` ("train", "test", "B", "D") of ``data_dir`` (first ``limit``).
 
-        The positions file is checked (shape (N, 3), finite: ``pset4.io.load_array``).
+        The positions file is checked (shape (N, 3), finite: ``pset4.reads.load_array``).
         Raises ``MissingInputError`` naming ``pset4 data`` when its files are missing.
         """
         layout = dataset_layout(data_dir)

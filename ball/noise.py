@@ -17,8 +17,8 @@ import numpy as np
 from common import noise_file
 from common.checks import check_shape
 from common.consistency import normalized_squared
+from pset4.atomic import atomic_path
 from pset4.errors import BadInputError
-from pset4.io import atomic_path
 
 
 def residual_covariance(predictions, truth) -> np.ndarray:

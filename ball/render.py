@@ -87,9 +87,10 @@ from common.camera import CAMERA, HEIGHT, WIDTH, project, sphere_extent
 from common.camera import silhouette_ellipse as sphere_ellipse
 from common.checks import check_shape
 from common.progress import progress_bar
+from pset4.atomic import atomic_path, save_npy
 from pset4.errors import BadInputError, MissingInputError
-from pset4.io import PNG_SIGNATURE, atomic_path, load_array, save_npy
 from pset4.paths import DATA_DIR
+from pset4.reads import PNG_SIGNATURE, load_array
 
 #: Radius of the ball (m).
 BALL_RADIUS = 0.2

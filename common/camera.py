@@ -19,6 +19,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from common.checks import check_shape
+
 #: Intrinsics: focal length f = 500 px, principal point (320, 240); images are 640 x 480.
 K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
 FOCAL = K[0, 0]
@@ -189,3 +191,22 @@ def fit_pinhole(pixels, points, rounds: int = 0) -> tuple[PinholeCamera, np.ndar
     (fy, cy), in_v = robust_line(p[:, 1] / p[:, 2], uv[:, 1], rounds=rounds)
     return (PinholeCamera(fx=float(fx), fy=float(fy), cx=float(cx), cy=float(cy)),
             np.stack([in_u, in_v], axis=-1))
+
+
+#: (u_L, v_L, d_L) -> right-image pixel (u_R, v_R) = (u_L - d_L, v_L).
+RIGHT_IMAGE_MAP = np.array([[1.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def to_right_image(mean, cov=None):
+    """Map stereo measurement means (..., 3) and covariances (..., 3, 3) to the right image.
+
+    z_R = (u_R, v_R) = (u_L - d_L, v_L) = M z with M = ``RIGHT_IMAGE_MAP`` (2, 3); the
+    covariance maps as M S Mᵀ (exact: the map is linear). Returns ``mean_R (..., 2)`` and,
+    when ``cov`` is given, ``(mean_R, cov_R (..., 2, 2))``.
+    """
+    mean = check_shape("mean", mean, (3,), allow_batch=True)
+    mean_right = mean @ RIGHT_IMAGE_MAP.T
+    if cov is None:
+        return mean_right
+    cov = check_shape("cov", cov, (3, 3), allow_batch=True)
+    return mean_right, RIGHT_IMAGE_MAP @ cov @ RIGHT_IMAGE_MAP.T

@@ -133,3 +133,26 @@ def check_finite_result(name: str, values: np.ndarray, points: np.ndarray) -> np
         raise ValueError(f"{name}: expected a point far enough in front of the camera for a "
                          f"finite result, got depth z = {depth:.4g}, which overflows")
     return values
+
+
+def position_function(x, function) -> np.ndarray:
+    """``function(p)`` of the positions p = x[..., :3] of states x (6,) or (..., 6), checked.
+
+    The states must be finite and in front of the camera (z > 0), and the result finite
+    (``check_finite_result``): ``ValueError`` naming ``x`` otherwise. The measurement
+    function h(x) of problems 2 and 3.
+    """
+    x = check_shape("x", x, (6,), allow_batch=True)
+    check_in_front("x", x)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # refused below
+        values = function(x[..., :3])
+    return check_finite_result("x", values, x)
+
+
+def position_jacobian(x, jacobian) -> np.ndarray:
+    """dh/dx (..., m, 6) of h(x) = f(x[..., :3]) from ``jacobian`` = df/dp (..., m, 3),
+    checked as :func:`position_function`; the velocity columns are 0."""
+    J = position_function(x, jacobian)
+    H = np.zeros(J.shape[:-1] + (6,))
+    H[..., :3] = J
+    return H

@@ -24,7 +24,7 @@ from p1.train_depth import (
     summary_path,
 )
 from p1.train_depth import train as train_network
-from pset4.io import atomic_path
+from pset4.atomic import atomic_path
 
 STUDY_PATH = Path(__file__).with_name("depth_seed_study.json")
 

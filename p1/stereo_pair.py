@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from common.checks import check_shape
-from pset4.io import atomic_path, keep_existing
+from pset4.atomic import atomic_path, keep_existing
 
 #: Where ``pset4 data`` writes the pair.
 DATA_PATH = Path(__file__).resolve().parent / "data.npz"

@@ -1,4 +1,5 @@
-"""Training the small Monodepth network on synthetic stereo pairs (``pset4 train-depth``).
+"""Training the small Monodepth network on synthetic stereo pairs (``pset4 train-depth``,
+the ``train`` of the stage ``p1_depth``).
 
 The network sees the left image only and predicts both disparities; the loss is the
 problem-1 Monodepth loss (:func:`p1.losses.monodepth_loss`: appearance, left-right
@@ -36,15 +37,13 @@ from p1.depth_net import DEFAULT_CHANNELS, DepthNet, count_parameters, upsample
 from p1.losses import ALPHA, APPEARANCE_WEIGHT, LR_WEIGHT, SMOOTHNESS_WEIGHT, monodepth_loss
 from p1.problems import StereoRandomFlip
 from p1.synthetic import TEST_SEED, TRAIN_SEED, StereoRig, make_dataset
+from pset4 import paths
+from pset4.atomic import atomic_path, keep_existing
 from pset4.device import choose_device, free_cpu_threads
-from pset4.io import atomic_path, keep_existing
-from pset4.paths import OUTPUT_DIR
 
 #: The shipped checkpoints (committed) and their evaluation summaries.
 SHIPPED_CHECKPOINT = Path(__file__).with_name("depth_checkpoint.pt")
 ABLATION_CHECKPOINT = Path(__file__).with_name("depth_checkpoint_no_lr.pt")
-#: Where fast runs and backups go (never p1/).
-FAST_DIR = OUTPUT_DIR / "depth"
 #: Held-out pairs evaluated at the end of training and at figure time (``depth_pipeline``).
 HELD_OUT_PAIRS = 64
 
@@ -74,8 +73,18 @@ class DepthTrainConfig:
 DEFAULT = DepthTrainConfig()
 FAST = replace(DEFAULT, steps=50, train_pairs=48)
 CONFIGS = {False: DEFAULT, True: FAST}
-CHECKPOINTS = {False: (SHIPPED_CHECKPOINT, ABLATION_CHECKPOINT),
-               True: (FAST_DIR / "fast_checkpoint.pt", FAST_DIR / "fast_checkpoint_no_lr.pt")}
+
+
+def fast_dir() -> Path:
+    """Where fast runs and backups go (never p1/): outputs/depth/."""
+    return paths.output_dir() / "depth"
+
+
+def checkpoints(fast: bool) -> tuple[Path, Path]:
+    """(the plain run's checkpoint, the run's without left-right consistency) by ``fast``."""
+    if fast:
+        return fast_dir() / "fast_checkpoint.pt", fast_dir() / "fast_checkpoint_no_lr.pt"
+    return SHIPPED_CHECKPOINT, ABLATION_CHECKPOINT
 
 
 def summary_path(checkpoint: Path) -> Path:
@@ -178,7 +187,8 @@ def save_depth_checkpoint(path: Path, model: DepthNet, config: DepthTrainConfig,
 
 def checkpoint_command(path: Path) -> str:
     """The command that remakes the checkpoint ``path`` (``--force``: it exists)."""
-    for fast, (plain, ablation) in CHECKPOINTS.items():
+    for fast in (False, True):
+        plain, ablation = checkpoints(fast)
         option = " --fast" if fast else ""
         if Path(path) == plain:
             return f"pset4 train-depth{option} --force"
@@ -310,7 +320,8 @@ def evaluation_summary(model, rig: StereoRig, pairs: int = HELD_OUT_PAIRS) -> di
     return result | {"held_out_pairs": pairs}
 
 
-def run(checkpoint: Path, config: DepthTrainConfig, force: bool, label: str) -> dict | None:
+def train_and_save(checkpoint: Path, config: DepthTrainConfig, force: bool,
+                   label: str) -> dict | None:
     """Train ``config`` and write ``checkpoint`` + its JSON summary, keeping existing files.
 
     Returns the summary, or None when an existing checkpoint was kept (no ``force``).
@@ -319,8 +330,8 @@ def run(checkpoint: Path, config: DepthTrainConfig, force: bool, label: str) -> 
     if keep_existing(checkpoint, force):
         return None
     if checkpoint.exists():
-        FAST_DIR.mkdir(parents=True, exist_ok=True)
-        backup = FAST_DIR / f"{checkpoint.stem}.previous.pt"
+        fast_dir().mkdir(parents=True, exist_ok=True)
+        backup = fast_dir() / f"{checkpoint.stem}.previous.pt"
         shutil.copy2(checkpoint, backup)
         print(f"  the previous {checkpoint.name} is saved as {backup}", flush=True)
     print(f"  training {label}: {config.steps} steps of {config.batch_size} pairs "
@@ -341,34 +352,6 @@ def run(checkpoint: Path, config: DepthTrainConfig, force: bool, label: str) -> 
     print(f"  {label}: {info['train_seconds']:.0f} s of training, held-out abs rel "
           f"{plain['abs_rel']:.3f}, a1 {plain['a1']:.3f}; wrote {checkpoint}", flush=True)
     return summary
-
-
-def command_checkpoint(fast: bool, ablation: bool = False) -> Path:
-    """The checkpoint that ``pset4 train-depth`` (``ablation``: ``-ablation``) writes."""
-    return CHECKPOINTS[fast][int(ablation)]
-
-
-def written_folders(checkpoint: Path, force: bool) -> list[Path]:
-    """The folders that :func:`run` of ``checkpoint`` writes in: none when it keeps an
-    existing checkpoint (no ``force``), else the checkpoint's own folder, and
-    :data:`FAST_DIR` too when it backs an existing one up there."""
-    checkpoint = Path(checkpoint)
-    if checkpoint.exists() and not force:
-        return []
-    return [checkpoint.parent] + ([FAST_DIR] if checkpoint.exists() else [])
-
-
-def train_depth_command(args) -> None:
-    """``pset4 train-depth``: the default run into p1/ (fast: outputs/depth/), see the module."""
-    run(command_checkpoint(args.fast), CONFIGS[args.fast], args.force,
-        "the fast run" if args.fast else "the default run")
-
-
-def train_ablation_command(args) -> None:
-    """``pset4 train-depth-ablation``: the same run without the left-right consistency term."""
-    run(command_checkpoint(args.fast, ablation=True), replace(CONFIGS[args.fast], lr_weight=0.0),
-        args.force,
-        f"the {'fast ' if args.fast else ''}run without left-right consistency")
 
 
 def history_arrays(summary: dict) -> dict:

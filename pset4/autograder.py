@@ -6,9 +6,10 @@ import ast
 import zipfile
 from pathlib import Path
 
+from pset4 import paths
+from pset4.atomic import atomic_path
 from pset4.errors import BadInputError, MissingInputError
-from pset4.io import atomic_path
-from pset4.paths import CODE_ROOT, OUTPUT_DIR
+from pset4.paths import CODE_ROOT
 
 #: The modules the problems are graded through. ``plot_helper`` is what the starter's
 #: scripts import the plot helpers from; of ``p1/`` the course grades ``problems.py`` alone.
@@ -93,11 +94,13 @@ def autograder_files(root: Path = CODE_ROOT) -> list[str]:
     return list(MODULES) + sorted(n for n in names if n not in MODULES)
 
 
-def build_zip(path: Path = OUTPUT_DIR / "autograder.zip", root: Path = CODE_ROOT) -> Path:
+def build_zip(path: Path | None = None, root: Path = CODE_ROOT) -> Path:
     """Write the autograder archive atomically (replacing an earlier one) and return its path.
 
-    Its files are :func:`autograder_files`, read once each, checked before anything is written.
+    ``path`` defaults to outputs/autograder.zip. Its files are :func:`autograder_files`,
+    read once each, checked before anything is written.
     """
+    path = paths.output_dir() / "autograder.zip" if path is None else path
     names = autograder_files(root)
     with atomic_path(path, force=True) as tmp:
         with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as archive:

@@ -1,40 +1,42 @@
 """The ``pset4`` command: one entry point for data, training, figures, benchmarks and the report.
 
-Each problem is a *stage* module that may define any of
-``generate_data(force: bool, fast: bool) -> None`` (``pset4 data``),
-``train(force: bool, fast: bool) -> dict`` (``pset4 train``; returns metrics) and
-``make_figures(fast: bool) -> dict`` (``pset4 figures``; returns metrics).
-A stage may also define ``missing_inputs(fast) -> [(path, command)]`` and
-``validate_inputs(fast: bool = False) -> None``, which reads and checks every input of its
-``make_figures`` and raises a :class:`pset4.errors.UserError` kind: ``pset4 figures`` runs
-every stage's checks, and reports every problem together, before it writes anything
-(``validate_training_inputs(fast)``, the same for ``train``, runs before ``pset4 train``).
-Metrics go to ``outputs/metrics.json`` under the stage's name. Benchmarks are
-modules of ``benchmarks/`` with ``run(fast: bool) -> (table: str, numbers: dict)``.
+The problems' work is done by the stages (:mod:`stages`, one registry): ``pset4 data``
+runs each selected stage's ``generate_data``, ``pset4 train`` its ``train``, ``pset4
+figures`` its ``make_figures``; a stage's own commands (``pset4 train-depth``) come from
+its ``commands``. Before a step writes anything, the command checks every selected
+stage's inputs (``missing_inputs``, ``validate_inputs``, ``validate_training_inputs``)
+and the folders it writes (``writes``), and reports every problem together. Metrics go
+to ``outputs/metrics.json`` under the stage's name. Benchmarks are modules of
+``benchmarks/`` with ``run(fast: bool) -> (table: str, numbers: dict)``.
 
 Every command first checks the environment (``PSET4_ROOT``, ``PSET4_FAST``,
-``PSET4_THREADS``), removes the temporaries that killed runs left in data/ and outputs/
-(never those of a run still going), and checks that the folders it writes are writable and
-that ``outputs/metrics.json`` is readable. A user's mistake is printed as one line naming
+``PSET4_THREADS``), removes the temporaries that killed runs left in the folders the
+stages write (never those of a run still going), and checks that
+``outputs/metrics.json`` is readable. A user's mistake is printed as one line naming
 the file and the command that fixes it, exit status 2; a bug keeps its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import sys
 import time
 from pathlib import Path
 
-#: Stage name -> module, in the handout's order.
-STAGES = {
-    "p1": "p1.pipeline",
-    "p1_depth": "p1.depth_pipeline",
-    "p2": "p2",
-    "p3": "p3",
-    "p4": "p4",
-}
+import matplotlib
+
+import stages
+from common.noise_file import NoiseFileError
+from pset4 import paths
+from pset4.atomic import check_writable, sweep_stale_temporaries
+from pset4.autograder import build_zip
+from pset4.errors import MissingInputError, UserError, UserErrors, raise_all
+from pset4.metrics import load_metrics, update_metrics
+from pset4.paths import check_environment, fast_mode
+from pset4.report import build_report
+
 #: Benchmark modules run by ``pset4 bench``.
 BENCHMARKS = [
     "benchmarks.bench_sampler",
@@ -43,45 +45,27 @@ BENCHMARKS = [
 ]
 
 
-def _stage_functions(function: str, only=None):
-    """(stage name, ``module.function``) of each stage (or of those in ``only``) that has it."""
-    for name, module_name in STAGES.items():
-        if only and name not in only:
-            continue
-        module = importlib.import_module(module_name)
-        if hasattr(module, function):
-            yield name, getattr(module, function)
+def _stage_steps(step: str, only=None):
+    """(stage name, the stage's ``step`` function) of each selected stage that has one."""
+    for stage in stages.selected(only):
+        function = getattr(stage, step)
+        if function is not None:
+            yield stage.name, function
 
 
-def _say(message: str) -> None:
+def say(message: str) -> None:
     print(f"[pset4] {message}", flush=True)
 
 
-def _paths():
-    """:mod:`pset4.paths`, read at call time (tests point its folders elsewhere)."""
-    from pset4 import paths
-
-    return paths
-
-
-def _p1_folder():
-    """Where ``pset4 data`` writes ``p1/data.npz`` (and train-depth the checkpoints)."""
-    return _paths().CODE_ROOT / "p1"
-
-
-def _p1_writes(args) -> list:
-    """[the p1 folder] when ``pset4 data`` would write ``p1/data.npz`` there (missing, or
-    ``--force``), else []: a read-only installation with the pair in place is fine."""
-    if not _selected("p1", args):
-        return []
-    needed = args.force or not (_p1_folder() / "data.npz").exists()
-    return [_p1_folder()] if needed else []
+def _writes(step: str, args) -> list[Path]:
+    """The folders that ``step`` ("data", "train", "figures") of the selected stages writes
+    in (each stage's ``writes``)."""
+    return [folder for stage in stages.selected(args.only)
+            for folder in stage.writes(step, args.force, args.fast)]
 
 
 def _raise_all(command: str, problems: list) -> None:
     """Raise the one problem, or a ``UserErrors`` of all of them; nothing if none."""
-    from pset4.errors import raise_all
-
     unique = list({str(p): p for p in problems}.values())
     raise_all(f"{command} cannot start, {len(unique)} problems", unique)
 
@@ -90,9 +74,6 @@ def preflight_problems(writes=(), metrics: bool = True) -> list:
     """The user errors that stop a command before it writes: each folder of ``writes`` that
     cannot be written (tried, see ``check_writable``; a folder inside one already reported is
     not tried), and an unreadable metrics.json."""
-    from pset4.errors import UserError
-    from pset4.io import check_writable, load_metrics
-
     problems, blocked = [], []
     for folder in dict.fromkeys(writes):
         if any(Path(folder).is_relative_to(b) for b in blocked):
@@ -113,20 +94,18 @@ def preflight_problems(writes=(), metrics: bool = True) -> list:
 def missing_problem(command: str, fast: bool, only=None):
     """One ``MissingInputError`` naming every missing input by the command that makes it
     (from each stage's ``missing_inputs``), or None when nothing is missing."""
-    from pset4.errors import MissingInputError
-
     missing: dict[str, list] = {}
-    for _, check in _stage_functions("missing_inputs", only):
+    for _, check in _stage_steps("missing_inputs", only):
         for path, making in check(fast):
             missing.setdefault(making, []).append(path)
     if not missing:
         return None
-    data_dir = _paths().DATA_DIR
+    data_dir = paths.data_dir()
     needs = []
-    for making, paths in missing.items():
+    for making, files in missing.items():
         # One group per place: data/ first, then each other folder (p1/ of the code).
         groups: dict = {}
-        for path in sorted(paths, key=lambda p: not Path(p).is_relative_to(data_dir)):
+        for path in sorted(files, key=lambda p: not Path(p).is_relative_to(data_dir)):
             folder = data_dir if Path(path).is_relative_to(data_dir) else Path(path).parent
             groups.setdefault(folder, []).append(Path(path).relative_to(folder))
         places = [f"{', '.join(map(str, names))} (in {folder})"
@@ -141,12 +120,10 @@ def validation_problems(fast: bool, only=None, function: str = "validate_inputs"
     ``function`` names another check of the same form: ``pset4 train`` runs each stage's
     ``validate_training_inputs(fast)``, where a stage defines one.
     """
-    from pset4.errors import UserError, UserErrors
-
     problems = []
-    for _, validate in _stage_functions(function, only):
+    for _, validate in _stage_steps(function, only):
         try:
-            validate(fast=fast)
+            validate(fast)
         except UserErrors as errors:
             problems.extend(errors.errors)
         except UserError as error:
@@ -161,8 +138,6 @@ MAKING_STEPS = ("data", "train")
 def _mended_on_the_way(error, force: bool) -> bool:
     """Whether a step of this run fixes ``error``: its command is ``pset4 data`` or ``pset4
     train`` (steps of the run), and the file is missing (made) or ``force`` remakes it."""
-    from pset4.errors import MissingInputError
-
     words = (getattr(error, "command", None) or "").split()
     step_fixes_it = len(words) > 1 and words[0] == "pset4" and words[1] in MAKING_STEPS
     return step_fixes_it and (force or isinstance(error, MissingInputError))
@@ -180,31 +155,21 @@ def early_input_problems(args) -> list:
 
 
 def cmd_data(args) -> None:
-    paths = _paths()
-    _raise_all("pset4 data", preflight_problems([paths.DATA_DIR, *_p1_writes(args)],
-                                                metrics=False))
-    for name, generate in _stage_functions("generate_data", args.only):
-        _say(f"data: {name}")
-        generate(force=args.force, fast=args.fast)
-
-
-def _selected(stage: str, args) -> bool:
-    """Whether ``stage`` runs in this command (it is a stage and ``--only`` allows it)."""
-    return stage in STAGES and (not args.only or stage in args.only)
+    _raise_all("pset4 data", preflight_problems(_writes("data", args), metrics=False))
+    for name, generate in _stage_steps("generate_data", args.only):
+        say(f"data: {name}")
+        generate(args.force, args.fast)
 
 
 def cmd_train(args) -> None:
-    from pset4.io import update_metrics
-
-    paths = _paths()
     # Check before training (minutes) that its checkpoints, predictions and metrics can be
-    # saved, and the training inputs of each stage that can check them.
-    problems = preflight_problems([paths.DATA_DIR, paths.OUTPUT_DIR])
+    # saved, and the training inputs of each stage.
+    problems = preflight_problems([*_writes("train", args), paths.output_dir()])
     problems += validation_problems(args.fast, args.only, "validate_training_inputs")
     _raise_all("pset4 train", problems)
-    for name, train in _stage_functions("train", args.only):
-        _say(f"train: {name}")
-        update_metrics(name, train(force=args.force, fast=args.fast))
+    for name, train in _stage_steps("train", args.only):
+        say(f"train: {name}")
+        update_metrics(name, train(args.force, args.fast))
 
 
 def configuration(fast: bool) -> str:
@@ -214,66 +179,53 @@ def configuration(fast: bool) -> str:
 
 
 def cmd_figures(args) -> None:
-    from pset4.io import update_metrics
-
-    paths = _paths()
     # Read and check every stage's inputs first: a problem stops before anything is written.
-    problems = preflight_problems([paths.OUTPUT_DIR, paths.FIGURE_DIR])
+    problems = preflight_problems([paths.output_dir(), *_writes("figures", args)])
     missing = missing_problem("pset4 figures", args.fast, args.only)
     if missing is not None:
         problems.append(missing)
     else:
         problems += validation_problems(args.fast, args.only)
     _raise_all("pset4 figures", problems)
-    for name, make in _stage_functions("make_figures", args.only):
-        _say(f"figures and metrics: {name}")
-        update_metrics(name, make(fast=args.fast) | {"configuration": configuration(args.fast)})
-    _say(f"figures in {paths.FIGURE_DIR}, metrics in {paths.METRICS_PATH}")
+    for name, make in _stage_steps("make_figures", args.only):
+        say(f"figures and metrics: {name}")
+        update_metrics(name, make(args.fast) | {"configuration": configuration(args.fast)})
+    say(f"figures in {paths.figure_dir()}, metrics in {paths.metrics_path()}")
 
 
 def cmd_bench(args) -> None:
-    from pset4.io import update_metrics
-
-    _raise_all("pset4 bench", preflight_problems([_paths().OUTPUT_DIR]))
+    _raise_all("pset4 bench", preflight_problems([paths.output_dir()]))
     for module_name in BENCHMARKS:
-        _say(f"benchmark: {module_name}")
+        say(f"benchmark: {module_name}")
         table, numbers = importlib.import_module(module_name).run(fast=args.fast)
         print(table, flush=True)
         update_metrics("bench", {module_name.rsplit(".", 1)[-1]: numbers})
 
 
 def cmd_zip(args) -> None:
-    from pset4.autograder import build_zip
-
-    _raise_all("pset4 zip", preflight_problems([_paths().OUTPUT_DIR], metrics=False))
-    _say(f"autograder archive: {build_zip()}")
+    _raise_all("pset4 zip", preflight_problems([paths.output_dir()], metrics=False))
+    say(f"autograder archive: {build_zip()}")
 
 
 def cmd_report(args) -> None:
-    from pset4.report import build_report
-
-    _raise_all("pset4 report", preflight_problems([_paths().OUTPUT_DIR]))
-    _say(f"report: {build_report()}")
+    _raise_all("pset4 report", preflight_problems([paths.output_dir()]))
+    say(f"report: {build_report()}")
 
 
-#: Extra commands (name -> (function, help)); the report and the zip register here.
-EXTRA_COMMANDS: dict = {
-    "report": (cmd_report, "build outputs/pset4_report.pdf with every figure and written answer"),
-    "zip": (cmd_zip, "write outputs/autograder.zip with the code for the course's autograder"),
-    "train-depth": (lambda args: _train_depth("train_depth_command", args), "train the problem-1 disparity network on synthetic stereo (keeps p1/depth_checkpoint.pt unless --force; --fast writes outputs/depth/)"),  # noqa: E501
-    "train-depth-ablation": (lambda args: _train_depth("train_ablation_command", args), "the same without the left-right consistency term (p1/depth_checkpoint_no_lr.pt)"),  # noqa: E501
-}
+def stage_commands() -> dict:
+    """The commands of the stages' own (name -> (function, help), ``stages.COMMANDS``): each
+    checks the folders it writes, then runs the stage's ``Command``."""
+    def runner(name: str, stage_name: str):
+        def run(args):
+            command = stages.stage(stage_name).commands[name]
+            _raise_all(f"pset4 {name}", preflight_problems(
+                command.writes(args.force, args.fast), metrics=False))
+            command.run(args.force, args.fast)
+        return run
 
+    return {name: (runner(name, stage_name), help_text)
+            for name, (stage_name, help_text) in stages.COMMANDS.items()}
 
-def _train_depth(function: str, args) -> None:
-    """Run ``p1.train_depth.<function>(args)`` once the folders it writes in (exactly those:
-    ``--fast`` writes only under outputs/depth/, so a read-only p1/ is fine) are known to be
-    writable."""
-    train_depth = importlib.import_module("p1.train_depth")
-    checkpoint = train_depth.command_checkpoint(args.fast, function == "train_ablation_command")
-    _raise_all("pset4 train-depth", preflight_problems(
-        train_depth.written_folders(checkpoint, args.force), metrics=False))
-    getattr(train_depth, function)(args)
 
 #: The steps of ``pset4 all``, in order.
 ALL_STEPS = ["data", "train", "figures", "bench", "report", "zip"]
@@ -287,7 +239,10 @@ def commands() -> dict:
         "train": (cmd_train, "train the learned models and write their predictions"),
         "figures": (cmd_figures, "run the filters, draw every figure, write outputs/metrics.json"),
         "bench": (cmd_bench, "run the benchmarks and print their tables"),
-        **EXTRA_COMMANDS,
+        "report": (cmd_report, "build outputs/pset4_report.pdf with every figure and written "
+                               "answer"),
+        "zip": (cmd_zip, "write outputs/autograder.zip with the code for the course's autograder"),
+        **stage_commands(),
         "all": (cmd_all, "every step in order: " + ", ".join(ALL_STEPS)),
     }
 
@@ -309,7 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
         add_run_options(p)
         if name in ("data", "train", "figures"):
             p.add_argument("--only", type=_stage_list, default=None, metavar="STAGE[,STAGE]",
-                           help="only these stages: " + ", ".join(STAGES))
+                           help="only these stages: " + ", ".join(stages.names()))
         p.set_defaults(function=function, only=None)
     return parser
 
@@ -317,70 +272,46 @@ def build_parser() -> argparse.ArgumentParser:
 def _stage_list(text: str) -> list[str]:
     """``--only p2,p3`` -> ["p2", "p3"]; an unknown stage is a usage error."""
     names = [name.strip() for name in text.split(",")]
-    unknown = [repr(name) if not name else name for name in names if name not in STAGES]
+    unknown = [repr(name) if not name else name for name in names
+               if name not in stages.names()]
     if unknown:
         raise argparse.ArgumentTypeError(f"unknown stage {', '.join(unknown) or repr(text)}; "
-                                         f"the stages are {', '.join(STAGES)}")
+                                         f"the stages are {', '.join(stages.names())}")
     return names
 
 
 def cmd_all(args) -> None:
     table = commands()
-    paths = _paths()
     # Every folder that some step writes, checked before the first step writes anything.
-    _raise_all("pset4 all", preflight_problems(
-        [paths.DATA_DIR, *_p1_writes(args), paths.OUTPUT_DIR, paths.FIGURE_DIR])
-        + early_input_problems(args))
+    writes = [*_writes("data", args), *_writes("train", args), paths.output_dir(),
+              *_writes("figures", args)]
+    _raise_all("pset4 all", preflight_problems(writes) + early_input_problems(args))
     begin = time.perf_counter()
     for step in ALL_STEPS:
         start = time.perf_counter()
-        _say(f"== {step} ==")
+        say(f"== {step} ==")
         table[step][0](args)
-        _say(f"{step} done in {time.perf_counter() - start:.1f} s")
-    _say(f"all done in {time.perf_counter() - begin:.0f} s")
+        say(f"{step} done in {time.perf_counter() - start:.1f} s")
+    say(f"all done in {time.perf_counter() - begin:.0f} s")
     print(summary(), flush=True)
 
 
-#: Headline numbers of ``pset4 all``: label -> text from the metrics (skipped if absent).
-HEADLINES = {
-    "1d  L1 of the rebuilt / the unwarped left view":
-        lambda m: f"{m['p1']['l1_rebuilt_left']:.3f} / {m['p1']['l1_unwarped_left']:.3f}",
-    "1e  abs rel of the Monodepth network, plain / post-processed":
-        lambda m: f"{m['p1_depth']['plain']['abs_rel']:.3f} / "
-                  f"{m['p1_depth']['post_processed']['abs_rel']:.3f}",
-    "2f  mono EKF posterior std, x / z (m)":
-        lambda m: f"{m['p2']['monte_carlo']['mean_std']['x']:.3f} / "
-                  f"{m['p2']['monte_carlo']['mean_std']['z']:.3f}",
-    "3e  position RMSE z, mono / stereo EKF (m)":
-        lambda m: f"{m['p3']['mono_rmse']['z']:.3f} / {m['p3']['stereo_rmse']['z']:.3f}",
-    "4a  detector MSE over every image, train / test (m²)":
-        lambda m: f"{m['p4']['train_mse']:.5f} / {m['p4']['test_mse']:.5f}",
-    "4d  filtered RMSE on D, without / with rejection (m)":
-        lambda m: f"{m['p4']['D_no_rejection_filtered_rmse']:.3f} / "
-                  f"{m['p4']['D_with_rejection_filtered_rmse']:.3f}",
-    "4d  rejection precision / recall":
-        lambda m: f"{m['p4']['rejection_precision']:.3f} / {m['p4']['rejection_recall']:.3f}",
-}
-
-
-def summary(stage: str | None = None) -> str:
-    """Where everything this run made is (what exists), and the headline numbers of its
-    metrics (of problem ``stage`` alone when given: "p1" .. "p4")."""
-    from pset4.io import load_metrics
-    from pset4.paths import DATA_DIR, FIGURE_DIR, METRICS_PATH, OUTPUT_DIR
-
-    places = [("report", OUTPUT_DIR / "pset4_report.pdf"),
-              ("autograder", OUTPUT_DIR / "autograder.zip"), ("figures", FIGURE_DIR),
-              ("metrics", METRICS_PATH), ("data", DATA_DIR)]
+def summary(only=None) -> str:
+    """Where everything this run made is (what exists), and the headline numbers of the
+    metrics of every stage (of those named in ``only`` when given: each stage's
+    ``headlines``)."""
+    output = paths.output_dir()
+    places = [("report", output / "pset4_report.pdf"), ("autograder", output / "autograder.zip"),
+              ("figures", paths.figure_dir()), ("metrics", paths.metrics_path()),
+              ("data", paths.data_dir())]
     lines = [f"  {label:11s} {path}" for label, path in places if path.exists()]
     metrics = load_metrics()
-    for label, text in HEADLINES.items():
-        if stage is not None and label[0] != stage[-1]:
-            continue
-        try:
-            lines.append(f"  {label:60s} {text(metrics)}")
-        except KeyError:
-            continue
+    for stage in stages.selected(only):
+        for label, text in stage.headlines.items():
+            try:
+                lines.append(f"  {label:60s} {text(metrics[stage.name])}")
+            except KeyError:
+                continue
     return "\n".join(lines)
 
 
@@ -391,16 +322,16 @@ USER_ERRNOS = {"EACCES", "EPERM", "EROFS", "ENOSPC", "EDQUOT", "ENOTDIR", "EISDI
 def user_error_text(error: BaseException) -> str | None:
     """The one line to print when ``error`` is a user's mistake, or None when it is a bug.
 
-    User errors: every :class:`~pset4.errors.UserError`; a ``FileNotFoundError`` or
-    ``FileExistsError`` raised with only a message (the stages' own "run `...`" errors);
-    an ``OSError`` about a file of the user that cannot be written (permissions, read-only
-    or full file system, a file in the way of a folder). Anything else keeps its traceback.
+    User errors: every :class:`~pset4.errors.UserError` and a bad noise file of problem 4
+    (``common.noise_file.NoiseFileError``, read by the graded ``Q4_solution``); a
+    ``FileNotFoundError`` or ``FileExistsError`` raised with only a message (the stages' own
+    "run `...`" errors); an ``OSError`` about a file of the user that cannot be written
+    (permissions, read-only or full file system, a file in the way of a folder). Anything
+    else keeps its traceback.
     """
-    import errno
 
-    from pset4.errors import UserError
 
-    if isinstance(error, UserError):
+    if isinstance(error, (UserError, NoiseFileError)):
         return str(error)
     if isinstance(error, (FileNotFoundError, FileExistsError)) and error.errno is None:
         return str(error)
@@ -411,15 +342,21 @@ def user_error_text(error: BaseException) -> str | None:
     return None
 
 
-def sweep(folders=None) -> list:
-    """Remove the stale temporaries of killed runs under data/, outputs/ and p1/; say so."""
-    from pset4.io import sweep_stale_temporaries
+def swept_folders() -> list[Path]:
+    """Where killed runs may leave temporaries: outputs/ and every folder a stage writes."""
+    folders = [paths.output_dir()]
+    for stage in stages.selected():
+        for step in ("data", "train", "figures"):
+            folders += [*stage.writes(step, True, False), *stage.writes(step, True, True)]
+    return [folder for folder in dict.fromkeys(folders)
+            if not any(folder.is_relative_to(other) and folder != other for other in folders)]
 
-    paths = _paths()
-    folders = folders or (paths.DATA_DIR, paths.OUTPUT_DIR, _p1_folder())
-    removed = sweep_stale_temporaries(*folders)
+
+def sweep(folders=None) -> list:
+    """Remove the stale temporaries of killed runs (``swept_folders``); say so."""
+    removed = sweep_stale_temporaries(*(folders or swept_folders()))
     if removed:
-        _say(f"removed {len(removed)} temporary file(s) left by killed runs, such as "
+        say(f"removed {len(removed)} temporary file(s) left by killed runs, such as "
              f"{removed[0]}")
     return removed
 
@@ -432,10 +369,7 @@ def run(args) -> int:
     terminal or in a notebook (``common.progress.progress_bar``).
     """
     try:
-        import matplotlib
-
         matplotlib.use("Agg")
-        from pset4.paths import check_environment, fast_mode  # a bad PSET4_ROOT stops here
 
         check_environment()
         args.fast = args.fast or fast_mode()
@@ -445,7 +379,7 @@ def run(args) -> int:
         text = user_error_text(error)
         if text is None:
             raise
-        _say(f"error: {text}")
+        say(f"error: {text}")
         return 2
     return 0
 

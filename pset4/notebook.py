@@ -1,12 +1,14 @@
-"""Small helpers for the notebooks: show saved figures and print metrics readably."""
+"""Small helpers for the notebooks: run a stage's step, show saved figures, print metrics."""
 
 from __future__ import annotations
 
 import json
+from argparse import Namespace
 
+from pset4 import cli, paths
 from pset4.errors import MissingInputError
-from pset4.io import check_png, jsonable, update_metrics
-from pset4.paths import FIGURE_DIR
+from pset4.metrics import jsonable, load_metrics
+from pset4.reads import check_png
 
 
 def show(*names: str) -> None:
@@ -18,7 +20,7 @@ def show(*names: str) -> None:
     from IPython.display import Image, display
 
     for name in names:
-        path = FIGURE_DIR / f"{name}.png"
+        path = paths.figure_dir() / f"{name}.png"
         if not path.exists():
             raise MissingInputError("figure is missing: run the cell that makes the figures",
                                     path=path)
@@ -40,11 +42,11 @@ def print_metrics(metrics: dict, digits: int = 4) -> None:
     print(json.dumps(rounded(jsonable(metrics)), indent=2))
 
 
-def record(section: str, metrics: dict) -> dict:
-    """Store ``metrics`` under ``section`` of outputs/metrics.json (as ``pset4`` does, with the
-    configuration of ``PSET4_FAST``); return them."""
-    from pset4.cli import configuration
-    from pset4.paths import fast_mode
-
-    update_metrics(section, metrics | {"configuration": configuration(fast_mode())})
-    return metrics
+def run_step(step: str, stage: str, fast: bool, force: bool = False) -> dict:
+    """``pset4 <step> --only <stage>`` ("data", "train" or "figures") in the notebook, as the
+    command runs it (its inputs checked first, its metrics stored in outputs/metrics.json);
+    returns the stage's metrics. A user's mistake is raised, with its one-line message."""
+    commands = {"data": cli.cmd_data, "train": cli.cmd_train, "figures": cli.cmd_figures}
+    paths.check_environment()
+    commands[step](Namespace(only=[stage], fast=fast, force=force))
+    return load_metrics().get(stage, {})

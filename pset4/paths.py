@@ -5,6 +5,9 @@ Three environment variables configure a run, and each is checked here (a bad val
 line): ``PSET4_ROOT`` (the folder holding data/ and outputs/; a leading ``~`` is expanded,
 nothing else: a ``$`` is part of the name), ``PSET4_FAST`` (the small configuration) and
 ``PSET4_THREADS`` (torch's CPU threads, read by :func:`pset4.device.free_cpu_threads`).
+
+Every folder is read at call time through :func:`data_dir`, :func:`output_dir`,
+:func:`figure_dir` and :func:`metrics_path`; ``CODE_ROOT`` is where the code is.
 """
 
 from __future__ import annotations
@@ -88,10 +91,46 @@ def check_environment(environ=None) -> None:
     raise_all("bad environment values", problems)
 
 
+def _root_at_import() -> Path | None:
+    """``PSET4_ROOT``'s folder, or None when its value is bad (using a folder then raises)."""
+    try:
+        return work_root(os.environ.get("PSET4_ROOT"))
+    except BadEnvironmentError:
+        return None
+
+
 #: Where data/ and outputs/ live: the repository, unless ``PSET4_ROOT`` names another folder.
-#: A bad ``PSET4_ROOT`` stops the import with a ``BadEnvironmentError`` saying why.
-WORK_ROOT = work_root(os.environ.get("PSET4_ROOT"))
-DATA_DIR = WORK_ROOT / "data"
-OUTPUT_DIR = WORK_ROOT / "outputs"
-FIGURE_DIR = OUTPUT_DIR / "figures"
-METRICS_PATH = OUTPUT_DIR / "metrics.json"
+#: Read them through the functions below, at call time (a test or a notebook may point
+#: them elsewhere after the import). With a bad ``PSET4_ROOT`` they are None and each
+#: function raises the ``BadEnvironmentError`` that says why.
+WORK_ROOT = _root_at_import()
+DATA_DIR = None if WORK_ROOT is None else WORK_ROOT / "data"
+OUTPUT_DIR = None if WORK_ROOT is None else WORK_ROOT / "outputs"
+FIGURE_DIR = None if OUTPUT_DIR is None else OUTPUT_DIR / "figures"
+METRICS_PATH = None if OUTPUT_DIR is None else OUTPUT_DIR / "metrics.json"
+
+
+def _folder(value) -> Path:
+    if value is None:
+        work_root(os.environ.get("PSET4_ROOT"))  # raises the BadEnvironmentError
+    return Path(value)
+
+
+def data_dir() -> Path:
+    """The data folder: data/ of the work root."""
+    return _folder(DATA_DIR)
+
+
+def output_dir() -> Path:
+    """The results folder: outputs/ of the work root."""
+    return _folder(OUTPUT_DIR)
+
+
+def figure_dir() -> Path:
+    """Where the figures go: outputs/figures/."""
+    return _folder(FIGURE_DIR)
+
+
+def metrics_path() -> Path:
+    """The metrics of every stage: outputs/metrics.json."""
+    return _folder(METRICS_PATH)

@@ -7,36 +7,41 @@ root, so the template is compiled from a copy placed in ``outputs/``.
 
 from __future__ import annotations
 
+import re
 import shutil
 from pathlib import Path
 
-from pset4.io import atomic_path, check_png, load_metrics, scratch_path
-from pset4.paths import CODE_ROOT, OUTPUT_DIR
+import stages
+from pset4 import paths
+from pset4.atomic import atomic_path, scratch_path
+from pset4.errors import BadInputError, MissingInputError
+from pset4.metrics import load_metrics
+from pset4.reads import check_png
 
-TEMPLATE = CODE_ROOT / "report" / "pset4_report.typ"
-REPORT_PATH = OUTPUT_DIR / "pset4_report.pdf"
-#: Metric sections the report quotes, and the command that writes each.
-SECTIONS = {"p1": "pset4 figures", "p1_depth": "pset4 figures", "p2": "pset4 figures",
-            "p3": "pset4 figures", "p4": "pset4 train && pset4 figures"}
+#: The template, in the repository.
+TEMPLATE = paths.CODE_ROOT / "report" / "pset4_report.typ"
+
+
+def report_path() -> Path:
+    """Where the report goes: outputs/pset4_report.pdf."""
+    return paths.output_dir() / "pset4_report.pdf"
+
+
+def sections() -> dict[str, str]:
+    """The metric sections the report quotes (every stage's), and the command that writes each."""
+    return {stage.name: "pset4 train && pset4 figures" if stage.train else "pset4 figures"
+            for stage in stages.selected()}
+
+
+def sources() -> dict[str, str]:
+    """The texts the template reads as ``sys.inputs``: every stage's ``report_sources``."""
+    return {name: source() for stage in stages.selected()
+            for name, source in stage.report_sources.items()}
 
 
 def figures_in_template(template: Path = TEMPLATE) -> list[str]:
     """The figure names (without .png) that the template shows."""
-    import re
-
     return sorted(set(re.findall(r'fig\("([^"]+)"', template.read_text())))
-
-
-def outlier_code() -> str:
-    """The source of problem 4's outlier rejection, for the report (4d asks for it)."""
-    import inspect
-    import textwrap
-
-    import p4
-    from common import kalman
-
-    parts = (p4.measurements_for_filter, p4.calibrate_gate, p4.Q4_solution.filter, kalman.update)
-    return "\n\n".join(textwrap.dedent(inspect.getsource(part)).rstrip() for part in parts)
 
 
 def check_inputs(template: Path = TEMPLATE) -> None:
@@ -44,23 +49,20 @@ def check_inputs(template: Path = TEMPLATE) -> None:
 
     Raises ``MissingInputError`` (a ``FileNotFoundError``) naming the command that makes
     whatever is missing, ``BadInputError`` for a corrupt metrics.json (see
-    :func:`pset4.io.load_metrics`) or a figure that is not a complete PNG (a killed writer
+    :func:`pset4.metrics.load_metrics`) or a figure that is not a complete PNG (a killed writer
     of an earlier version), and ``MissingInputError`` for a template that is gone.
     """
-    from pset4 import paths
-    from pset4.errors import BadInputError, MissingInputError
-
     if not Path(template).exists():
         raise MissingInputError("report template is missing (restore it from the repository)",
                                 path=template)
-    metrics = load_metrics(paths.METRICS_PATH)
+    metrics = load_metrics(paths.metrics_path())
     by_command: dict[str, list[str]] = {}
-    for section, command in SECTIONS.items():
+    for section, command in sections().items():
         if section not in metrics:
             by_command.setdefault(command, []).append(section)
     missing = [f"metrics of {', '.join(sections)} (run `{command}`)"
                for command, sections in by_command.items()]
-    figure_dir = paths.FIGURE_DIR
+    figure_dir = paths.figure_dir()
     names = figures_in_template(template)
     figures = [name for name in names if not (figure_dir / f"{name}.png").exists()]
     if len(figures) > 3:
@@ -70,27 +72,29 @@ def check_inputs(template: Path = TEMPLATE) -> None:
         missing += [f"{figure_dir / name}.png (run `pset4 figures`)" for name in figures]
     if missing:
         raise MissingInputError("the report needs: " + "; ".join(missing))
-    made = {section: metrics[section].get("configuration") for section in SECTIONS}
+    made = {section: metrics[section].get("configuration") for section in sections()}
     if len(set(made.values()) - {None}) > 1:
         listing = ", ".join(f"{section} {value}" for section, value in made.items() if value)
         raise BadInputError(f"expected the metrics of one configuration, got a mix ({listing}); "
-                            "rerun every stage in one", path=paths.METRICS_PATH,
+                            "rerun every stage in one", path=paths.metrics_path(),
                             command="pset4 figures [--fast]")
     for name in names:
         check_png(figure_dir / f"{name}.png", command="pset4 figures")
 
 
-def build_report(output: Path = REPORT_PATH, template: Path = TEMPLATE) -> Path:
-    """Compile the report to ``output`` (atomically) and return its path."""
-    import typst
+def build_report(output: Path | None = None, template: Path = TEMPLATE) -> Path:
+    """Compile the report to ``output`` (atomically; default :func:`report_path`) and
+    return its path."""
+    import typst  # the report's own dependency, imported when a report is built
 
+    output = report_path() if output is None else output
     check_inputs(template)
     # The copy is a temporary of this process (removed after; swept if a kill leaves it), so
     # that two reports built at once in one root do not delete each other's source.
-    with scratch_path(OUTPUT_DIR / template.name) as source:
+    with scratch_path(paths.output_dir() / template.name) as source:
         shutil.copyfile(template, source)
         with atomic_path(output, force=True) as tmp:
-            typst.compile(str(source), output=str(tmp), root=str(OUTPUT_DIR),
-                          sys_inputs={"outlier_code": outlier_code()})
+            typst.compile(str(source), output=str(tmp), root=str(paths.output_dir()),
+                          sys_inputs=sources())
     return Path(output)
 

@@ -17,8 +17,8 @@ from PIL import Image
 
 import p2
 import p3
-import p4
 from pset4.autograder import build_zip
+from stages import p2_mono as p2_stage
 
 #: Runs ``sys.argv[1]`` as ``python <file>`` would, without the editable install's finder.
 RUN_AS_STUDENT = """
@@ -54,7 +54,7 @@ def write_data(folder: Path) -> None:
     (data / "Q4B_data").mkdir(parents=True)
     (data / "Q4D_data").mkdir()
     for module, model, stem in ((p2, p2.Q2_solution, "Q2E"), (p3, p3.Q3_solution, "Q3D")):
-        states, observations = p2.course_simulation(model, module.DATA_SEED, 100)
+        states, observations = p2_stage.course_simulation(model, module.DATA_SEED, 100)
         np.save(data / f"{stem}_state.npy", states[1:])
         np.save(data / f"{stem}_measurement.npy", observations[1:])
     rng = np.random.default_rng(0)
@@ -118,12 +118,3 @@ def test_a_state_file_of_another_shape_is_one_line_naming_it(archive, tmp_path):
     assert result.stderr.strip().splitlines() == [
         f"p2.py: error: {code / 'data' / 'Q2E_state.npy'}: expected shape (N, 6), got (99, 3)"]
 
-
-def test_the_mains_visibility_threshold_is_the_detectors():
-    from ball.detector import VISIBLE_THRESHOLD
-
-    assert p4.MAIN_VISIBLE_THRESHOLD == VISIBLE_THRESHOLD
-    detections, visible = np.ones((4, 3)), np.array([0.0, 0.5, 0.51, 1.0])
-    for remove in (False, True):
-        np.testing.assert_array_equal(p4.main_measurements(detections, visible, remove),
-                                      p4.measurements_for_filter(detections, visible, remove))

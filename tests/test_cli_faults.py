@@ -22,12 +22,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from stages import p2_mono as p2_stage
+from stages import p3_stereo as p3_stage
+
 REPO = Path(__file__).resolve().parents[1]
 
 RUNNER = """
 import json, sys
 import pset4.cli as cli
-cli.STAGES = json.loads(sys.argv[1])
+import stages
+stages.MODULES = json.loads(sys.argv[1])
 sys.exit(cli.main(sys.argv[2:]))
 """
 
@@ -37,7 +41,8 @@ import os
 import time
 
 from pset4 import paths
-from pset4.io import atomic_path, keep_existing
+from pset4.atomic import atomic_path, keep_existing
+from stages import Stage
 
 
 def _log(what):
@@ -72,15 +77,39 @@ def train(force, fast):
 def make_figures(fast):
     import matplotlib.pyplot as plt
 
-    from pset4.io import save_figure
+    from pset4.atomic import save_figure
 
     _log("figures")
     fig, ax = plt.subplots(figsize=(2, 2))
     ax.plot([0, 1], [0, 1])
     save_figure(fig, "fake", directory=paths.FIGURE_DIR, dpi=40)
     return {"drawn": 1}
+
+
+def writes(command, force, fast):
+    return {"data": [paths.data_dir()], "train": [paths.data_dir()],
+            "figures": [paths.figure_dir()]}.get(command, [])
+
+
+STAGE = Stage(name="fake", generate_data=generate_data, train=train, make_figures=make_figures,
+              writes=writes)
 '''
 FAKE = {"fake": "fake_stage"}
+#: The stages, by the name the CLI gives them (read here, not from the registry under test).
+STAGE_MODULES = {"p1": "stages.p1_warping", "p1_depth": "stages.p1_depth", "p2": "stages.p2_mono",
+                 "p3": "stages.p3_stereo", "p4": "stages.p4_ball"}
+
+
+def fake_stage(monkeypatch, name: str, **fields):
+    """Make the registry hold one stage ``name`` with ``fields`` (``stages.Stage``)."""
+    import types
+
+    import stages
+
+    module = types.ModuleType(f"fake_{name}")
+    module.STAGE = stages.Stage(name=name, **fields)
+    monkeypatch.setitem(sys.modules, module.__name__, module)
+    monkeypatch.setattr(stages, "MODULES", {name: module.__name__})
 
 
 @pytest.fixture
@@ -163,7 +192,7 @@ def test_truncated_state_file_stops_figures_before_anything_is_written(world):
     np.save(state, rng.normal(size=(99, 6)))
     state.write_bytes(state.read_bytes()[:300])  # truncated: the header and a few rows
     before = old_outputs(root)
-    result = pset4(world, FAKE | {"p2": "p2"}, "figures")
+    result = pset4(world, FAKE | {"p2": "stages.p2_mono"}, "figures")
     assert_one_line_error(result, "Q2E_state.npy", "pset4 data --force")
     assert snapshot(root) == before  # no figure, no metrics.json rewritten
     assert calls(world) == []  # the stage before p2 did not run either
@@ -175,21 +204,20 @@ def test_finite_but_absurd_measurements_stop_figures_before_anything_is_written(
     """A Q2E file of finite but absurd values is one line before anything is written (it
     used to end in a FilterDivergenceError traceback after 2c_simulation.png was written).
     The course's own data, scaled."""
-    import p2
     import p3
 
     root = world["root"]
     (root / "data").mkdir(parents=True)
     if stage == "p2":  # rows t = 1..99 of the course's simulation, as the files hold them
-        states, observations = (a[1:] for a in p2.course_simulation(p2.Q2_solution))
+        states, observations = p2_stage.DATA.simulate()
         names = ("Q2E_state.npy", "Q2E_measurement.npy")
     else:
-        states, observations = p3.simulate_data_set()
+        states, observations = p3_stage.DATA.simulate()
         names = (p3.STATE_FILE, p3.MEASUREMENT_FILE)
     np.save(root / "data" / names[0], states)
     np.save(root / "data" / names[1], observations * scale)
     before = old_outputs(root)
-    result = pset4(world, FAKE | {stage: stage}, "figures")
+    result = pset4(world, FAKE | {stage: STAGE_MODULES[stage]}, "figures")
     assert_one_line_error(result, names[1], "EKF cannot follow",
                           f"pset4 data --force --only {stage}")
     assert snapshot(root) == before  # no figure, no metrics.json rewritten
@@ -206,7 +234,7 @@ def test_a_bad_input_stops_all_before_the_data_step_writes(world):
     np.save(state, np.zeros((99, 6)))
     state.write_bytes(state.read_bytes()[:300])
     before = old_outputs(root)
-    result = pset4(world, FAKE | {"p2": "p2"}, "all")
+    result = pset4(world, FAKE | {"p2": "stages.p2_mono"}, "all")
     assert_one_line_error(result, "Q2E_state.npy", "pset4 data --force --only p2")
     assert snapshot(root) == before  # Q2E_measurement.npy not written, nothing rewritten
     assert calls(world) == []  # the fake stage listed first made no data either
@@ -214,16 +242,13 @@ def test_a_bad_input_stops_all_before_the_data_step_writes(world):
 
 def test_early_checks_leave_what_a_step_of_the_run_mends(monkeypatch):
     import argparse
-    import types
 
     from pset4 import cli
     from pset4.errors import BadInputError, MissingInputError
 
     found = []
-    stage = types.ModuleType("picky")
-    stage.validate_inputs = lambda fast: (_ for _ in ()).throw(found.pop())
-    monkeypatch.setitem(sys.modules, "picky", stage)
-    monkeypatch.setattr(cli, "STAGES", {"picky": "picky"})
+    fake_stage(monkeypatch, "picky",
+               validate_inputs=lambda fast: (_ for _ in ()).throw(found.pop()))
     cases = [(MissingInputError("missing", path="/d/a", command="pset4 data"), False, 0),
              (MissingInputError("missing", path="/d/a", command="pset4 train"), False, 0),
              (MissingInputError("missing", path="/p1/c.pt", command="pset4 train-depth"),
@@ -240,12 +265,10 @@ def test_early_checks_leave_what_a_step_of_the_run_mends(monkeypatch):
 
 
 def test_the_course_data_passes_the_filter_check(tmp_path, monkeypatch):
-    import p2
-    import p3
     from pset4 import paths
 
     monkeypatch.setattr(paths, "DATA_DIR", tmp_path)
-    for stage in (p2, p3):
+    for stage in (p2_stage, p3_stage):
         stage.generate_data()
         stage.validate_inputs()
 
@@ -286,7 +309,7 @@ def test_noise_file_is_checked_before_any_figure(world, noise):
     p4_inputs(root, noise)
     before = old_outputs(root)
     start = time.perf_counter()
-    result = pset4(world, FAKE | {"p4": "p4"}, "figures")
+    result = pset4(world, FAKE | {"p4": "stages.p4_ball"}, "figures")
     seconds = time.perf_counter() - start
     assert_one_line_error(result, "Q4_observation_noise.json", "pset4 train")
     assert calls(world) == []  # refused before the first stage drew anything
@@ -359,11 +382,11 @@ def test_figure_folder_that_is_a_file_is_refused_before_work(world):
 
 DEPTH_RUNNER = """
 import sys
-import p1.train_depth as train_depth
+import stages.p1_depth as depth_stage
 import pset4.cli as cli
-def run(checkpoint, config, force, label):  # records what it would write, trains nothing
+def train_and_save(checkpoint, config, force, label):  # says what it would write, trains nothing
     print("would write", checkpoint)
-train_depth.run = run
+depth_stage.train_and_save = train_and_save
 sys.exit(cli.main(sys.argv[1:]))
 """
 
@@ -400,7 +423,7 @@ def test_a_full_disk_is_one_line(world):
     if mounted is None or mounted.returncode != 0:
         pytest.skip("cannot mount a tmpfs here (needs root)")
     try:
-        result = pset4(world, {"p2": "p2"}, "data")
+        result = pset4(world, {"p2": "stages.p2_mono"}, "data")
         assert_one_line_error(result, "Q2E_", "no space left")
         assert [p for p in root.rglob("*") if p.name.endswith(".tmp")] == []
     finally:
@@ -511,7 +534,7 @@ def test_concurrent_runs_keep_each_others_live_temporaries(world):
 
 
 def test_concurrent_real_data_runs_in_one_root_are_identical(world):
-    stages = {"p2": "p2", "p3": "p3"}
+    stages = {"p2": "stages.p2_mono", "p3": "stages.p3_stereo"}
     alone = world["tmp"] / "alone"
     # Two runs in one root, and at the same time a reference run alone in another root.
     runs = [start(world, stages, "data") for _ in range(2)]
@@ -574,9 +597,9 @@ def small_pair(rng, batch=1, height=4, width=6) -> dict:
 
 
 def test_p1_pair_is_read_and_checked(tmp_path):
-    from p1.pipeline import read_pair
     from p1.stereo_pair import save_npz
     from pset4.errors import BadInputError, MissingInputError
+    from stages.p1_warping import read_pair
 
     rng = np.random.default_rng(1)
     path = save_npz(tmp_path / "data.npz", small_pair(rng))
@@ -609,9 +632,9 @@ def test_p1_pair_is_read_and_checked(tmp_path):
 
 
 def test_depth_checkpoint_is_checked_without_unsafe_advice(tmp_path):
-    from p1 import depth_pipeline
     from p1.train_depth import SHIPPED_CHECKPOINT
     from pset4.errors import BadInputError
+    from stages import p1_depth as depth_pipeline
 
     depth_pipeline.validate_inputs()  # the shipped checkpoints and seed study are readable
     for content in (SHIPPED_CHECKPOINT.read_bytes()[:4000], b"not a checkpoint"):
@@ -637,7 +660,7 @@ def test_report_refuses_a_truncated_figure(tmp_path, monkeypatch):
 
     monkeypatch.setattr(pset4.paths, "FIGURE_DIR", tmp_path / "figures")
     monkeypatch.setattr(pset4.paths, "METRICS_PATH", tmp_path / "metrics.json")
-    (tmp_path / "metrics.json").write_text(json.dumps({s: {} for s in report.SECTIONS}))
+    (tmp_path / "metrics.json").write_text(json.dumps({s: {} for s in report.sections()}))
     (tmp_path / "figures").mkdir()
     fig, _ = plt.subplots(figsize=(1, 1))
     fig.savefig(tmp_path / "figures" / "one.png", dpi=20)
@@ -653,20 +676,15 @@ def test_report_refuses_a_truncated_figure(tmp_path, monkeypatch):
 
 
 def test_missing_inputs_are_named_per_folder_and_command(tmp_path, monkeypatch):
-    import types
 
     import pset4.paths
     from pset4 import cli
     from pset4.errors import MissingInputError
 
     data, code = tmp_path / "root" / "data", tmp_path / "code" / "p1"
-    stage = types.ModuleType("missing_stage")
-    stage.missing_inputs = lambda fast: [(code / "data.npz", "pset4 data"),
-                                         (data / "Q2E_state.npy", "pset4 data"),
-                                         (data / "Q4B_data" / "x.npy", "pset4 data"),
-                                         (data / "Q4_detector.pt", "pset4 train")]
-    monkeypatch.setitem(sys.modules, "missing_stage", stage)
-    monkeypatch.setattr(cli, "STAGES", {"m": "missing_stage"})
+    listed = [(code / "data.npz", "pset4 data"), (data / "Q2E_state.npy", "pset4 data"),
+              (data / "Q4B_data" / "x.npy", "pset4 data"), (data / "Q4_detector.pt", "pset4 train")]
+    fake_stage(monkeypatch, "m", missing_inputs=lambda fast: listed)
     monkeypatch.setattr(pset4.paths, "DATA_DIR", data)
     error = cli.missing_problem("pset4 figures", fast=False)
     assert isinstance(error, MissingInputError)
@@ -674,13 +692,10 @@ def test_missing_inputs_are_named_per_folder_and_command(tmp_path, monkeypatch):
         "pset4 figures needs files that are missing: run `pset4 data` for Q2E_state.npy, "
         f"Q4B_data/x.npy (in {data}) and data.npz (in {code}); run `pset4 train` for "
         f"Q4_detector.pt (in {data})")
-    monkeypatch.setattr(stage, "missing_inputs", lambda fast: [])
+    listed.clear()
     assert cli.missing_problem("pset4 figures", fast=False) is None
 
 
-#: The stages, by the name the CLI gives them (read here, not from the CLI under test).
-STAGE_MODULES = {"p1": "p1.pipeline", "p1_depth": "p1.depth_pipeline", "p2": "p2", "p3": "p3",
-                 "p4": "p4"}
 
 
 @pytest.mark.parametrize("fast", [False, True], ids=["full", "fast"])
@@ -703,7 +718,7 @@ def test_each_stage_lists_its_missing_inputs_until_they_exist(stage, fast, tmp_p
         monkeypatch.setitem(module.CHECKPOINT_COMMANDS, moved,
                             module.CHECKPOINT_COMMANDS[module.SHIPPED_CHECKPOINT])
         monkeypatch.setattr(module, "SHIPPED_CHECKPOINT", moved)
-    listed = module.missing_inputs(fast)
+    listed = module.STAGE.missing_inputs(fast)
     assert listed
     for path, command in listed:
         assert isinstance(path, Path) and path.is_relative_to(tmp_path) and not path.exists()
@@ -711,7 +726,7 @@ def test_each_stage_lists_its_missing_inputs_until_they_exist(stage, fast, tmp_p
     for path, _ in listed:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.touch()
-    again = module.missing_inputs(fast)
+    again = module.STAGE.missing_inputs(fast)
     assert not {path for path, _ in again} & {path for path, _ in listed}
     if stage != "p4":
         assert again == []
@@ -720,9 +735,12 @@ def test_each_stage_lists_its_missing_inputs_until_they_exist(stage, fast, tmp_p
 def test_train_checks_training_inputs_of_every_stage_first(world):
     stage = world["tmp"] / "stages" / "picky_stage.py"
     stage.write_text("from pset4.errors import BadInputError\n"
+                     "from stages import Stage\n"
                      "def validate_training_inputs(fast):\n"
                      "    raise BadInputError('unreadable', path='/x/Q4A_positions_train.npy',"
-                     " command='pset4 data --force')\n")
+                     " command='pset4 data --force')\n"
+                     "STAGE = Stage(name='picky',\n"
+                     "              validate_training_inputs=validate_training_inputs)\n")
     result = pset4(world, FAKE | {"picky": "picky_stage"}, "train")
     assert_one_line_error(result, "Q4A_positions_train.npy", "pset4 data --force")
     assert calls(world) == []  # the fake stage listed first did not train
@@ -745,9 +763,9 @@ def test_ctrl_c_during_a_write_leaves_nothing(world):
 def test_user_errors_and_bugs_are_told_apart():
     import errno
 
+    from pset4.atomic import ExistsError
     from pset4.cli import user_error_text
     from pset4.errors import BadInputError
-    from pset4.io import ExistsError
 
     assert user_error_text(BadInputError("bad", path="/d/a.npy", command="pset4 data")) == \
         "/d/a.npy: bad (run `pset4 data`)"
@@ -775,7 +793,7 @@ def test_report_refuses_metrics_of_mixed_configurations(tmp_path, monkeypatch):
 
     monkeypatch.setattr(paths, "METRICS_PATH", tmp_path / "metrics.json")
     monkeypatch.setattr(paths, "FIGURE_DIR", tmp_path / "figures")
-    sections = {name: {"configuration": "fast"} for name in report.SECTIONS}
+    sections = {name: {"configuration": "fast"} for name in report.sections()}
     sections["p2"]["configuration"] = "full"
     (tmp_path / "metrics.json").write_text(json.dumps(sections))
     (tmp_path / "figures").mkdir()

@@ -13,10 +13,11 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
-from p1 import depth_pipeline, train_depth  # noqa: E402
+from p1 import train_depth  # noqa: E402
 from p1.losses import monodepth_loss  # noqa: E402
 from p1.synthetic import StereoRig, make_dataset  # noqa: E402
 from pset4 import cli  # noqa: E402
+from stages import p1_depth as depth_pipeline  # noqa: E402
 
 SMALL = StereoRig(height=64, width=64)
 #: A network small enough for a test run of a step or two.
@@ -92,7 +93,7 @@ def test_the_full_figures_evaluate_the_pairs_training_evaluated(tmp_path, monkey
     at the end of its training: the same pairs, the same network."""
     monkeypatch.setenv("PSET4_THREADS", "1")
     checkpoint = tmp_path / "net.pt"
-    train_depth.run(checkpoint, TINY, force=False, label="a tiny run")
+    train_depth.train_and_save(checkpoint, TINY, force=False, label="a tiny run")
     trained = json.loads(train_depth.summary_path(checkpoint).read_text())["evaluation"]
     monkeypatch.setattr(depth_pipeline, "SHIPPED_CHECKPOINT", checkpoint)
     monkeypatch.setattr(depth_pipeline, "ABLATION_CHECKPOINT", tmp_path / "absent.pt")

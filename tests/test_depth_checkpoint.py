@@ -98,7 +98,7 @@ def test_weights_of_another_network_and_corrupt_files_are_refused(tmp_path):
 def test_the_shipped_checkpoint_passes_and_a_bad_one_stops_the_stage_check(tmp_path,
                                                                           monkeypatch):
     load_depth_checkpoint(SHIPPED_CHECKPOINT, device="cpu")
-    from p1 import depth_pipeline
+    from stages import p1_depth as depth_pipeline
 
     bad = write(tmp_path / "depth_checkpoint.pt", _set("rig", "width", 100))
     monkeypatch.setattr(depth_pipeline, "SHIPPED_CHECKPOINT", bad)
@@ -110,7 +110,7 @@ def test_the_shipped_checkpoint_passes_and_a_bad_one_stops_the_stage_check(tmp_p
 def test_the_figures_reader_keeps_the_loaders_precise_error(tmp_path):
     # p1's figures read the checkpoint through depth_pipeline.read_checkpoint: the entry
     # and the expected value stay in the message (it used to become a generic one).
-    from p1.depth_pipeline import read_checkpoint
+    from stages.p1_depth import read_checkpoint
 
     path = write(tmp_path / "a.pt", _set("config", "dropout", 0.5))
     with pytest.raises(BadInputError, match="unknown dropout"):

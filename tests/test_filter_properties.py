@@ -20,6 +20,8 @@ import p3
 from common import process
 from common.kalman import FilterDivergenceError, gate_threshold, run_filter
 from pset4.errors import BadInputError
+from stages import p2_mono as p2_stage
+from stages import p3_stereo as p3_stage
 
 Q2, Q3 = p2.Q2_solution, p3.Q3_solution
 K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
@@ -518,10 +520,7 @@ def test_load_data_refuses_bad_files_naming_file_and_command(module, fault):
         else:
             np.save(directory / names[1], measurements)
         with pytest.raises(BadInputError, match=r"pset4 data") as caught:
-            if module is p2:
-                p2.load_data(directory / names[0], directory / names[1])
-            else:
-                p3.load_data(directory)
+            (p2_stage if module is p2 else p3_stage).DATA.load(directory)
         assert caught.value.path.name in names
 
 
@@ -531,7 +530,7 @@ def test_load_data_accepts_real_arrays_as_float64(dtype, rows):
         directory = Path(directory)
         np.save(directory / "Q3D_state.npy", np.ones((rows, 6), dtype=dtype))
         np.save(directory / "Q3D_measurement.npy", np.ones((rows, 3), dtype=dtype))
-        states, measurements = p3.load_data(directory)
+        states, measurements = p3_stage.DATA.load(directory)
     assert states.dtype == measurements.dtype == np.float64
     assert states.shape == (rows, 6) and measurements.shape == (rows, 3)
 

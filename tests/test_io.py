@@ -17,7 +17,8 @@ import pytest  # noqa: E402
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from pset4 import io  # noqa: E402
+from pset4 import atomic, metrics, reads  # noqa: E402
+from pset4.atomic import save_figure
 from pset4.device import MAX_THREADS, threads_value  # noqa: E402
 from pset4.errors import (  # noqa: E402
     BadEnvironmentError,
@@ -26,7 +27,6 @@ from pset4.errors import (  # noqa: E402
     UnwritableError,
     UserError,
 )
-from pset4.io import save_figure  # noqa: E402
 from pset4.paths import check_environment, fast_value, work_root  # noqa: E402
 
 SMALL = settings(max_examples=40, deadline=None)
@@ -43,12 +43,12 @@ def dead_pid() -> int:
 
 
 def test_temporary_names_its_writer(tmp_path):
-    with io.atomic_path(tmp_path / "a.npy") as tmp:
-        match = io.TEMP_PATTERN.match(tmp.name)
+    with atomic.atomic_path(tmp_path / "a.npy") as tmp:
+        match = atomic.TEMP_PATTERN.match(tmp.name)
         assert match and match["name"] == "a.npy"
         assert int(match["pid"]) == os.getpid()
-        assert int(match["start"]) == (io.process_start_ticks(os.getpid()) or 0)
-        assert io.sweep_stale_temporaries(tmp_path) == []  # our own live temporary stays
+        assert int(match["start"]) == (atomic.process_start_ticks(os.getpid()) or 0)
+        assert atomic.sweep_stale_temporaries(tmp_path) == []  # our own live temporary stays
         assert tmp.exists()
         tmp.write_bytes(b"x")
     assert [p.name for p in tmp_path.iterdir()] == ["a.npy"]
@@ -59,11 +59,11 @@ def test_start_ticks_match_proc(tmp_path):
         pytest.skip("no /proc")
     child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
     try:
-        ticks = io.process_start_ticks(child.pid)
+        ticks = atomic.process_start_ticks(child.pid)
         # ps reports the same start time in seconds after boot (lstart is coarser): compare
         # with an independent reading of the field by its position.
         fields = Path(f"/proc/{child.pid}/stat").read_text().split(") ")[1].split()
-        assert ticks == int(fields[19]) and ticks >= io.process_start_ticks(os.getpid())
+        assert ticks == int(fields[19]) and ticks >= atomic.process_start_ticks(os.getpid())
     finally:
         child.kill()
         child.wait()
@@ -71,7 +71,7 @@ def test_start_ticks_match_proc(tmp_path):
 
 def test_sweep_removes_only_temporaries_of_gone_writers(tmp_path):
     gone = dead_pid()
-    me, my_start = os.getpid(), io.process_start_ticks(os.getpid()) or 0
+    me, my_start = os.getpid(), atomic.process_start_ticks(os.getpid()) or 0
     sub = tmp_path / "Q4A_data" / "training_set"
     sub.mkdir(parents=True)
     stale = [tmp_path / f".Q2E_state.npy.pset4-{gone}-123.0123abcd.tmp",
@@ -82,10 +82,10 @@ def test_sweep_removes_only_temporaries_of_gone_writers(tmp_path):
     others = [tmp_path / "user.tmp", tmp_path / f".notes.{gone}.tmp", tmp_path / "a.npy"]
     for path in stale + live + others:
         path.write_bytes(b"")
-    if not io.process_start_ticks(me):
+    if not atomic.process_start_ticks(me):
         stale.remove(tmp_path / f".m.json.pset4-{me}-{my_start + 1}.00000000.tmp")
         live.append(tmp_path / f".m.json.pset4-{me}-{my_start + 1}.00000000.tmp")
-    removed = io.sweep_stale_temporaries(tmp_path, tmp_path / "missing")
+    removed = atomic.sweep_stale_temporaries(tmp_path, tmp_path / "missing")
     assert sorted(removed) == sorted(stale)
     assert all(p.exists() for p in live + others)
     assert not any(p.exists() for p in stale)
@@ -94,14 +94,14 @@ def test_sweep_removes_only_temporaries_of_gone_writers(tmp_path):
 def test_sweep_treats_a_zombie_writer_as_gone(tmp_path):
     child = subprocess.Popen([sys.executable, "-c", "pass"])
     deadline = time.time() + 20
-    while Path(f"/proc/{child.pid}").exists() and not io._process_is_zombie(child.pid):
+    while Path(f"/proc/{child.pid}").exists() and not atomic._process_is_zombie(child.pid):
         assert time.time() < deadline
         time.sleep(0.02)
-    start = io.process_start_ticks(child.pid) or 0
+    start = atomic.process_start_ticks(child.pid) or 0
     path = tmp_path / f".a.npy.pset4-{child.pid}-{start}.01234567.tmp"
     path.write_bytes(b"")
     try:
-        assert io.sweep_stale_temporaries(tmp_path) == [path]  # exited, not yet reaped
+        assert atomic.sweep_stale_temporaries(tmp_path) == [path]  # exited, not yet reaped
     finally:
         child.wait()
 
@@ -119,7 +119,7 @@ def test_sweep_never_removes_a_users_hidden_tmp_files(tmp_path):
         path.parent.mkdir(exist_ok=True)
         path.write_bytes(b"mine")
         os.utime(path, (past, past))
-    assert io.sweep_stale_temporaries(*(tmp_path / d for d in ("data", "outputs", "p1"))) == []
+    assert atomic.sweep_stale_temporaries(*(tmp_path / d for d in ("data", "outputs", "p1"))) == []
     assert all(path.read_bytes() == b"mine" for path in files)
 
 
@@ -128,7 +128,7 @@ def test_sweep_never_follows_or_removes_links(tmp_path):
     target.write_bytes(b"data")
     link = tmp_path / f".x.npy.pset4-{dead_pid()}-1.01234567.tmp"
     link.symlink_to(target)
-    assert io.sweep_stale_temporaries(tmp_path) == []
+    assert atomic.sweep_stale_temporaries(tmp_path) == []
     assert link.is_symlink() and target.read_bytes() == b"data"
 
 
@@ -137,12 +137,12 @@ def test_sweep_never_follows_or_removes_links(tmp_path):
 
 def test_without_force_a_file_that_appears_meanwhile_is_not_replaced(tmp_path):
     path = tmp_path / "a.npy"
-    with pytest.raises(io.ExistsError, match="appeared while"):
-        with io.atomic_path(path) as tmp:
+    with pytest.raises(atomic.ExistsError, match="appeared while"):
+        with atomic.atomic_path(path) as tmp:
             tmp.write_bytes(b"mine")
             path.write_bytes(b"theirs")  # another process finished first, other content
     assert path.read_bytes() == b"theirs"
-    with io.atomic_path(tmp_path / "b.npy") as tmp:
+    with atomic.atomic_path(tmp_path / "b.npy") as tmp:
         tmp.write_bytes(b"same")
         (tmp_path / "b.npy").write_bytes(b"same")  # identical bytes: the work is done
     assert (tmp_path / "b.npy").read_bytes() == b"same"
@@ -152,23 +152,23 @@ def test_without_force_a_file_that_appears_meanwhile_is_not_replaced(tmp_path):
 def test_exists_error_is_a_user_error_and_a_file_exists_error(tmp_path):
     (tmp_path / "a").write_text("x")
     with pytest.raises(FileExistsError) as info:
-        io.refuse_overwrite(tmp_path / "a", force=False)
+        atomic.refuse_overwrite(tmp_path / "a", force=False)
     assert isinstance(info.value, UserError) and "--force" in str(info.value)
 
 
 def test_a_file_in_the_way_of_a_folder_is_unwritable(tmp_path):
     (tmp_path / "figures").write_text("not a folder")
     with pytest.raises(UnwritableError, match="figures"):
-        with io.atomic_path(tmp_path / "figures" / "a.png", force=True):
+        with atomic.atomic_path(tmp_path / "figures" / "a.png", force=True):
             pass
     with pytest.raises(UnwritableError, match="is a file"):
-        io.check_writable(tmp_path / "figures" / "sub")
-    io.check_writable(tmp_path / "new" / "deeper")  # creatable: fine, and nothing created
+        atomic.check_writable(tmp_path / "figures" / "sub")
+    atomic.check_writable(tmp_path / "new" / "deeper")  # creatable: fine, and nothing created
     assert sorted(p.name for p in tmp_path.iterdir()) == ["figures"]
     errors = []
     for folder in (tmp_path / "figures" / "a", tmp_path / "figures" / "b" / "c"):
         with pytest.raises(UnwritableError) as info:
-            io.check_writable(folder)
+            atomic.check_writable(folder)
         errors.append(str(info.value))
     assert errors[0] == errors[1]  # one blocking file, one message (listed once by the CLI)
 
@@ -192,16 +192,16 @@ def test_a_full_disk_is_a_user_error_and_keeps_the_old_file(tmp_path):
     if not _mount_tmpfs(disk, "256k"):
         pytest.skip("cannot mount a tmpfs here (needs root)")
     try:
-        old = io.save_npy(disk / "a.npy", np.arange(10.0))
+        old = atomic.save_npy(disk / "a.npy", np.arange(10.0))
         before = old.read_bytes()
         import torch
 
         def torch_save():
-            with io.atomic_path(disk / "c.pt", force=True) as tmp:
+            with atomic.atomic_path(disk / "c.pt", force=True) as tmp:
                 torch.save({"w": torch.zeros(100_000)}, tmp)  # a RuntimeError when full
 
-        for write in (lambda: io.save_npy(disk / "a.npy", np.zeros(100_000), force=True),
-                      lambda: io.update_metrics("p2", {"x": "y" * 400_000}, disk / "m.json"),
+        for write in (lambda: atomic.save_npy(disk / "a.npy", np.zeros(100_000), force=True),
+                      lambda: metrics.update_metrics("p2", {"x": "y" * 400_000}, disk / "m.json"),
                       torch_save):
             with pytest.raises(UnwritableError, match="no space left") as info:
                 write()
@@ -226,11 +226,11 @@ def test_write_errors_of_the_disk_are_user_errors_and_others_are_not(tmp_path, m
         raise error
 
     for full in (True, False):
-        monkeypatch.setattr(io.shutil, "disk_usage",
+        monkeypatch.setattr(atomic.shutil, "disk_usage",
                             lambda folder, full=full: type("U", (), {"free": 0 if full else 1e9}))
         expected = UnwritableError if (user if user is not None else full) else type(error)
         with pytest.raises(expected) as info:
-            with io.atomic_path(tmp_path / "a.npy", force=True) as tmp:
+            with atomic.atomic_path(tmp_path / "a.npy", force=True) as tmp:
                 fail(tmp)
         assert type(info.value) is expected
         assert list(tmp_path.iterdir()) == []
@@ -266,14 +266,14 @@ def test_saved_figure_is_a_complete_png(tmp_path):
 
     fig, ax = plt.subplots(figsize=(2, 1))
     path = save_figure(fig, "c", directory=tmp_path, dpi=50)
-    assert io.check_png(path, command="pset4 figures") == path
+    assert reads.check_png(path, command="pset4 figures") == path
     with Image.open(path) as image:
         assert image.format == "PNG" and image.size[0] > 0
     path.write_bytes(path.read_bytes()[:-20])
     with pytest.raises(BadInputError, match="not a complete PNG.*pset4 figures"):
-        io.check_png(path, command="pset4 figures")
+        reads.check_png(path, command="pset4 figures")
     with pytest.raises(MissingInputError):
-        io.check_png(tmp_path / "none.png", command="pset4 figures")
+        reads.check_png(tmp_path / "none.png", command="pset4 figures")
 
 
 # ---------------------------------------------------------------- metrics
@@ -283,7 +283,8 @@ def test_saved_figure_is_a_complete_png(tmp_path):
 def test_corrupt_metrics_are_refused_and_kept(tmp_path, text):
     path = tmp_path / "metrics.json"
     path.write_bytes(text.encode("latin-1"))
-    for call in (lambda: io.load_metrics(path), lambda: io.update_metrics("p3", {"b": 1}, path)):
+    for call in (lambda: metrics.load_metrics(path),
+                 lambda: metrics.update_metrics("p3", {"b": 1}, path)):
         with pytest.raises(BadInputError, match="mv .*metrics.json.bad"):
             call()
     assert path.read_bytes() == text.encode("latin-1")  # the user's numbers are not dropped
@@ -293,7 +294,7 @@ def test_corrupt_metrics_are_refused_and_kept(tmp_path, text):
 METRICS_WRITER = """
 import sys, time
 from pathlib import Path
-from pset4.io import update_metrics
+from pset4.metrics import update_metrics
 path, section, go = Path(sys.argv[1]), sys.argv[2], Path(sys.argv[3])
 while not go.exists():
     time.sleep(0.005)
@@ -312,16 +313,15 @@ def test_concurrent_metrics_updates_are_all_kept(tmp_path):
     go.write_text("")
     for writer in writers:
         assert writer.wait(timeout=120) == 0
-    metrics = json.loads(path.read_text())
     expected = {f"k{i}": i for i in range(300)}
-    assert metrics == {"a": expected, "b": expected}
+    assert json.loads(path.read_text()) == {"a": expected, "b": expected}
 
 
 def test_metrics_default_path_is_read_at_call_time(tmp_path, monkeypatch):
     import pset4.paths
 
     monkeypatch.setattr(pset4.paths, "METRICS_PATH", tmp_path / "m.json")
-    io.update_metrics("p2", {"a": np.float64(2.0)})
+    metrics.update_metrics("p2", {"a": np.float64(2.0)})
     assert json.loads((tmp_path / "m.json").read_text()) == {"p2": {"a": 2.0}}
 
 
@@ -420,7 +420,7 @@ def test_sweep_removes_exactly_the_temporaries_of_gone_writers(entries):
     import tempfile
 
     me = os.getpid()
-    start = io.process_start_ticks(me) or 0
+    start = atomic.process_start_ticks(me) or 0
     names = {"live": lambda n: f".{n}.pset4-{me}-{start}.0123abcd.tmp",
              "dead": lambda n: f".{n}.pset4-{_DEAD_PID}-{start}.0123abcd.tmp",
              "reused": lambda n: f".{n}.pset4-{me}-{start + 7}.0123abcd.tmp",
@@ -435,7 +435,7 @@ def test_sweep_removes_exactly_the_temporaries_of_gone_writers(entries):
             path.write_bytes(b"")
             if kind == "dead" or (kind == "reused" and start):
                 expected.add(path)
-        removed = set(io.sweep_stale_temporaries(Path(folder)))
+        removed = set(atomic.sweep_stale_temporaries(Path(folder)))
         assert removed == expected
         left = {p for p in Path(folder).rglob("*") if p.is_file()}
         assert not (left & expected) and len(left) == len(entries) - len(expected)
@@ -443,11 +443,11 @@ def test_sweep_removes_exactly_the_temporaries_of_gone_writers(entries):
 
 def test_save_npy_refuses_to_overwrite(tmp_path):
     path = tmp_path / "a.npy"
-    io.save_npy(path, np.arange(3))
+    atomic.save_npy(path, np.arange(3))
     with pytest.raises(FileExistsError, match="--force"):
-        io.save_npy(path, np.arange(4))
+        atomic.save_npy(path, np.arange(4))
     np.testing.assert_array_equal(np.load(path), np.arange(3))
-    io.save_npy(path, np.arange(4), force=True)
+    atomic.save_npy(path, np.arange(4), force=True)
     np.testing.assert_array_equal(np.load(path), np.arange(4))
     assert [p.name for p in tmp_path.iterdir()] == ["a.npy"]  # no temporary left behind
 
@@ -455,7 +455,7 @@ def test_save_npy_refuses_to_overwrite(tmp_path):
 def test_failed_write_leaves_the_old_file(tmp_path):
     path = tmp_path / "m.json"
     path.write_text("old")
-    with pytest.raises(RuntimeError), io.atomic_path(path, force=True) as tmp:
+    with pytest.raises(RuntimeError), atomic.atomic_path(path, force=True) as tmp:
         tmp.write_text("half")
         raise RuntimeError("crash")
     assert path.read_text() == "old"
@@ -464,15 +464,15 @@ def test_failed_write_leaves_the_old_file(tmp_path):
 
 def test_update_metrics_merges(tmp_path):
     path = tmp_path / "metrics.json"
-    io.update_metrics("p2", {"a": np.float64(1.5), "b": np.arange(2)}, path)
-    io.update_metrics("p2", {"c": 3}, path)
-    assert io.load_metrics(path) == {"p2": {"a": 1.5, "b": [0, 1], "c": 3}}
+    metrics.update_metrics("p2", {"a": np.float64(1.5), "b": np.arange(2)}, path)
+    metrics.update_metrics("p2", {"c": 3}, path)
+    assert metrics.load_metrics(path) == {"p2": {"a": 1.5, "b": [0, 1], "c": 3}}
 
 
 def test_atomic_write_gets_the_usual_permissions(tmp_path):
     import os
 
-    path = io.save_npy(tmp_path / "p.npy", np.zeros(2))
+    path = atomic.save_npy(tmp_path / "p.npy", np.zeros(2))
     mask = os.umask(0)
     os.umask(mask)
     assert path.stat().st_mode & 0o777 == 0o666 & ~mask

@@ -28,9 +28,9 @@ from p1.train_depth import (
     load_depth_checkpoint,
     make_model,
     multiscale_loss,
-    run,
     save_depth_checkpoint,
     train,
+    train_and_save,
 )
 
 RIG = StereoRig()
@@ -161,7 +161,7 @@ def test_checkpoint_round_trip(tmp_path):
 def test_an_existing_checkpoint_is_kept_without_force(tmp_path):
     path = tmp_path / "kept.pt"
     path.write_bytes(b"shipped")
-    assert run(path, FAST, force=False, label="test") is None
+    assert train_and_save(path, FAST, force=False, label="test") is None
     assert path.read_bytes() == b"shipped"
 
 
@@ -277,11 +277,11 @@ def test_predict_flips_back_the_prediction_of_the_mirrored_image():
 
 @pytest.mark.skipif(not SHIPPED_CHECKPOINT.exists(), reason="no shipped checkpoint")
 def test_stage_evaluates_the_shipped_checkpoint(tmp_path, monkeypatch):
-    from p1 import depth_pipeline
-    from pset4 import io
+    from pset4 import atomic
+    from stages import p1_depth as depth_pipeline
 
     monkeypatch.setattr(depth_pipeline, "save_figure",
-                        lambda fig, name: io.save_figure(fig, name, directory=tmp_path))
+                        lambda fig, name: atomic.save_figure(fig, name, directory=tmp_path))
     metrics = depth_pipeline.make_figures(fast=True)
     assert {p.name for p in tmp_path.iterdir()} >= {"1e_figure3.png", "1e_edge_error.png"}
     assert metrics["held_out_pairs"] == depth_pipeline.HELD_OUT_PAIRS[True]

@@ -13,7 +13,6 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
-from p1.pipeline import pair_tensors, read_pair, synthesis_metrics, view_synthesis  # noqa: E402
 from p1.problems import generate_image_left, generate_image_right  # noqa: E402
 from p1.stereo_pair import (  # noqa: E402
     build_pair,
@@ -24,6 +23,7 @@ from p1.stereo_pair import (  # noqa: E402
     save_npz,
     write_data,
 )
+from stages.p1_warping import pair_tensors, read_pair, synthesis_metrics, view_synthesis  # noqa: E402
 
 
 @lru_cache(maxsize=1)

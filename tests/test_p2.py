@@ -12,6 +12,7 @@ import p2
 import pset4.paths
 from common import process
 from common.kalman import run_filter
+from stages import p2_mono as p2_stage
 
 Q2 = p2.Q2_solution
 
@@ -142,7 +143,7 @@ def test_ekf_defaults_to_the_starters_prior_and_takes_the_handouts():
 def test_monte_carlo_draws_x0_from_the_prior_the_filter_assumes():
     # x_0 ~ N((p0, 0), sigma_0): the first state of each run minus its one process step.
     for cov0, variance in ((None, 0.01), (p2.HANDOUT_INITIAL_COV, 0.1)):
-        states, _ = p2.monte_carlo(Q2, runs=400, steps=3, seed=4, sigma_0=cov0)
+        states, _ = p2_stage.monte_carlo(Q2, runs=400, steps=3, seed=4, sigma_0=cov0)
         # x_1 = A x_0 + w with w only in the velocity and v_0 = 0: p_1 = p_0 exactly.
         p0 = states[:, 0, :3]
         deviation = p0 - process.INITIAL_MEAN[:3]
@@ -212,8 +213,8 @@ def test_a_gate_that_is_not_an_nis_threshold_raises(gate):
 
 
 def test_consistency_over_monte_carlo_runs():
-    states, result = p2.monte_carlo(Q2, runs=150, seed=5)
-    nees, nis = p2.consistency(states, result)
+    states, result = p2_stage.monte_carlo(Q2, runs=150, seed=5)
+    nees, nis = p2_stage.consistency(states, result)
     # A correct filter: NIS mean 2 within sampling error and the linearisation (measured ~2.04).
     assert abs(nis["mean"] - 2) < 0.2
     assert nis["fraction_in_band"] >= 0.85
@@ -232,7 +233,7 @@ def test_consistency_test_detects_a_wrong_noise_model():
     states, observations = process.simulate(Q2, rng, 100, x0, batch=(150,))
     result = run_filter(Overconfident, observations[:, 1:], process.INITIAL_MEAN,
                         process.INITIAL_COV)
-    _, nis = p2.consistency(states[:, 1:], result)
+    _, nis = p2_stage.consistency(states[:, 1:], result)
     assert nis["mean"] > 1.5 * 2
 
 
@@ -281,9 +282,9 @@ def test_partly_missing_row_raises():
 
 
 def test_prior_comparison_reports_both_priors_against_filterpy():
-    states, observations = p2.course_simulation(Q2, p2.DATA_SEED, 100)
+    states, observations = p2_stage.course_simulation(Q2, p2.DATA_SEED, 100)
     states, z = states[1:], observations[1:]
-    numbers = p2.prior_comparison(Q2(), states, z)
+    numbers = p2_stage.prior_comparison(Q2(), states, z)
     starter, _ = filterpy_ekf(z)
     handout, _ = filterpy_ekf(z, cov0=np.diag([0.1] * 3 + [0.0] * 3))
     gap = np.linalg.norm(starter[:, :3] - handout[:, :3], axis=1)
@@ -302,8 +303,8 @@ def test_validate_inputs_checks_the_files_and_writes_nothing(tmp_path, monkeypat
     monkeypatch.setattr(pset4.paths, "DATA_DIR", tmp_path)
     with pytest.raises(MissingInputError, match=r"Q2E_state.npy: Q2E state file is missing "
                                                 r"\(run `pset4 data"):
-        p2.validate_inputs()
-    state_path, measurement_path = p2.data_paths()
+        p2_stage.validate_inputs()
+    state_path, measurement_path = p2_stage.DATA.paths()
     for states, measurements, message in (
             (np.zeros((99, 3)), np.zeros((99, 2)), r"expected shape \(N, 6\), got \(99, 3\)"),
             (np.zeros((99, 6)), np.full((99, 2), "x"), r"expected a real-valued"),
@@ -312,7 +313,7 @@ def test_validate_inputs_checks_the_files_and_writes_nothing(tmp_path, monkeypat
         np.save(state_path, states)
         np.save(measurement_path, measurements)
         with pytest.raises(BadInputError, match=message):
-            p2.validate_inputs()
+            p2_stage.validate_inputs()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["Q2E_measurement.npy",
                                                          "Q2E_state.npy"]
 
@@ -328,16 +329,17 @@ def test_a_data_file_with_missing_measurements_filters_and_plots(tmp_path):
     states, observations = p2.Q2_solution(402).simulation()
     observations = observations[1:].copy()
     observations[3::10] = np.nan
-    np.save(tmp_path / "s.npy", states[1:])
-    np.save(tmp_path / "m.npy", observations)
-    loaded_states, loaded = p2.load_data(tmp_path / "s.npy", tmp_path / "m.npy")
+    state_path, measurement_path = p2_stage.DATA.paths(tmp_path)
+    np.save(state_path, states[1:])
+    np.save(measurement_path, observations)
+    loaded_states, loaded = p2_stage.DATA.load(tmp_path)
     assert np.isnan(loaded[3]).all() and np.isfinite(loaded[4]).all()
     means, covs, obs_means, obs_covs = p2.Q2_solution().EKF(loaded)
     assert np.isfinite(means).all()
     # Predicting across a gap widens the covariance: the step after it is the widest nearby.
     assert np.trace(covs[3, :3, :3]) > np.trace(covs[2, :3, :3])
     fig, ax = plt.subplots()
-    p2.plot_predicted_measurements(ax, loaded, obs_means, obs_covs)
+    p2_stage.plot_predicted_measurements(ax, loaded, obs_means, obs_covs)
     plt.close(fig)
 
 
@@ -347,16 +349,16 @@ def digest(paths):
 
 def test_p2_data_is_byte_identical_and_kept(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(pset4.paths, "DATA_DIR", tmp_path)
-    p2.generate_data()
-    paths = p2.data_paths()
+    p2_stage.generate_data()
+    paths = p2_stage.DATA.paths()
     first = digest(paths)
-    states, measurements = p2.load_data()
+    states, measurements = p2_stage.DATA.load()
     assert states.shape == (99, 6) and measurements.shape == (99, 2)
     assert states.dtype == measurements.dtype == np.float64
     edited = measurements + 1.0  # a user's own, valid measurements: kept
     np.save(paths[1], edited)
     paths[0].unlink()
-    p2.generate_data()
+    p2_stage.generate_data()
     assert "kept" in capsys.readouterr().out
     assert np.array_equal(np.load(paths[1]), edited)  # kept although its sibling was missing
     assert digest(paths[:1]) == first[:1]
@@ -365,16 +367,16 @@ def test_p2_data_is_byte_identical_and_kept(tmp_path, monkeypatch, capsys):
     from pset4.errors import BadInputError
 
     with pytest.raises(BadInputError, match="--force"):
-        p2.generate_data()
+        p2_stage.generate_data()
     assert paths[1].read_bytes() == b"user data" and not paths[0].exists()
-    p2.generate_data(force=True)
+    p2_stage.generate_data(force=True)
     assert digest(paths) == first
 
 
 def test_missing_data_names_the_command(tmp_path, monkeypatch):
     monkeypatch.setattr(pset4.paths, "DATA_DIR", tmp_path)
     with pytest.raises(FileNotFoundError, match="pset4 data"):
-        p2.load_data()
+        p2_stage.DATA.load()
 
 
 
@@ -382,10 +384,10 @@ def test_pset4_data_refuses_a_kept_file_it_would_not_read_before_writing(tmp_pat
     from pset4.errors import BadInputError
 
     monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
-    states_path, measurements_path = p2.data_paths()
+    states_path, measurements_path = p2_stage.DATA.paths()
     np.save(measurements_path, np.zeros((2, 99)))  # transposed
     with pytest.raises(BadInputError, match="pset4 data --force --only p2"):
-        p2.generate_data()
+        p2_stage.generate_data()
     assert not states_path.exists()  # nothing written before the refusal
-    p2.generate_data(force=True)  # what the message names works
+    p2_stage.generate_data(force=True)  # what the message names works
     assert np.load(measurements_path).shape == (99, 2)

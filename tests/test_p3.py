@@ -20,6 +20,7 @@ from common.consistency import consistency_summary, normalized_squared
 from common.kalman import run_filter
 from common.metrics import rmse
 from p3 import Q3_solution, to_right_image
+from stages import p3_stereo as p3_stage
 
 EXPECTED_R = np.array([[5.0, 0.0, 5.0], [0.0, 5.0, 0.0], [5.0, 0.0, 10.0]])
 
@@ -128,7 +129,7 @@ def test_ekf_equals_filterpy_step_by_step():
 
 
 def test_stereo_ekf_is_consistent_over_monte_carlo_runs(tmp_path):
-    states, z = p3.simulate_runs(120, seed=77)  # x_0 drawn from the prior the filter assumes
+    states, z = p3_stage.simulate_runs(120, seed=77)  # x_0 drawn from the prior the filter assumes
     result = run_filter(Q3_solution(), z, process.INITIAL_MEAN, process.DEFAULT_INITIAL_COV)
     nees = consistency_summary(normalized_squared(result.means - states, result.covs), 6)
     nis = consistency_summary(result.nis, 3)
@@ -137,15 +138,15 @@ def test_stereo_ekf_is_consistent_over_monte_carlo_runs(tmp_path):
     assert nees["fraction_in_band"] >= 0.8, nees["fraction_in_band"]
     assert nis["fraction_in_band"] >= 0.8, nis["fraction_in_band"]
     times = process.DT * np.arange(1, states.shape[1] + 1)
-    from pset4.io import save_figure
+    from pset4.atomic import save_figure
 
-    path = save_figure(p3.figure_consistency(nees, nis, times), "consistency", tmp_path)
+    path = save_figure(p3_stage.figure_consistency(nees, nis, times), "consistency", tmp_path)
     assert path.stat().st_size > 10_000
 
 
 def test_stereo_beats_mono_in_depth_on_the_same_trajectories():
-    states, z = p3.simulate_runs(100, seed=78)
-    mono, stereo = p3.run_ekfs(z)
+    states, z = p3_stage.simulate_runs(100, seed=78)
+    mono, stereo = p3_stage.run_ekfs(z)
     stereo_rmse, mono_rmse = rmse(stereo.means - states), rmse(mono.means - states)
     # Measured: z RMSE 0.27 m (stereo) vs 0.69 m (mono); x and y also about 2.7x better.
     assert stereo_rmse[2] < 0.6 * mono_rmse[2], (stereo_rmse, mono_rmse)
@@ -217,7 +218,7 @@ def test_missing_measurement_row_predicts_only():
 
 
 def test_generate_data_is_deterministic_and_keeps_existing_files(tmp_path, capsys):
-    p3.generate_data(force=False, fast=False, directory=tmp_path)
+    p3_stage.generate_data(force=False, fast=False, directory=tmp_path)
     state_path, meas_path = tmp_path / "Q3D_state.npy", tmp_path / "Q3D_measurement.npy"
     states, z = np.load(state_path), np.load(meas_path)
     assert states.shape == (99, 6) and z.shape == (99, 3)
@@ -235,28 +236,28 @@ def test_generate_data_is_deterministic_and_keeps_existing_files(tmp_path, capsy
 
     edited = z + 1.0  # a user's own, valid measurements: kept
     np.save(meas_path, edited)
-    p3.generate_data(force=False, fast=False, directory=tmp_path)
+    p3_stage.generate_data(force=False, fast=False, directory=tmp_path)
     assert np.array_equal(np.load(meas_path), edited)
     assert "kept" in capsys.readouterr().out
     meas_path.write_bytes(b"user's file")  # not a data file: refused and kept
     from pset4.errors import BadInputError
 
     with pytest.raises(BadInputError, match="pset4 data --force --only p3"):
-        p3.generate_data(force=False, fast=False, directory=tmp_path)
+        p3_stage.generate_data(force=False, fast=False, directory=tmp_path)
     assert meas_path.read_bytes() == b"user's file"
-    p3.generate_data(force=True, fast=False, directory=tmp_path)
+    p3_stage.generate_data(force=True, fast=False, directory=tmp_path)
     assert (state_path.read_bytes(), meas_path.read_bytes()) == first
     assert not list(tmp_path.glob(".*tmp"))
 
 
 def test_make_figures_needs_the_data(tmp_path):
     with pytest.raises(FileNotFoundError, match="pset4 data"):
-        p3.make_figures(fast=True, data_dir=tmp_path, figure_dir=tmp_path / "figures")
+        p3_stage.make_figures(fast=True, data_dir=tmp_path, figure_dir=tmp_path / "figures")
 
 
 def test_make_figures_fast(tmp_path):
-    p3.generate_data(force=False, fast=True, directory=tmp_path)
-    metrics = p3.make_figures(fast=True, data_dir=tmp_path, figure_dir=tmp_path / "figures")
+    p3_stage.generate_data(force=False, fast=True, directory=tmp_path)
+    metrics = p3_stage.make_figures(fast=True, data_dir=tmp_path, figure_dir=tmp_path / "figures")
     names = {path.name for path in (tmp_path / "figures").glob("*.png")}
     assert names == {"3d_predicted_measurements.png", "3d_estimated_positions.png",
                      "3_mono_vs_stereo_std.png", "3_consistency.png", "3_pf_rmse.png",
@@ -272,14 +273,14 @@ def test_validate_inputs_checks_the_files_and_writes_nothing(tmp_path):
     from pset4.errors import BadInputError, MissingInputError
 
     with pytest.raises(MissingInputError, match=r"Q3D_state.npy: Q3D state file is missing"):
-        p3.validate_inputs(directory=tmp_path)
+        p3_stage.validate_inputs(directory=tmp_path)
     np.save(tmp_path / "Q3D_state.npy", np.zeros((99, 6)))
     np.save(tmp_path / "Q3D_measurement.npy", np.zeros((99, 2)))
     with pytest.raises(BadInputError, match=r"Q3D_measurement.npy: expected shape \(99, 3\), "
                                             r"got \(99, 2\) "
                                             r"\(run `pset4 data --force --only p3`\)"):
-        p3.validate_inputs(directory=tmp_path)
+        p3_stage.validate_inputs(directory=tmp_path)
     np.save(tmp_path / "Q3D_measurement.npy", np.array([["a"] * 3] * 99))
     with pytest.raises(BadInputError, match="expected a real-valued"):
-        p3.make_figures(fast=True, data_dir=tmp_path, figure_dir=tmp_path / "figures")
+        p3_stage.make_figures(fast=True, data_dir=tmp_path, figure_dir=tmp_path / "figures")
     assert not (tmp_path / "figures").exists()

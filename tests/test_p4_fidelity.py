@@ -16,6 +16,7 @@ from ball.detector import (
     train_detector,
 )
 from ball.render import downsample, render_ball
+from stages import p4_ball as p4_stage
 
 #: Tolerance of "the same error": relative difference of the two test MSEs. Both runs
 #: see identical images and targets up to the sign of y, so they differ only by
@@ -125,19 +126,18 @@ def test_train_and_figures_run_on_course_files_and_never_write_over_them(tmp_pat
                                                                          monkeypatch):
     import hashlib
 
-    import p4
     from ball import render as ball_render
 
     sizes = {"train": 50, "test": 15, "trajectory": 36}
     monkeypatch.setattr(ball_render, "TRAIN_SIZE", sizes["train"])
     monkeypatch.setattr(ball_render, "TEST_SIZE", sizes["test"])
     monkeypatch.setattr(ball_render, "TRAJECTORY_LENGTH", sizes["trajectory"])
-    monkeypatch.setattr(p4, "TRAJECTORY_FRAMES", sizes["trajectory"])
+    monkeypatch.setattr(p4_stage, "TRAJECTORY_FRAMES", sizes["trajectory"])
     data = tmp_path / "data"
     blank = _write_course_data(data, np.random.default_rng(5), sizes)
     monkeypatch.setattr("pset4.paths.DATA_DIR", data)
     monkeypatch.setattr("pset4.paths.FIGURE_DIR", tmp_path / "figures")
-    monkeypatch.setitem(p4.TRAINING, True, {"epochs": 2, "batch_size": 16})
+    monkeypatch.setitem(p4_stage.CONFIGS, True, DetectorConfig(epochs=2, batch_size=16))
 
     def digest(path):
         return hashlib.sha256(path.read_bytes()).hexdigest()
@@ -147,11 +147,11 @@ def test_train_and_figures_run_on_course_files_and_never_write_over_them(tmp_pat
     course_b = truth_b + np.random.default_rng(6).normal(0, 0.05, truth_b.shape)
     np.save(data / "Q4B_predictions.npy", course_b.astype(np.float32))
     before = {p: digest(p) for p in data.rglob("*") if p.is_file()}
-    metrics = p4.train(fast=True)
+    metrics = p4_stage.train(fast=True)
     assert metrics["kept_predictions"] == ["B"]
     assert metrics["camera_fit"]["fy"] < 0
     assert metrics["test_in_view_count"] < metrics["test_images"]  # some balls out of view
-    assert p4.load_trajectory_inputs("D")[1].shape == (sizes["trajectory"], 3)
+    assert p4_stage.load_trajectory_inputs("D")[1].shape == (sizes["trajectory"], 3)
     import torch
 
     payload = torch.load(data / "Q4_detector_fast.pt", weights_only=True)
@@ -160,7 +160,7 @@ def test_train_and_figures_run_on_course_files_and_never_write_over_them(tmp_pat
     real_load = torch.load
     monkeypatch.setattr(torch, "load", lambda *a, **k: loads.append(a) or real_load(*a, **k))
     with pytest.warns(UserWarning) if _no_ball_stats() else contextlib.nullcontext():
-        figures = p4.make_figures(fast=True)
+        figures = p4_stage.make_figures(fast=True)
     assert len(loads) == 1  # make_figures reads the checkpoint once
     after = {p: digest(p) for p in data.rglob("*") if p.is_file()}
     assert all(after[p] == h for p, h in before.items())  # no course file changed

@@ -10,8 +10,10 @@ from filterpy.kalman import KalmanFilter
 from scipy.stats import chi2
 
 import p4
+from ball.evaluation import GATE_MARGIN, occlusion_bound
 from common import process
 from common.consistency import consistency_summary, normalized_squared
+from stages import p4_ball as p4_stage
 
 R_TEST = np.diag([0.03**2, 0.02**2, 0.08**2])
 #: The chi-square gate of Gaussian errors, in place of the detector's calibrated one.
@@ -121,7 +123,7 @@ def test_gate_rejects_injected_outliers():
 def test_default_r_with_a_warning_when_no_detector(monkeypatch, tmp_path):
     monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
     with pytest.warns(UserWarning, match="pset4 train"):
-        R = p4.Q4_solution.observation_noise_covariance()
+        R = p4_stage.solution().observation_noise_covariance()
     assert np.array_equal(R, p4.DEFAULT_R)
 
 
@@ -142,7 +144,8 @@ def test_tracking_metrics_score_the_rejection_against_blank_frames(known_noise):
         return {"truth": truth, "detections": detections, "means": means, "covs": covs,
                 "accepted": result.accepted, "nis": result.nis}
 
-    m = p4.tracking_metrics(run(z, False), run(corrupted, False), run(corrupted, True), blank)
+    m = p4_stage.tracking_metrics(p4.Q4_solution(), run(z, False), run(corrupted, False),
+                                  run(corrupted, True), blank)
     rejected = ~run(corrupted, True)["accepted"]
     hits = np.sum(rejected & blank[1:])
     assert m["rejection_precision"] == pytest.approx(hits / rejected.sum())
@@ -160,12 +163,12 @@ def test_gate_is_calibrated_on_the_detectors_largest_error():
     truth = rng.uniform(-1, 1, (500, 3))
     residuals = rng.normal(size=(500, 3)) * np.sqrt(np.diag(R_TEST))
     residuals[17] = [0.3, 0.0, 0.0]  # one heavy-tailed error: 100 standard deviations in x
-    gate = p4.calibrate_gate(truth + residuals, truth, R_TEST)
+    gate = p4_stage.calibrate_gate(truth + residuals, truth, R_TEST)
     largest = 0.3**2 / R_TEST[0, 0]
     assert gate["max_normalized_error"] == pytest.approx(largest)
-    assert gate["nis"] == pytest.approx(p4.GATE_MARGIN * largest)
+    assert gate["nis"] == pytest.approx(GATE_MARGIN * largest)
     # Without a heavy tail the chi-square level is the floor.
-    light = p4.calibrate_gate(truth + 0.1 * residuals, truth, R_TEST)
+    light = p4_stage.calibrate_gate(truth + 0.1 * residuals, truth, R_TEST)
     assert light["nis"] == pytest.approx(GATE_TEST)
 
 
@@ -175,10 +178,10 @@ def test_stored_gate_is_used_and_its_absence_warned(monkeypatch, tmp_path):
     monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
     path = tmp_path / p4.NOISE_FILE
     with pytest.warns(UserWarning, match="pset4 train"):
-        assert p4.Q4_solution.outlier_gate() == pytest.approx(GATE_TEST)
+        assert p4_stage.solution().outlier_gate() == pytest.approx(GATE_TEST)
     save_noise(R_TEST, path, model="x.pt", gate={"nis": 123.0})
-    assert p4.Q4_solution.outlier_gate() == 123.0
-    np.testing.assert_allclose(p4.Q4_solution.observation_noise_covariance(), R_TEST)
+    assert p4_stage.solution().outlier_gate() == 123.0
+    np.testing.assert_allclose(p4_stage.solution().observation_noise_covariance(), R_TEST)
 
 
 # ------------------------------------------------------------ batches and blank frames
@@ -225,12 +228,14 @@ def test_visibility_and_gate_together_find_the_blank_frames(known_noise):
                 "missing": np.isnan(measurements[1:]).all(axis=1)}
 
     plain = run(False, visible)
-    m = p4.tracking_metrics(run(False, None), plain, run(True, visible), blank)
+    m = p4_stage.tracking_metrics(p4.Q4_solution(), run(False, None), plain,
+                                  run(True, visible), blank)
     assert m["D_frames_missing_not_visible"] == blank.sum()
     assert m["D_frames_over_gate"] == 1  # the wrong detection at t = 120
     assert m["rejection_recall"] == 1.0
     assert m["rejection_precision"] == pytest.approx(blank.sum() / (blank.sum() + 1))
-    alone = p4.tracking_metrics(run(False, None), plain, run(True, None), blank)
+    alone = p4_stage.tracking_metrics(p4.Q4_solution(), run(False, None), plain,
+                                      run(True, None), blank)
     assert alone["rejection_recall"] == 1.0 and not alone["D_visibility_used"]
     assert m["D_with_rejection_filtered_rmse"] < 0.5 * m["D_no_rejection_filtered_rmse"]
 
@@ -254,28 +259,32 @@ def test_one_function_decides_where_each_checkpoint_lives(tmp_path, monkeypatch,
     monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
     full_path, fast_path = tmp_path / "Q4_detector.pt", tmp_path / "Q4_detector_fast.pt"
     if present in ("fast", "both"):
-        _fake_checkpoint(fast_path, p4.config_for(True))
+        _fake_checkpoint(fast_path, p4_stage.config_for(True))
     if present in ("full", "both"):
-        _fake_checkpoint(full_path, p4.config_for(False))
+        _fake_checkpoint(full_path, p4_stage.config_for(False))
     before = {p: p.read_bytes() for p in (full_path, fast_path) if p.exists()}
     trained = []
 
-    def fake_train(config, progress=True, path=None, train_set=None, test_set=None):
-        trained.append((config, path))
-        _fake_checkpoint(path, config)
-        return {}
+    def fake_fit(config, train_set, test_set, progress=True):
+        trained.append(config)
+        return None, {"epoch": []}
 
-    monkeypatch.setattr(p4, "train_and_save", fake_train)
+    def fake_save(path, model, config, history):
+        trained[-1] = (config, path)
+        _fake_checkpoint(path, config)
+
+    monkeypatch.setattr(p4_stage, "fit_detector", fake_fit)
+    monkeypatch.setattr(p4_stage, "save_detector", fake_save)
     own = fast_path if fast else full_path
-    assert p4.checkpoint_path(fast) == own
-    listed = [path for path, _ in p4.missing_inputs(fast)]
+    assert p4_stage.checkpoint_path(fast) == own
+    listed = [path for path, _ in p4_stage.missing_inputs(fast)]
     other = full_path if fast else fast_path
     assert (own in listed) == (not own.exists()) and other not in listed
     for _ in range(2):  # a second run reuses what the first trained: never trains twice
-        path, reused, _ = p4.fit_or_reuse(fast)
-        assert path == own
+        model, info, reused, _ = p4_stage.train_or_reuse(fast, False, None, None)
+        assert model is not None or trained
     own_existed = present == "both" or present == ("fast" if fast else "full")
-    assert trained == ([] if own_existed else [(p4.config_for(fast), own)])
+    assert trained == ([] if own_existed else [(p4_stage.config_for(fast), own)])
     if other in before:  # the other configuration's checkpoint is never written
         assert other.read_bytes() == before[other]
     else:
@@ -289,11 +298,10 @@ def _scratch_outputs(monkeypatch, folder):
 def test_train_checks_writability_before_training(tmp_path, monkeypatch):
     _scratch_outputs(monkeypatch, tmp_path)
     (tmp_path / "Q4B_predictions.npy").mkdir()  # a folder where a file must be written
-    monkeypatch.setattr(p4, "train_and_save", lambda *a, **k: pytest.fail("trained"))
     from pset4.errors import UnwritableError
 
     with pytest.raises(UnwritableError, match="Q4B_predictions.npy"):
-        p4.train(fast=False)
+        p4_stage.validate_training_inputs(fast=False)
 
 
 @pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0,
@@ -304,11 +312,10 @@ def test_train_refuses_a_read_only_data_folder(tmp_path, monkeypatch):
     data = tmp_path / "data"
     data.mkdir()
     _scratch_outputs(monkeypatch, data)
-    monkeypatch.setattr(p4, "train_and_save", lambda *a, **k: pytest.fail("trained"))
     data.chmod(0o555)
     try:
         with pytest.raises(UnwritableError):
-            p4.train(fast=False)
+            p4_stage.validate_training_inputs(fast=False)
     finally:
         data.chmod(0o755)
 
@@ -331,19 +338,19 @@ def data_root(tmp_path, monkeypatch):
             path.write_bytes(white)
         np.save(positions_path, np.ones((len(paths), 3)))
     monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
-    _fake_checkpoint(p4.checkpoint_path(False), p4.config_for(False))
-    save_noise(R_TEST, p4.noise_path(), model="Q4_detector.pt", gate={"nis": 40.0})
+    _fake_checkpoint(p4_stage.checkpoint_path(False), p4_stage.config_for(False))
+    save_noise(R_TEST, p4_stage.noise_path(), model="Q4_detector.pt", gate={"nis": 40.0})
     for k in "BD":
-        np.save(p4.prediction_path(k), np.ones((1000, 3), np.float32))
-        np.save(p4.visibility_path(k), np.ones(1000, np.float32))
-    p4.validate_inputs(False)  # the fixture itself is valid
+        np.save(p4_stage.prediction_path(k), np.ones((1000, 3), np.float32))
+        np.save(p4_stage.visibility_path(k), np.ones(1000, np.float32))
+    p4_stage.validate_inputs(False)  # the fixture itself is valid
     return tmp_path
 
 
 def test_validate_inputs_accepts_the_course_files_without_visibility(data_root):
-    for path in map(p4.visibility_path, p4.TRAJECTORIES):
+    for path in map(p4_stage.visibility_path, p4_stage.TRAJECTORIES):
         path.unlink()
-    p4.validate_inputs(False)
+    p4_stage.validate_inputs(False)
 
 
 @pytest.mark.parametrize("case, error, match", [
@@ -369,8 +376,8 @@ def test_validate_inputs_refuses_each_bad_input(data_root, case, error, match):
     from ball import render as ball_render
     from pset4 import errors
 
-    noise = json.loads(p4.noise_path().read_text())
-    D = p4.prediction_path("D")
+    noise = json.loads(p4_stage.noise_path().read_text())
+    D = p4_stage.prediction_path("D")
     if case == "ten_rows":
         np.save(D, np.ones((10, 3), np.float32))
     elif case == "strings":
@@ -380,28 +387,28 @@ def test_validate_inputs_refuses_each_bad_input(data_root, case, error, match):
         bad[5, 1] = np.inf
         np.save(D, bad)
     elif case == "visibility_range":
-        np.save(p4.visibility_path("B"), np.full(1000, 1.5, np.float32))
+        np.save(p4_stage.visibility_path("B"), np.full(1000, 1.5, np.float32))
     elif case.startswith("R_") or case.startswith("gate_") or case == "other_model":
         value = {"R_two": ("R_diagonal_m2", [0.1, 0.1]), "R_nan": ("R_diagonal_m2", [0.1, None, 1]),
                  "R_negative": ("R_diagonal_m2", [0.1, -0.1, 0.1]),
                  "gate_low": ("gate", {"nis": 0.5}), "gate_nan": ("gate", {"nis": float("nan")}),
                  "other_model": ("model", "Q4_detector_fast.pt")}[case]
         noise[value[0]] = value[1]
-        p4.noise_path().write_text(json.dumps(noise))
+        p4_stage.noise_path().write_text(json.dumps(noise))
     elif case == "no_noise":
-        p4.noise_path().unlink()
+        p4_stage.noise_path().unlink()
     elif case == "no_checkpoint":
-        p4.checkpoint_path(False).unlink()
+        p4_stage.checkpoint_path(False).unlink()
     elif case == "planted_checkpoint":
         import torch
 
-        torch.save({"format": 2, "x": _Hook()}, p4.checkpoint_path(False))
+        torch.save({"format": 2, "x": _Hook()}, p4_stage.checkpoint_path(False))
     elif case == "positions":
         np.save(ball_render.dataset_layout(data_root)["B"][1], np.ones((999, 3)))
     elif case == "image":
         ball_render.dataset_layout(data_root)["D"][0][17].unlink()
     with pytest.raises(getattr(errors, error), match=match):
-        p4.validate_inputs(False)
+        p4_stage.validate_inputs(False)
 
 
 class _Hook:
@@ -425,30 +432,31 @@ def test_occlusion_bound_is_filterpy_fed_exact_positions(known_noise):
         kf.update(None if blank[t] else truth[t])
         estimates.append(kf.x[:3].copy())
     expected = np.sqrt(np.mean(np.sum((np.array(estimates) - truth[1:]) ** 2, axis=1)))
-    assert p4.occlusion_bound(truth, blank) == pytest.approx(expected, rel=1e-9)
+    assert occlusion_bound(p4.Q4_solution(), truth, blank) == pytest.approx(expected, rel=1e-9)
     # Occlusions cost accuracy: the bound exceeds the same filter without them.
-    assert p4.occlusion_bound(truth, blank) > 2 * p4.occlusion_bound(truth, np.zeros(120, bool))
+    seen = np.zeros(120, bool)
+    assert occlusion_bound(p4.Q4_solution(), truth, blank) > 2 * occlusion_bound(
+        p4.Q4_solution(), truth, seen)
 
 
 def test_train_checks_its_inputs_before_training(data_root, monkeypatch):
     from ball import render as ball_render
     from pset4 import errors
 
-    monkeypatch.setattr(p4, "train_and_save", lambda *a, **k: pytest.fail("trained"))
     with pytest.raises(errors.MissingInputError, match="Q4A_positions_train.npy"):
-        p4.train(fast=False)
+        p4_stage.validate_training_inputs(fast=False)
     paths, positions, _ = ball_render.dataset_layout(data_root)["train"]
     positions.parent.mkdir(parents=True)
     np.save(positions, np.ones((len(paths), 3)))
     with pytest.raises(errors.MissingInputError, match="img_000_train.png"):
-        p4.train(fast=False)
+        p4_stage.validate_training_inputs(fast=False)
 
 
 def test_a_corrupt_checkpoint_is_retrained_with_a_word(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
-    path = p4.checkpoint_path(True)
+    path = p4_stage.checkpoint_path(True)
     path.write_bytes(b"not a checkpoint")
-    assert not p4._checkpoint_matches(path, p4.config_for(True))
+    assert p4_stage.reusable_detector(path, p4_stage.config_for(True)) is None
     assert "is not a usable detector checkpoint" in capsys.readouterr().out
 
 

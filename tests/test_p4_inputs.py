@@ -25,10 +25,11 @@ from archive_only import ARCHIVE_ONLY
 from PIL import Image
 
 import ball.render as br
-import p4
 from ball.detector import load_small_images
+from common.noise_file import NoiseFileError
 from pset4 import paths
 from pset4.errors import BadInputError, MissingInputError
+from stages import p4_ball as p4_stage
 
 SIZES = {"TRAIN_SIZE": 4, "TEST_SIZE": 2, "TRAJECTORY_LENGTH": 12, "BLANK_FRAME_COUNT": 4,
          "BLANK_RUN_COUNT": 2, "BLANK_RUN_LENGTHS": (1, 3)}
@@ -40,7 +41,7 @@ def tiny(monkeypatch, tmp_path):
     """Tiny data sets; p4 reads tmp_path/data, whose trajectories have 12 frames."""
     for name, value in SIZES.items():
         monkeypatch.setattr(br, name, value)
-    monkeypatch.setattr(p4, "TRAJECTORY_FRAMES", 12)
+    monkeypatch.setattr(p4_stage, "TRAJECTORY_FRAMES", 12)
     monkeypatch.setattr(paths, "DATA_DIR", tmp_path / "data")
     return tmp_path / "data"
 
@@ -177,21 +178,21 @@ def test_an_image_of_another_format_is_refused_naming_what_it_is(tmp_path, kind)
 
 def test_train_and_figures_check_every_image_before_writing(tiny):
     course_data(tiny)
-    for name in p4.TRAJECTORIES:  # stand-ins for what pset4 train writes
-        np.save(p4.prediction_path(name), np.zeros((12, 3), np.float32))
-    p4.checkpoint_path(True).write_bytes(b"not read before the images are checked")
-    p4.noise_path().write_text(json.dumps({"R_diagonal_m2": [1, 1, 1]}))
+    for name in p4_stage.TRAJECTORIES:  # stand-ins for what pset4 train writes
+        np.save(p4_stage.prediction_path(name), np.zeros((12, 3), np.float32))
+    p4_stage.checkpoint_path(True).write_bytes(b"not read before the images are checked")
+    p4_stage.noise_path().write_text(json.dumps({"R_diagonal_m2": [1, 1, 1]}))
     before = snapshot(tiny)
     test_image = br.dataset_layout(tiny)["test"][0][1]
     test_image.write_bytes(other_format("small"))
     with pytest.raises(BadInputError, match=r"img_001_test.png: is an 8-bit RGB PNG of 320 x 240"
                        r".* \(1 of the 2 test images are not\)"):
-        p4.checked_checkpoint(fast=True)
+        p4_stage.checked_checkpoint(fast=True)
     train_image = br.dataset_layout(tiny)["B"][0][7]
     train_image.write_bytes(other_format("jpeg"))
     test_image.write_bytes(before["Q4A_data/testing_set/img_001_test.png"][0])
     with pytest.raises(BadInputError, match="img_007.png: is a JPEG image"):
-        p4.validate_training_inputs(fast=True)
+        p4_stage.validate_training_inputs(fast=True)
     after = snapshot(tiny)  # nothing was written but the two images changed here
     assert after.keys() == before.keys()
     assert {k for k in after if after[k][0] != before[k][0]} == {"Q4B_data/img_007.png"}
@@ -230,21 +231,23 @@ BAD_FIELDS = [
 @pytest.mark.parametrize("field, value", BAD_FIELDS, ids=[f"{k}={v!r}" for k, v in BAD_FIELDS])
 def test_every_field_of_the_noise_file_is_checked(tiny, field, value):
     tiny.mkdir(parents=True)
-    np.save(p4.prediction_path("B"), np.zeros((12, 3), np.float32))
+    np.save(p4_stage.prediction_path("B"), np.zeros((12, 3), np.float32))
     good = {"R_diagonal_m2": [0.01, 0.02, 0.03], "gate": {"nis": 50.0, "images": 87},
             "model": "Q4_detector.pt", "note": "n", "predictions_sha256": {"B": SHA},
             "baseline_test_mse": 0.2}
-    p4.noise_path().write_text(json.dumps(good))
-    assert p4.foreign_predictions("B")  # the sha256 differs: not ours
-    assert p4.observation_noise_from_detector()[2, 2] == 0.03
-    p4.noise_path().write_text(json.dumps({**good, field: value}))
-    for read in (lambda: p4.foreign_predictions("B"), p4.observation_noise_from_detector,
-                 p4.gate_from_detector):
-        with pytest.raises(BadInputError) as caught:
+    p4_stage.noise_path().write_text(json.dumps(good))
+    assert p4_stage.foreign_predictions("B")  # the sha256 differs: not ours
+    assert p4_stage.solution().observation_noise_covariance()[2, 2] == 0.03
+    p4_stage.noise_path().write_text(json.dumps({**good, field: value}))
+    tracker = p4_stage.solution()
+    for read in (lambda: p4_stage.foreign_predictions("B"), tracker.observation_noise_covariance,
+                 tracker.outlier_gate):
+        with pytest.raises((BadInputError, NoiseFileError)) as caught:
             read()
         text = str(caught.value)
-        assert "\n" not in text and caught.value.path == p4.noise_path()
-        assert text.startswith(f"{p4.noise_path()}: {field}") and "pset4 train --force" in text
+        assert "\n" not in text and caught.value.path == p4_stage.noise_path()
+        assert text.startswith(f"{p4_stage.noise_path()}: {field}")
+        assert "pset4 train --force" in text
 
 
 def test_noise_file_is_parsed_once_per_content(tmp_path, monkeypatch):
@@ -321,20 +324,20 @@ def test_the_archives_q4_reads_its_r_and_gate(tmp_path):
 
 def test_a_transposed_positions_file_names_the_command_that_mends_it(tiny):
     course_data(tiny)
-    for name in p4.TRAJECTORIES:
-        np.save(p4.prediction_path(name), np.zeros((12, 3), np.float32))
-    p4.checkpoint_path(True).write_bytes(b"x")
-    p4.noise_path().write_text(json.dumps({"R_diagonal_m2": [1, 1, 1]}))
+    for name in p4_stage.TRAJECTORIES:
+        np.save(p4_stage.prediction_path(name), np.zeros((12, 3), np.float32))
+    p4_stage.checkpoint_path(True).write_bytes(b"x")
+    p4_stage.noise_path().write_text(json.dumps({"R_diagonal_m2": [1, 1, 1]}))
     positions = br.dataset_layout(tiny)["test"][1]
     np.save(positions, np.load(positions).T)
-    for check in (p4.checked_checkpoint, p4.validate_training_inputs):
+    for check in (p4_stage.checked_checkpoint, p4_stage.validate_training_inputs):
         with pytest.raises(BadInputError) as caught:
             check(fast=True)
         assert caught.value.path == positions and caught.value.command == FORCE
     with pytest.raises(BadInputError):  # the plain command does not mend it ...
         br.generate_datasets(data_dir=tiny, workers=1)
     br.generate_datasets(force=True, data_dir=tiny, workers=1)  # ... the named one does
-    p4.validate_training_inputs(fast=True)
+    p4_stage.validate_training_inputs(fast=True)
 
 
 @pytest.mark.parametrize("whose", ["ours", "theirs"])
@@ -346,28 +349,28 @@ def test_a_missing_image_names_the_command_that_makes_it(tiny, whose):
     image = br.dataset_layout(tiny)["D"][0][4]
     image.unlink()
     expected = "pset4 data" if whose == "ours" else FORCE
-    assert (image, expected) in p4.missing_inputs(fast=True)
+    assert (image, expected) in p4_stage.missing_inputs(fast=True)
     with pytest.raises(MissingInputError) as caught:
-        p4.validate_training_inputs(fast=True)
+        p4_stage.validate_training_inputs(fast=True)
     assert caught.value.path == image and caught.value.command == expected
     br.generate_datasets(force=expected == FORCE, data_dir=tiny, workers=1)
     assert image.exists()
-    p4.validate_training_inputs(fast=True)
+    p4_stage.validate_training_inputs(fast=True)
 
 
 def test_bad_detections_name_the_configurations_training(tiny):
     br.generate_datasets(data_dir=tiny, workers=1)
-    np.save(p4.prediction_path("B"), np.zeros((12, 2)))
+    np.save(p4_stage.prediction_path("B"), np.zeros((12, 2)))
     with pytest.raises(BadInputError) as caught:
-        p4.load_trajectory_inputs("B", fast=True)
+        p4_stage.load_trajectory_inputs("B", fast=True)
     assert caught.value.command == "pset4 train --fast --force"
-    p4.noise_path().write_text("{")
-    np.save(p4.prediction_path("B"), np.zeros((12, 3)))
-    np.save(p4.prediction_path("D"), np.zeros((12, 3)))
-    p4.checkpoint_path(True).write_bytes(b"x")
+    p4_stage.noise_path().write_text("{")
+    np.save(p4_stage.prediction_path("B"), np.zeros((12, 3)))
+    np.save(p4_stage.prediction_path("D"), np.zeros((12, 3)))
+    p4_stage.checkpoint_path(True).write_bytes(b"x")
     with pytest.raises(BadInputError) as caught:
-        p4.checked_checkpoint(fast=True)
-    assert caught.value.path == p4.noise_path()
+        p4_stage.checked_checkpoint(fast=True)
+    assert caught.value.path == p4_stage.noise_path()
     assert caught.value.command == "pset4 train --fast --force"
 
 
@@ -379,7 +382,7 @@ def test_a_label_behind_the_camera_is_refused_before_training(tiny):
     np.save(positions_path, positions)
     before = snapshot(tiny)
     with pytest.raises(BadInputError, match=r"z > 0 m\), got z = -1 at row 2"):
-        p4.train(fast=True)
+        p4_stage.validate_training_inputs(fast=True)
     assert snapshot(tiny) == before
 
 
@@ -389,5 +392,5 @@ def test_a_truncated_frame_stops_train_before_it_trains(tiny):
     frame.write_bytes(frame.read_bytes()[:-200])  # header intact, image data cut
     before = snapshot(tiny)
     with pytest.raises(BadInputError, match="img_011.png"):
-        p4.train(fast=True)
+        p4_stage.train(fast=True)
     assert snapshot(tiny) == before  # no checkpoint, no detections

@@ -19,6 +19,7 @@ from PIL import Image
 
 import ball.render as br
 from pset4.errors import BadInputError, MissingInputError
+from stages import p4_ball as p4_stage
 
 SIZES = {"TRAIN_SIZE": 4, "TEST_SIZE": 2, "TRAJECTORY_LENGTH": 12, "BLANK_FRAME_COUNT": 4,
          "BLANK_RUN_COUNT": 2, "BLANK_RUN_LENGTHS": (1, 3)}
@@ -387,7 +388,6 @@ def test_migration_keeps_an_unreadable_old_positions_file(tmp_path):
 
 def test_train_checks_every_positions_file_before_writing(tmp_path, monkeypatch):
     """A truncated Q4D positions file stops `pset4 train` before it trains or writes."""
-    import p4
     from ball.render import dataset_layout
     from pset4 import paths
     from pset4.errors import BadInputError
@@ -399,5 +399,5 @@ def test_train_checks_every_positions_file_before_writing(tmp_path, monkeypatch)
     broken = dataset_layout(tmp_path)["D"][1]
     broken.write_bytes(broken.read_bytes()[:60])
     with pytest.raises(BadInputError, match="Q4D_positions_gt.npy"):
-        p4.validate_training_inputs(fast=True)
+        p4_stage.validate_training_inputs(fast=True)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["Q4A_data", "Q4B_data", "Q4D_data"]

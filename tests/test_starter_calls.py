@@ -13,6 +13,9 @@ from pathlib import Path
 
 import matplotlib
 
+from stages import p2_mono as p2_stage
+from stages import p3_stereo as p3_stage
+
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
@@ -313,8 +316,8 @@ def test_stereo_random_flip_follows_numpys_seed_as_the_starter_does(global_rng):
 
 def test_pset4_data_writes_the_courses_q2e_and_q3d(tmp_path, monkeypatch, global_rng):
     monkeypatch.setattr(pset4.paths, "DATA_DIR", tmp_path)
-    p2.generate_data()
-    p3.generate_data(directory=tmp_path)
+    p2_stage.generate_data()
+    p3_stage.generate_data(directory=tmp_path)
     for name, seed, h, R in (("Q2E", 402, mono_h, R_MONO), ("Q3D", 315, stereo_h, R_STEREO)):
         states = np.load(tmp_path / f"{name}_state.npy")
         measurements = np.load(tmp_path / f"{name}_measurement.npy")
@@ -331,6 +334,6 @@ def test_writing_the_data_leaves_the_global_generator_alone(tmp_path, monkeypatc
     np.random.seed(9)  # noqa: NPY002
     expected = np.random.rand()  # noqa: NPY002
     np.random.seed(9)  # noqa: NPY002
-    p2.generate_data()
-    p3.generate_data(directory=tmp_path)
+    p2_stage.generate_data()
+    p3_stage.generate_data(directory=tmp_path)
     assert np.random.rand() == expected  # noqa: NPY002

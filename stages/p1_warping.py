@@ -1,4 +1,4 @@
-"""The problem-1 stage of ``pset4``: the real stereo pair, figures 1a, 1c, 1d and their numbers.
+"""The stage of problem 1a-1d: the real stereo pair, figures 1a, 1c, 1d and their numbers.
 
 ``generate_data`` writes ``p1/data.npz`` (:mod:`p1.stereo_pair`); ``make_figures`` draws
 
@@ -31,8 +31,10 @@ from p1.problems import (
     generate_image_right,
 )
 from p1.stereo_pair import DATA_PATH, fill_holes, load_pair, write_data
+from pset4 import paths
+from pset4.atomic import save_figure
 from pset4.errors import BadInputError, MissingInputError
-from pset4.io import save_figure
+from stages import Stage
 
 #: Colour map of disparities and of error maps.
 DISPARITY_CMAP = "magma"
@@ -340,3 +342,24 @@ def make_figures(fast: bool) -> dict:
         save_figure(figure_rebuilt_disparities(pair, rebuilt, metrics), "1d_rebuilt_disparities",
                     dpi=100)
     return metrics
+
+
+def writes(command: str, force: bool, fast: bool) -> list[Path]:
+    """The folders that ``command`` writes in: p1/ when ``pset4 data`` writes the pair (it
+    is missing, or ``force``; a read-only installation with the pair in place is fine),
+    the figures."""
+    if command == "data":
+        return [DATA_PATH.parent] if force or not DATA_PATH.exists() else []
+    return [paths.figure_dir()] if command == "figures" else []
+
+
+STAGE = Stage(
+    name="p1",
+    generate_data=generate_data,
+    make_figures=make_figures,
+    missing_inputs=missing_inputs,
+    validate_inputs=validate_inputs,
+    writes=writes,
+    headlines={"1d  L1 of the rebuilt / the unwarped left view":
+               lambda m: f"{m['l1_rebuilt_left']:.3f} / {m['l1_unwarped_left']:.3f}"},
+)

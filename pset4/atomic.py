@@ -1,4 +1,4 @@
-"""Safe file output and validated input.
+"""Atomic writes: a file is written whole or not at all, and never over a user's file unasked.
 
 Every write goes through :func:`atomic_path`: the data goes to a temporary file beside the
 target, named ``.<name>.pset4-<pid>-<start>.<random>.tmp`` after the writing process (its
@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import errno
 import filecmp
-import json
 import os
 import re
 import secrets
@@ -23,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pset4.errors import BadInputError, MissingInputError, UnwritableError, UserError
+from pset4 import paths
+from pset4.errors import UnwritableError, UserError
 
 
 class ExistsError(UserError, FileExistsError):
@@ -91,7 +91,7 @@ def _temp_name(name: str) -> str:
     return f".{name}.pset4-{pid}-{process_start_ticks(pid) or 0}.{secrets.token_hex(4)}.tmp"
 
 
-def _unwritable(path: Path, error: Exception, what: str) -> UnwritableError:
+def unwritable_error(path: Path, error: Exception, what: str) -> UnwritableError:
     reason = getattr(error, "strerror", None) or str(error).strip().splitlines()[0]
     if isinstance(error, (FileExistsError, NotADirectoryError)):
         reason = "a file is in the way of a folder"
@@ -108,7 +108,7 @@ def _create_temp(path: Path) -> Path:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as error:
-        raise _unwritable(path.parent, error, "create this folder") from None
+        raise unwritable_error(path.parent, error, "create this folder") from None
     for _ in range(100):
         tmp = path.parent / _temp_name(path.name)
         try:
@@ -117,7 +117,7 @@ def _create_temp(path: Path) -> Path:
         except FileExistsError:
             continue
         except OSError as error:
-            raise _unwritable(path.parent, error, "write in this folder") from None
+            raise unwritable_error(path.parent, error, "write in this folder") from None
     raise FileExistsError(f"no free temporary name beside {path}")
 
 
@@ -144,7 +144,7 @@ def atomic_path(path: Path, force: bool = False):
         except (OSError, RuntimeError) as error:  # torch.save's full disk is a RuntimeError
             if isinstance(error, UserError) or not _is_full_or_refused(error, path.parent):
                 raise
-            raise _unwritable(path, error, "write this file") from None
+            raise unwritable_error(path, error, "write this file") from None
 
 
 #: errno values of a write that fails because of the disk or the folder, not of the code.
@@ -257,100 +257,18 @@ def save_npy(path: Path, array: np.ndarray, force: bool = False) -> Path:
     return Path(path)
 
 
-def _metrics_fix(path: Path) -> str:
-    return (f"it holds the numbers of earlier runs, so it is not replaced: repair it, or move "
-            f"it aside (mv {path} {path}.bad) and rerun the commands that write it "
-            "(pset4 figures, pset4 train, pset4 bench)")
 
 
-def load_metrics(path: Path | None = None) -> dict:
-    """The metrics written so far: {section: {name: value}} (an empty dict when there are none).
-
-    ``path`` defaults to ``outputs/metrics.json`` (``pset4.paths.METRICS_PATH``). A file
-    that is not a JSON object of objects raises ``BadInputError`` saying how to fix it:
-    the user's metrics are never silently dropped.
-    """
-    path = Path(path) if path is not None else _metrics_path()
-    if not path.exists():
-        return {}
-    try:
-        metrics = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise BadInputError(f"not valid JSON ({error}); {_metrics_fix(path)}",
-                            path=path) from None
-    except OSError as error:
-        raise BadInputError(f"cannot be read ({error.strerror or error})", path=path) from None
-    if not isinstance(metrics, dict):
-        raise BadInputError(f"expected a JSON object, got {type(metrics).__name__}; "
-                            f"{_metrics_fix(path)}", path=path)
-    bad = [key for key, value in metrics.items() if not isinstance(value, dict)]
-    if bad:
-        raise BadInputError(f"expected an object per section, got "
-                            f"{type(metrics[bad[0]]).__name__} for {bad[0]!r}; "
-                            f"{_metrics_fix(path)}", path=path)
-    return metrics
 
 
-def _metrics_path() -> Path:
-    """``pset4.paths.METRICS_PATH`` read now (tests and notebooks may point it elsewhere)."""
-    from pset4 import paths
-
-    return paths.METRICS_PATH
 
 
-def lock_path(path: Path) -> Path:
-    """The lock file beside ``path`` (``.<name>.lock``) that its writers take in turn."""
-    path = Path(path)
-    return path.with_name(f".{path.name}.lock")
 
 
-@contextmanager
-def locked(path: Path):
-    """Hold an exclusive ``fcntl.flock`` on :func:`lock_path` of ``path`` (made if missing)
-    while the block runs: a read-modify-write of ``path`` inside it loses no concurrent
-    update. The lock goes with the process, so a killed writer leaves none behind."""
-    import fcntl
-
-    lock = lock_path(path)
-    try:
-        lock.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
-    except OSError as error:
-        raise _unwritable(lock, error, "create this lock file") from None
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        yield
-    finally:
-        os.close(fd)  # releases the lock
 
 
-def update_metrics(section: str, values: dict, path: Path | None = None) -> dict:
-    """Merge ``values`` into ``metrics[section]`` and rewrite the file atomically.
-
-    The read, merge and write happen under :func:`locked`, so that concurrent updates (two
-    runs in one root) all survive. Raises ``BadInputError`` (and writes nothing) when the
-    existing file is corrupt.
-    """
-    path = Path(path) if path is not None else _metrics_path()
-    with locked(path):
-        metrics = load_metrics(path)
-        metrics.setdefault(section, {}).update(jsonable(values))
-        with atomic_path(path, force=True) as tmp:
-            tmp.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
-    return metrics
 
 
-def jsonable(value):
-    """``value`` with numpy arrays and scalars (also inside dicts and lists) as Python types."""
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return jsonable(value.tolist())
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 def keep_existing(path: Path, force: bool) -> bool:
@@ -361,97 +279,20 @@ def keep_existing(path: Path, force: bool) -> bool:
     return False
 
 
-def _shape_text(expected: tuple) -> str:
-    names = ", ".join("N" if e is None else str(e) for e in expected)
-    return f"({names},)" if len(expected) == 1 else f"({names})"
 
 
-def load_array(path: Path, expected: tuple, *, command: str, allow_nan_rows: bool = False,
-               what: str = "array") -> np.ndarray:
-    """Read a real-valued .npy file and check it; return it as float64.
-
-    ``expected`` lists the dimensions: an int is a required size, ``None`` any size.
-    ``command`` is what makes (or remakes) the file, named in every error. With
-    ``allow_nan_rows`` a row that is entirely NaN is allowed (a missing value); any
-    other NaN or inf is refused. Raises ``MissingInputError`` when the file does not
-    exist and ``BadInputError`` when it is corrupt, not numeric, of another shape, or
-    not finite; never a bare numpy error.
-    """
-    path = Path(path)
-    if not path.exists():
-        raise MissingInputError(f"{what} is missing", path=path, command=command)
-    try:
-        array = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as error:
-        raise BadInputError(f"not a readable .npy file ({error})", path=path,
-                            command=command) from None
-    if not isinstance(array, np.ndarray) or array.dtype.kind not in "fiu":
-        kind = type(array).__name__ if not isinstance(array, np.ndarray) else array.dtype
-        raise BadInputError(f"expected a real-valued {what}, got {kind}", path=path,
-                            command=command)
-    shape_ok = array.ndim == len(expected) and all(
-        e is None or e == s for e, s in zip(expected, array.shape))
-    if not shape_ok:
-        raise BadInputError(f"expected shape {_shape_text(expected)}, got {array.shape}",
-                            path=path, command=command)
-    array = array.astype(np.float64)
-    finite = np.isfinite(array)
-    if allow_nan_rows and array.ndim >= 2:
-        finite |= np.isnan(array).all(axis=-1, keepdims=True)
-    if not finite.all():
-        first = tuple(int(i) for i in np.argwhere(~finite)[0])
-        raise BadInputError(f"expected finite values, got {array[first]} at index {first}",
-                            path=path, command=command)
-    return array
 
 
-def load_json(path: Path, *, command: str, what: str = "file") -> dict:
-    """Read a JSON object from ``path``; ``MissingInputError`` / ``BadInputError`` naming
-    ``command`` when it is absent, corrupt or not an object."""
-    path = Path(path)
-    if not path.exists():
-        raise MissingInputError(f"{what} is missing", path=path, command=command)
-    try:
-        value = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise BadInputError(f"not a readable JSON file ({error})", path=path,
-                            command=command) from None
-    if not isinstance(value, dict):
-        raise BadInputError(f"expected a JSON object, got {type(value).__name__}", path=path,
-                            command=command)
-    return value
 
 
-#: The first bytes of every PNG file, and its last chunk (an empty IEND with its CRC).
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 
 
-def check_png(path: Path, *, command: str) -> Path:
-    """Raise ``MissingInputError`` / ``BadInputError`` (naming ``command``) unless ``path`` is
-    a complete PNG: the signature at the start and the IEND chunk at the end, so a file
-    truncated by a killed writer is caught without decoding it."""
-    path = Path(path)
-    if not path.exists():
-        raise MissingInputError("figure is missing", path=path, command=command)
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(len(PNG_SIGNATURE))
-            fh.seek(max(0, path.stat().st_size - len(PNG_END)))
-            tail = fh.read()
-    except OSError as error:
-        raise BadInputError(f"cannot be read ({error.strerror or error})", path=path,
-                            command=command) from None
-    if head != PNG_SIGNATURE or tail != PNG_END:
-        raise BadInputError("not a complete PNG file (truncated or corrupt)", path=path,
-                            command=command)
-    return path
 
 
 def save_figure(fig, name: str, directory: Path | None = None, dpi: int = 150) -> Path:
     """Save ``fig`` as ``directory/name.png`` (150 dpi) atomically, close it, return the path.
 
-    ``directory`` defaults to the figures folder (:data:`pset4.paths.FIGURE_DIR`, read at
+    ``directory`` defaults to the figures folder (:func:`pset4.paths.figure_dir`, read at
     call time). The PNG is written to a temporary beside it and renamed when complete
     (:func:`atomic_path`): an exception or a kill during ``savefig`` leaves the previous
     figure or none, never a truncated one under the final name. The figure is closed
@@ -461,9 +302,7 @@ def save_figure(fig, name: str, directory: Path | None = None, dpi: int = 150) -
     import matplotlib.pyplot as plt
 
     if directory is None:
-        from pset4 import paths
-
-        directory = paths.FIGURE_DIR
+        directory = paths.figure_dir()
     path = Path(directory) / f"{name}.png"
     try:
         with atomic_path(path, force=True) as tmp:

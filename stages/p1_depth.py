@@ -1,16 +1,19 @@
-"""Stage ``p1_depth``: the trained disparity network's figures and metrics (problem 1e).
+"""The stage of problem 1e: the disparity network, its training and its figures and metrics.
 
 ``make_figures`` loads the SHIPPED checkpoint ``p1/depth_checkpoint.pt`` (and the ablation
 without left-right consistency, ``p1/depth_checkpoint_no_lr.pt``, when present), renders the
 held-out synthetic pairs afresh (deterministic, seed ``TEST_SEED``), evaluates both networks
-on them and draws the figures. It never trains: ``pset4 train-depth`` does (see
-:mod:`p1.train_depth`). The seed study (:mod:`p1.depth_seed_study`), when its JSON exists,
-is quoted under ``seed_study``.
+on them and draws the figures. ``train`` (``pset4 train``, or ``pset4 train-depth``)
+trains the configuration's network (:mod:`p1.train_depth`): the full run keeps the
+shipped checkpoint unless ``--force``, the fast one writes outputs/depth/ only;
+``pset4 train-depth-ablation`` trains the run without left-right consistency. The seed
+study (:mod:`p1.depth_seed_study`), when its JSON exists, is quoted under ``seed_study``.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -20,11 +23,21 @@ from p1.depth_eval import EDGE_FRACTION, INTERIOR, evaluate_depth
 from p1.depth_seed_study import load_study
 from p1.problems import generate_image_left
 from p1.synthetic import TEST_SEED, make_dataset
-from p1.train_depth import ABLATION_CHECKPOINT, SHIPPED_CHECKPOINT, load_depth_checkpoint
+from p1.train_depth import (
+    ABLATION_CHECKPOINT,
+    CONFIGS,
+    SHIPPED_CHECKPOINT,
+    checkpoints,
+    fast_dir,
+    load_depth_checkpoint,
+    train_and_save,
+)
 from p1.train_depth import HELD_OUT_PAIRS as TRAIN_HELD_OUT_PAIRS
+from pset4 import paths
+from pset4.atomic import save_figure
 from pset4.device import free_cpu_threads
 from pset4.errors import BadInputError, MissingInputError, UserError
-from pset4.io import save_figure
+from stages import Command, Stage
 
 #: Held-out pairs evaluated at figure time, by ``fast``: the full run evaluates the same
 #: pairs as the end of training (``train_depth.HELD_OUT_PAIRS``).
@@ -38,7 +51,7 @@ def _image(array):
     return np.clip(np.moveaxis(np.asarray(array), 0, -1), 0, 1)
 
 
-def figure3(data, pred, width, examples=FIGURE3_EXAMPLES):
+def figure3_predictions(data, pred, width, examples=FIGURE3_EXAMPLES):
     """Figure 3 of the handout on synthetic pairs: input, predicted and true disparities."""
     fig, axes = plt.subplots(len(examples), 5, figsize=(17, 1.75 * len(examples) + 0.7),
                              squeeze=False, layout="constrained")
@@ -175,7 +188,7 @@ def synthetic_pair_figure(data, width, i=0):
     return fig
 
 
-def _numbers(result: dict) -> dict:
+def headline_numbers(result: dict) -> dict:
     """The metrics of an evaluation without the arrays and the per-column profiles."""
     return {"plain": result["plain"], "post_processed": result["post_processed"],
             "right": result["right"], "edge_px": result["edges"]}
@@ -212,23 +225,21 @@ def read_checkpoint(path: Path):
         return load_depth_checkpoint(path, device="cpu")
     except UserError as error:  # the loader's own words name the entry; add the restore
         raise BadInputError(f"{error.message}; restore the shipped one with `git checkout -- "
-                            f"{_shown(path)}` or retrain it", path=path,
+                            f"{shown_path(path)}` or retrain it", path=path,
                             command=command) from None
     except (RuntimeError, OSError, EOFError, KeyError, TypeError, ValueError, AttributeError,
             pickle.UnpicklingError) as error:
         # torch's own text can advise weights_only=False, which would run a planted file.
         raise BadInputError(f"not a readable depth checkpoint ({type(error).__name__}: "
                             "truncated, corrupt or not written by pset4 train-depth); restore "
-                            f"the shipped one with `git checkout -- {_shown(path)}` or retrain "
+                            f"the shipped one with `git checkout -- {shown_path(path)}` or retrain "
                             "it", path=path, command=command) from None
 
 
-def _shown(path: Path) -> str:
+def shown_path(path: Path) -> str:
     """``path`` relative to the repository when inside it (as git wants it)."""
-    from pset4.paths import CODE_ROOT
-
     try:
-        return str(Path(path).resolve().relative_to(CODE_ROOT))
+        return str(Path(path).resolve().relative_to(paths.CODE_ROOT))
     except ValueError:
         return str(path)
 
@@ -289,12 +300,12 @@ def make_figures(fast: bool) -> dict:
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(free_cpu_threads())
     try:
-        return _make_figures(fast)
+        return draw_figures(fast)
     finally:
         torch.set_num_threads(previous_threads)  # other stages run in the same process
 
 
-def _make_figures(fast: bool) -> dict:
+def draw_figures(fast: bool) -> dict:
     start = time.perf_counter()
     model, config, rig, info = load_depth_checkpoint(SHIPPED_CHECKPOINT)
     pairs = HELD_OUT_PAIRS[fast]
@@ -310,12 +321,12 @@ def _make_figures(fast: bool) -> dict:
         infos["no_lr"] = ablation_info
     pred, width = result["predictions"], rig.width
     band = result["edges"]["band_columns"]
-    save_figure(figure3(data, pred, width), "1e_figure3")
+    save_figure(figure3_predictions(data, pred, width), "1e_figure3")
     save_figure(edge_error_figure(results, width, band), "1e_edge_error")
     save_figure(post_processing_figure(data, pred, width), "1e_post_processing")
     save_figure(training_curve_figure(infos), "1e_training_curve")
     save_figure(synthetic_pair_figure(data, width), "1e_synthetic_pair")
-    metrics = _numbers(result) | {
+    metrics = headline_numbers(result) | {
         "held_out_pairs": pairs,
         "edge_band_fraction": EDGE_FRACTION,
         "interior_fraction": list(INTERIOR),
@@ -324,7 +335,7 @@ def _make_figures(fast: bool) -> dict:
            "train_pairs": config.train_pairs, "image_size": [rig.height, rig.width]},
     }
     if "no_lr" in results:
-        metrics["no_lr"] = _numbers(results["no_lr"]) | {
+        metrics["no_lr"] = headline_numbers(results["no_lr"]) | {
             "training": {k: infos["no_lr"][k] for k in ("train_seconds", "threads")}}
     study = load_study()
     if study:
@@ -340,3 +351,56 @@ def _make_figures(fast: bool) -> dict:
             for row in study]
     metrics["figure_seconds"] = time.perf_counter() - start
     return metrics
+
+
+def written_folders(checkpoint: Path, force: bool) -> list[Path]:
+    """The folders that training into ``checkpoint`` writes in: none when it keeps an
+    existing checkpoint (no ``force``), else the checkpoint's own folder, and outputs/depth/
+    too when it backs an existing one up there."""
+    checkpoint = Path(checkpoint)
+    if checkpoint.exists() and not force:
+        return []
+    return [checkpoint.parent] + ([fast_dir()] if checkpoint.exists() else [])
+
+
+def train(force: bool, fast: bool, ablation: bool = False) -> dict:
+    """Train the ``fast`` or full configuration (``ablation``: without the left-right
+    consistency term) into its checkpoint, kept unless ``force``; returns
+    ``{"checkpoint": path, "trained": bool}`` and, when trained, the held-out abs rel and
+    the seconds of training (``ablation_`` in front of each key for the ablation)."""
+    checkpoint = checkpoints(fast)[int(ablation)]
+    config = replace(CONFIGS[fast], lr_weight=0.0) if ablation else CONFIGS[fast]
+    label = (f"the {'fast ' if fast else ''}run without left-right consistency" if ablation
+             else "the fast run" if fast else "the default run")
+    summary = train_and_save(checkpoint, config, force, label)
+    metrics = {"checkpoint": shown_path(checkpoint), "trained": summary is not None}
+    if summary is not None:
+        metrics |= {"held_out_abs_rel": summary["evaluation"]["plain"]["abs_rel"],
+                    "train_seconds": summary["train_seconds"]}
+    return {f"{'ablation_' if ablation else ''}{key}": value for key, value in metrics.items()}
+
+
+def writes(command: str, force: bool, fast: bool) -> list[Path]:
+    """The folders that ``command`` writes in (``written_folders`` for train)."""
+    if command == "train":
+        return written_folders(checkpoints(fast)[0], force)
+    return [paths.figure_dir()] if command == "figures" else []
+
+
+STAGE = Stage(
+    name="p1_depth",
+    train=train,
+    make_figures=make_figures,
+    missing_inputs=missing_inputs,
+    validate_inputs=validate_inputs,
+    writes=writes,
+    headlines={"1e  abs rel of the Monodepth network, plain / post-processed":
+               lambda m: f"{m['plain']['abs_rel']:.3f} / {m['post_processed']['abs_rel']:.3f}"},
+    commands={
+        "train-depth": Command(
+            run=train, writes=lambda force, fast: written_folders(checkpoints(fast)[0], force)),
+        "train-depth-ablation": Command(
+            run=lambda force, fast: train(force, fast, ablation=True),
+            writes=lambda force, fast: written_folders(checkpoints(fast)[1], force)),
+    },
+)
