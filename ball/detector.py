@@ -50,14 +50,14 @@ from scipy import ndimage
 from torch import nn
 
 from ball import silhouette
-from ball.render import DETECTOR_SIZE, dataset_layout, downsample, read_checked, valid_cache
+from ball.dataset import dataset_layout, read_checked, valid_cache
+from ball.render import DETECTOR_SIZE, downsample
 from common.camera import HEIGHT, WIDTH, PinholeCamera, fit_pinhole, robust_line
 from common.checks import check_shape
 from common.progress import progress_bar
 from pset4.atomic import atomic_path
 from pset4.device import choose_device, free_cpu_threads
 from pset4.errors import BadInputError, MissingInputError
-from pset4.paths import DATA_DIR
 from pset4.reads import load_array
 
 #: Printed when data is missing.
@@ -118,9 +118,10 @@ class BallImageDataset(torch.utils.data.Dataset):
         self.positions = torch.from_numpy(positions.astype(np.float32))
 
     @classmethod
-    def from_folder(cls, name: str, data_dir: Path = DATA_DIR, limit: int | None = None,
+    def from_folder(cls, name: str, data_dir: Path | None = None, limit: int | None = None,
                     progress: bool = True) -> BallImageDataset:
-        """The data set ``name`` ("train", "test", "B", "D") of ``data_dir`` (first ``limit``).
+        """The data set ``name`` ("train", "test", "B", "D") of ``data_dir`` (first ``limit``;
+        default: the data folder).
 
         The positions file is checked (shape (N, 3), finite: ``pset4.reads.load_array``).
         Raises ``MissingInputError`` naming ``pset4 data`` when its files are missing.

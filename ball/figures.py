@@ -10,8 +10,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Rectangle
 
+from ball.dataset import dataset_layout, read_png
 from ball.detector import BallImageDataset, image_routes, locate, project_labels, view_parts
-from ball.render import dataset_layout, read_png
 from common import process
 from common.metrics import posterior_std
 from common.plotting import new_3d_axes, set_equal_3d

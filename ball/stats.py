@@ -26,7 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ball.render import BALL_RADIUS, CLEARLY_RED_EXCESS, read_png
+from ball.dataset import read_png
+from ball.render import BALL_RADIUS, CLEARLY_RED_EXCESS
 from common.camera import HEIGHT, WIDTH, fit_pinhole
 from common.checks import check_shape
 

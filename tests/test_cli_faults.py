@@ -278,7 +278,7 @@ def p4_inputs(root: Path, noise: str | None) -> None:
     positions and detections of the right shapes, a checkpoint placeholder, ``noise``."""
     from PIL import Image
 
-    from ball.render import dataset_layout
+    from ball.dataset import dataset_layout
 
     data = root / "data"
     data.mkdir(parents=True)

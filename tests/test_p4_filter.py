@@ -10,6 +10,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.stats import chi2
 
 import p4
+from ball import dataset as ball_dataset
 from ball.evaluation import GATE_MARGIN, occlusion_bound
 from common import process
 from common.consistency import consistency_summary, normalized_squared
@@ -326,11 +327,12 @@ def test_train_refuses_a_read_only_data_folder(tmp_path, monkeypatch):
 @pytest.fixture
 def data_root(tmp_path, monkeypatch):
     """A complete, valid set of make_figures' inputs in tmp_path (white 640 x 480 PNGs)."""
+    from ball import dataset as ball_dataset
     from ball import render as ball_render
     from ball.noise import save_noise
 
-    white = ball_render.encode_png(ball_render.blank_image())
-    layout = ball_render.dataset_layout(tmp_path)
+    white = ball_dataset.encode_png(ball_render.blank_image())
+    layout = ball_dataset.dataset_layout(tmp_path)
     for name in ("test", "B", "D"):
         paths, positions_path, _ = layout[name]
         positions_path.parent.mkdir(parents=True, exist_ok=True)
@@ -373,7 +375,6 @@ def test_validate_inputs_accepts_the_course_files_without_visibility(data_root):
 def test_validate_inputs_refuses_each_bad_input(data_root, case, error, match):
     import json
 
-    from ball import render as ball_render
     from pset4 import errors
 
     noise = json.loads(p4_stage.noise_path().read_text())
@@ -404,9 +405,9 @@ def test_validate_inputs_refuses_each_bad_input(data_root, case, error, match):
 
         torch.save({"format": 2, "x": _Hook()}, p4_stage.checkpoint_path(False))
     elif case == "positions":
-        np.save(ball_render.dataset_layout(data_root)["B"][1], np.ones((999, 3)))
+        np.save(ball_dataset.dataset_layout(data_root)["B"][1], np.ones((999, 3)))
     elif case == "image":
-        ball_render.dataset_layout(data_root)["D"][0][17].unlink()
+        ball_dataset.dataset_layout(data_root)["D"][0][17].unlink()
     with pytest.raises(getattr(errors, error), match=match):
         p4_stage.validate_inputs(False)
 
@@ -440,12 +441,11 @@ def test_occlusion_bound_is_filterpy_fed_exact_positions(known_noise):
 
 
 def test_train_checks_its_inputs_before_training(data_root, monkeypatch):
-    from ball import render as ball_render
     from pset4 import errors
 
     with pytest.raises(errors.MissingInputError, match="Q4A_positions_train.npy"):
         p4_stage.validate_training_inputs(fast=False)
-    paths, positions, _ = ball_render.dataset_layout(data_root)["train"]
+    paths, positions, _ = ball_dataset.dataset_layout(data_root)["train"]
     positions.parent.mkdir(parents=True)
     np.save(positions, np.ones((len(paths), 3)))
     with pytest.raises(errors.MissingInputError, match="img_000_train.png"):

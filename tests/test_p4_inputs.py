@@ -25,6 +25,7 @@ from archive_only import ARCHIVE_ONLY
 from PIL import Image
 
 import ball.render as br
+from ball import dataset as ball_dataset
 from ball.detector import load_small_images
 from common.noise_file import NoiseFileError
 from pset4 import paths
@@ -61,7 +62,7 @@ def pil_small(path: Path) -> np.ndarray:
 def course_data(data: Path, seed: int = 7) -> None:
     """A course-format data folder made by someone else (other positions, PIL's encoder)."""
     rng = np.random.default_rng(seed)
-    for name, (images, positions_path, _) in br.dataset_layout(data).items():
+    for name, (images, positions_path, _) in ball_dataset.dataset_layout(data).items():
         positions = np.stack([rng.uniform(-1, 1, len(images)), rng.uniform(-1, 1, len(images)),
                               rng.uniform(5, 8, len(images))], axis=-1)
         positions_path.parent.mkdir(parents=True, exist_ok=True)
@@ -85,9 +86,9 @@ def replace_with_older_copies(tmp_path: Path, data: Path) -> None:
 
 
 def test_images_replaced_by_older_copies_are_read_not_the_cache(tiny, tmp_path):
-    br.generate_datasets(data_dir=tiny, workers=1)
+    ball_dataset.generate_datasets(data_dir=tiny, workers=1)
     replace_with_older_copies(tmp_path, tiny)
-    for name, (images, _, cache) in br.dataset_layout(tiny).items():
+    for name, (images, _, cache) in ball_dataset.dataset_layout(tiny).items():
         assert cache.exists()
         expected = np.stack([pil_small(p) for p in images])
         assert np.array_equal(load_small_images(images, cache, progress=False), expected), name
@@ -95,31 +96,31 @@ def test_images_replaced_by_older_copies_are_read_not_the_cache(tiny, tmp_path):
     assert planned.sum() == 4
     truth = np.zeros(12, dtype=bool)
     truth[[2, 5]] = True
-    assert np.array_equal(br.blank_frames(tiny), truth)
+    assert np.array_equal(ball_dataset.blank_frames(tiny), truth)
 
 
 def test_pset4_data_refreshes_a_stale_cache(tiny, tmp_path):
-    br.generate_datasets(data_dir=tiny, workers=1)
+    ball_dataset.generate_datasets(data_dir=tiny, workers=1)
     replace_with_older_copies(tmp_path, tiny)
-    br.generate_datasets(data_dir=tiny, workers=1)
-    for images, _, cache in br.dataset_layout(tiny).values():
+    ball_dataset.generate_datasets(data_dir=tiny, workers=1)
+    for images, _, cache in ball_dataset.dataset_layout(tiny).values():
         with np.load(cache) as archive:
             assert np.array_equal(archive["images"], np.stack([pil_small(p) for p in images]))
-        assert br.valid_cache(images, cache) is not None
+        assert ball_dataset.valid_cache(images, cache) is not None
 
 
 def test_a_cache_without_its_key_or_of_other_files_is_not_used(tmp_path):
     image = br.render_label(np.array([0.0, 0.0, 5.0]))
-    br.write_png(tmp_path / "a.png", image)
+    ball_dataset.write_png(tmp_path / "a.png", image)
     cache = tmp_path / "cache.npy"
     np.save(cache, np.zeros((1, 120, 160, 3), np.uint8))  # newer than the PNG, but no key
     assert np.array_equal(load_small_images([tmp_path / "a.png"], cache, progress=False)[0],
                           pil_small(tmp_path / "a.png"))
-    keyed = br.save_cache(tmp_path / "c.npz", np.zeros((1, 120, 160, 3), np.uint8),
-                          br.source_key([tmp_path / "a.png"]))
-    assert br.valid_cache([tmp_path / "a.png"], keyed) is not None
-    br.write_png(tmp_path / "a.png", br.blank_image(), force=True)  # same name, new bytes
-    assert br.valid_cache([tmp_path / "a.png"], keyed) is None
+    keyed = ball_dataset.save_cache(tmp_path / "c.npz", np.zeros((1, 120, 160, 3), np.uint8),
+                          ball_dataset.source_key([tmp_path / "a.png"]))
+    assert ball_dataset.valid_cache([tmp_path / "a.png"], keyed) is not None
+    ball_dataset.write_png(tmp_path / "a.png", br.blank_image(), force=True)  # same name, new bytes
+    assert ball_dataset.valid_cache([tmp_path / "a.png"], keyed) is None
 
 
 # ----------------------------------------------------------------------------- one format
@@ -166,14 +167,14 @@ def test_an_image_of_another_format_is_refused_naming_what_it_is(tmp_path, kind)
     path.write_bytes(other_format(kind))
     with Image.open(path) as img:  # PIL alone would convert it without a word
         assert np.asarray(img.convert("RGB")).shape[-1] == 3
-    for read in (br.read_png, br.read_checked,
+    for read in (ball_dataset.read_png, ball_dataset.read_checked,
                  lambda p: load_small_images([p], progress=False)):
         with pytest.raises(BadInputError) as caught:
             read(path)
         text = str(caught.value)
         assert "\n" not in text and str(path) in text and KINDS[kind] in text
         assert "expected an 8-bit RGB PNG of 640 x 480" in text and FORCE in text
-    assert not br.png_is_sound(path)
+    assert not ball_dataset.png_is_sound(path)
 
 
 def test_train_and_figures_check_every_image_before_writing(tiny):
@@ -183,12 +184,12 @@ def test_train_and_figures_check_every_image_before_writing(tiny):
     p4_stage.checkpoint_path(True).write_bytes(b"not read before the images are checked")
     p4_stage.noise_path().write_text(json.dumps({"R_diagonal_m2": [1, 1, 1]}))
     before = snapshot(tiny)
-    test_image = br.dataset_layout(tiny)["test"][0][1]
+    test_image = ball_dataset.dataset_layout(tiny)["test"][0][1]
     test_image.write_bytes(other_format("small"))
     with pytest.raises(BadInputError, match=r"img_001_test.png: is an 8-bit RGB PNG of 320 x 240"
                        r".* \(1 of the 2 test images are not\)"):
         p4_stage.checked_checkpoint(fast=True)
-    train_image = br.dataset_layout(tiny)["B"][0][7]
+    train_image = ball_dataset.dataset_layout(tiny)["B"][0][7]
     train_image.write_bytes(other_format("jpeg"))
     test_image.write_bytes(before["Q4A_data/testing_set/img_001_test.png"][0])
     with pytest.raises(BadInputError, match="img_007.png: is a JPEG image"):
@@ -200,18 +201,20 @@ def test_train_and_figures_check_every_image_before_writing(tiny):
 
 @pytest.mark.parametrize("kind", ["jpeg", "small", "rgba"])
 def test_pset4_data_keeps_a_users_image_in_a_set_of_ours(tiny, kind, capsys):
-    br.generate_datasets(data_dir=tiny, workers=1)
-    image = br.dataset_layout(tiny)["train"][0][1]
+    ball_dataset.generate_datasets(data_dir=tiny, workers=1)
+    image = ball_dataset.dataset_layout(tiny)["train"][0][1]
     image.write_bytes(other_format(kind))
-    br.dataset_layout(tiny)["B"][0][3].unlink()  # a missing one of ours is not rendered first
+    # A missing one of ours is not rendered first.
+    ball_dataset.dataset_layout(tiny)["B"][0][3].unlink()
     before = snapshot(tiny)
     with pytest.raises(BadInputError) as caught:
-        br.generate_datasets(data_dir=tiny, workers=1)
+        ball_dataset.generate_datasets(data_dir=tiny, workers=1)
     assert caught.value.path == image and caught.value.command == FORCE
     assert KINDS[kind] in str(caught.value)
     assert snapshot(tiny) == before  # not one byte, not one time stamp
-    br.generate_datasets(force=True, data_dir=tiny, workers=1)  # the named command works
-    assert br.png_is_sound(image) and br.dataset_layout(tiny)["B"][0][3].exists()
+    ball_dataset.generate_datasets(force=True, data_dir=tiny, workers=1)  # the named command works
+    assert ball_dataset.png_is_sound(image)
+    assert ball_dataset.dataset_layout(tiny)["B"][0][3].exists()
 
 
 # ----------------------------------------------------------------------------- noise file
@@ -328,38 +331,38 @@ def test_a_transposed_positions_file_names_the_command_that_mends_it(tiny):
         np.save(p4_stage.prediction_path(name), np.zeros((12, 3), np.float32))
     p4_stage.checkpoint_path(True).write_bytes(b"x")
     p4_stage.noise_path().write_text(json.dumps({"R_diagonal_m2": [1, 1, 1]}))
-    positions = br.dataset_layout(tiny)["test"][1]
+    positions = ball_dataset.dataset_layout(tiny)["test"][1]
     np.save(positions, np.load(positions).T)
     for check in (p4_stage.checked_checkpoint, p4_stage.validate_training_inputs):
         with pytest.raises(BadInputError) as caught:
             check(fast=True)
         assert caught.value.path == positions and caught.value.command == FORCE
     with pytest.raises(BadInputError):  # the plain command does not mend it ...
-        br.generate_datasets(data_dir=tiny, workers=1)
-    br.generate_datasets(force=True, data_dir=tiny, workers=1)  # ... the named one does
+        ball_dataset.generate_datasets(data_dir=tiny, workers=1)
+    ball_dataset.generate_datasets(force=True, data_dir=tiny, workers=1)  # ... the named one does
     p4_stage.validate_training_inputs(fast=True)
 
 
 @pytest.mark.parametrize("whose", ["ours", "theirs"])
 def test_a_missing_image_names_the_command_that_makes_it(tiny, whose):
     if whose == "ours":
-        br.generate_datasets(data_dir=tiny, workers=1)
+        ball_dataset.generate_datasets(data_dir=tiny, workers=1)
     else:
         course_data(tiny)
-    image = br.dataset_layout(tiny)["D"][0][4]
+    image = ball_dataset.dataset_layout(tiny)["D"][0][4]
     image.unlink()
     expected = "pset4 data" if whose == "ours" else FORCE
     assert (image, expected) in p4_stage.missing_inputs(fast=True)
     with pytest.raises(MissingInputError) as caught:
         p4_stage.validate_training_inputs(fast=True)
     assert caught.value.path == image and caught.value.command == expected
-    br.generate_datasets(force=expected == FORCE, data_dir=tiny, workers=1)
+    ball_dataset.generate_datasets(force=expected == FORCE, data_dir=tiny, workers=1)
     assert image.exists()
     p4_stage.validate_training_inputs(fast=True)
 
 
 def test_bad_detections_name_the_configurations_training(tiny):
-    br.generate_datasets(data_dir=tiny, workers=1)
+    ball_dataset.generate_datasets(data_dir=tiny, workers=1)
     np.save(p4_stage.prediction_path("B"), np.zeros((12, 2)))
     with pytest.raises(BadInputError) as caught:
         p4_stage.load_trajectory_inputs("B", fast=True)
@@ -376,7 +379,7 @@ def test_bad_detections_name_the_configurations_training(tiny):
 
 def test_a_label_behind_the_camera_is_refused_before_training(tiny):
     course_data(tiny)
-    positions_path = br.dataset_layout(tiny)["train"][1]
+    positions_path = ball_dataset.dataset_layout(tiny)["train"][1]
     positions = np.load(positions_path)
     positions[2, 2] = -1.0
     np.save(positions_path, positions)
@@ -388,7 +391,7 @@ def test_a_label_behind_the_camera_is_refused_before_training(tiny):
 
 def test_a_truncated_frame_stops_train_before_it_trains(tiny):
     course_data(tiny)
-    frame = br.dataset_layout(tiny)["B"][0][-1]
+    frame = ball_dataset.dataset_layout(tiny)["B"][0][-1]
     frame.write_bytes(frame.read_bytes()[:-200])  # header intact, image data cut
     before = snapshot(tiny)
     with pytest.raises(BadInputError, match="img_011.png"):

@@ -16,6 +16,7 @@ from scipy import stats
 from skimage.draw import disk
 from skimage.measure import label, regionprops
 
+from ball.dataset import encode_png, png_is_sound
 from ball.render import (
     BALL_RADIUS,
     apparent_radius,
@@ -23,14 +24,12 @@ from ball.render import (
     blank_run_lengths,
     blank_runs,
     downsample,
-    encode_png,
     image_extent,
     image_seed,
     in_view,
     is_blank,
     label_to_camera,
     planned_blank_frames,
-    png_is_sound,
     render_ball,
     render_label,
     sample_positions,
@@ -187,7 +186,7 @@ def measured_profiles(images, depths):
 def course_like_renders():
     """Renders of the Q4A test positions with a whole ball (the course's box, so the
     off-axis stretch is the course's too), and their depths."""
-    from ball.render import expected_positions
+    from ball.dataset import expected_positions
 
     camera = label_to_camera(expected_positions()["test"])
     camera = camera[in_view(camera)][:40]
@@ -384,7 +383,7 @@ def test_noise_and_stripes_are_options_that_still_work():
 
 def write_set(folder, positions, **options):
     """PNGs of label-frame positions (N, 3) in ``folder``; their paths."""
-    from ball.render import write_png
+    from ball.dataset import write_png
 
     folder.mkdir(exist_ok=True)
     paths = []
