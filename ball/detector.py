@@ -75,11 +75,11 @@ def load_small_images(paths, cache: Path | None = None, size=DETECTOR_SIZE,
     """Downsampled uint8 images (N, h, w, 3) of the PNGs ``paths`` (each 640 x 480 RGB).
 
     Uses ``cache`` (written by ``pset4 data``) when it was made from exactly these PNGs
-    as they are now (``ball.render.valid_cache``: each file's name and the sha256 of its
+    as they are now (``ball.dataset.valid_cache``: each file's name and the sha256 of its
     bytes recorded in the cache and compared for equality); otherwise decodes and
     downsamples each PNG (the cache is never written here). Raises ``MissingInputError``
     naming ``pset4 data`` when an image is missing and ``BadInputError`` when one is not
-    an 8-bit RGB PNG of 640 x 480 (``ball.render.read_checked``).
+    an 8-bit RGB PNG of 640 x 480 (``ball.dataset.read_checked``).
     """
     paths = [Path(p) for p in paths]
     missing = [p for p in paths if not p.exists()]

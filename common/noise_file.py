@@ -8,7 +8,7 @@ The file is one JSON object. Every field it may hold is checked when it is read:
 
 - ``R_diagonal_m2`` (required): 3 finite positive variances, m²;
 - ``gate`` (optional): an object whose ``nis`` is a finite NIS threshold >= 1 and whose
-  other entries are finite numbers (``p4.calibrate_gate``'s record);
+  other entries are finite numbers (``ball.evaluation.calibrate_gate``'s record);
 - ``model``, ``note`` (optional): strings (the checkpoint's file name, a remark);
 - ``predictions_sha256`` (optional): an object mapping a trajectory name to the sha256
   (64 lower-case hex digits) of the predictions file ``pset4 train`` wrote;

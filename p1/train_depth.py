@@ -44,7 +44,7 @@ from pset4.device import choose_device, free_cpu_threads
 #: The shipped checkpoints (committed) and their evaluation summaries.
 SHIPPED_CHECKPOINT = Path(__file__).with_name("depth_checkpoint.pt")
 ABLATION_CHECKPOINT = Path(__file__).with_name("depth_checkpoint_no_lr.pt")
-#: Held-out pairs evaluated at the end of training and at figure time (``depth_pipeline``).
+#: Held-out pairs evaluated at the end of training and at figure time (``stages.p1_depth``).
 HELD_OUT_PAIRS = 64
 
 

@@ -29,8 +29,15 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ball import render as ball_render
+from ball import dataset as ball_dataset
 from ball import stats as ball_stats
+from ball.dataset import (
+    RERENDER,
+    check_image_formats,
+    data_command,
+    dataset_layout,
+    generate_datasets,
+)
 from ball.detector import (
     BallImageDataset,
     DetectorConfig,
@@ -56,13 +63,6 @@ from ball.figures import (
     y_direction,
 )
 from ball.noise import save_noise
-from ball.render import (
-    RERENDER,
-    check_image_formats,
-    data_command,
-    dataset_layout,
-    generate_datasets,
-)
 from common import kalman, process
 from common.noise_file import NoiseFileError, read_noise_file
 from p4 import (
@@ -149,7 +149,7 @@ def solution() -> Q4_solution:
 def generate_data(force: bool = False, fast: bool = False) -> None:
     """Render data/Q4A_data, Q4B_data, Q4D_data (~2100 PNGs; kept when present).
 
-    ``fast`` renders the same files: the course's layout (``ball.render.dataset_layout``)
+    ``fast`` renders the same files: the course's layout (``ball.dataset.dataset_layout``)
     is fixed and the data are byte-identical either way, so a later full run never sees a
     smaller set.
     """
@@ -302,8 +302,8 @@ def validate_training_inputs(fast: bool = False) -> None:
     """Check what ``train`` needs before it trains (minutes) or writes anything: the outputs
     can be written (``UnwritableError``), every positions file (Q4A, Q4B, Q4D) is (N, 3)
     and finite with z > 0, and every image of Q4A, Q4B and Q4D exists and is an 8-bit RGB PNG of
-    640 x 480 by its header (``ball.render.check_image_formats``). A missing file is a
-    ``MissingInputError`` naming the command that makes it (``ball.render.data_command``),
+    640 x 480 by its header (``ball.dataset.check_image_formats``). A missing file is a
+    ``MissingInputError`` naming the command that makes it (``ball.dataset.data_command``),
     a bad one a ``BadInputError`` naming ``pset4 data --force --only p4``. ``pset4 train``
     calls it first."""
     check_files_writable(train_outputs(fast))
@@ -390,7 +390,7 @@ def training_summary(info: dict, train_images: int) -> dict:
 def missing_inputs(fast: bool = False) -> list[tuple[Path, str]]:
     """(path, command that makes it) of each input of ``make_figures`` that is missing.
 
-    The data files are made by ``ball.render.data_command`` (``pset4 data``, or with
+    The data files are made by ``ball.dataset.data_command`` (``pset4 data``, or with
     ``--force`` where a plain run would refuse), the rest by ``pset4 train`` of the
     configuration. The visibility files are optional (the course's own predictions come
     without one).
@@ -446,7 +446,7 @@ def checked_checkpoint(fast: bool = False) -> dict:
     checkpoint's contents (``read_checkpoint``), so that the caller reads it once.
 
     The images it reads (Q4A test, Q4D) are checked by their headers (8-bit RGB PNG of
-    640 x 480: ``ball.render.check_image_formats``). Each error names the command that
+    640 x 480: ``ball.dataset.check_image_formats``). Each error names the command that
     mends it: ``pset4 data --force --only p4`` for a bad data file, ``pset4 train
     [--fast]`` for a noise file of another detector, ``... --force`` for a corrupt one.
     """
@@ -534,13 +534,13 @@ def make_figures(fast: bool = False) -> dict:
 
     Every input is checked first (``checked_checkpoint``), the checkpoint read once;
     nothing in data/ is written.
-    The blank frames of Q4D are read from its images (``ball_render.blank_frames``).
+    The blank frames of Q4D are read from its images (``ball_dataset.blank_frames``).
     """
 
 
     model, info = detector_from_checkpoint(checked_checkpoint(fast), checkpoint_path(fast))
     y_dir = y_direction(info["camera"])
-    blank = np.asarray(ball_render.blank_frames(data_dir()), dtype=bool)
+    blank = np.asarray(ball_dataset.blank_frames(data_dir()), dtype=bool)
     B = track("B", remove_outliers=False)
     D_plain = track("D", remove_outliers=False)
     D_gated = track("D", remove_outliers=True)
