@@ -12,14 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.camera import (  # noqa: F401 (the stereo map, here too)
-    BASELINE,
-    FOCAL,
-    RIGHT_IMAGE_MAP,
-    project,
-    project_jacobian,
-    to_right_image,
-)
+from common.camera import BASELINE, FOCAL, project, project_jacobian, to_right_image
 from common.checks import position_function, position_jacobian
 from p2 import PIXEL_VARIANCE, Q2_solution
 
@@ -56,8 +49,6 @@ def stereo_project_jacobian(points: np.ndarray) -> np.ndarray:
     zero = np.zeros_like(z)
     disparity_row = np.stack([zero, zero, -FOCAL * BASELINE / z**2], axis=-1)
     return np.concatenate([project_jacobian(points), disparity_row[..., None, :]], axis=-2)
-
-
 
 
 def in_front(states: np.ndarray) -> np.ndarray:

@@ -257,36 +257,12 @@ def save_npy(path: Path, array: np.ndarray, force: bool = False) -> Path:
     return Path(path)
 
 
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 def keep_existing(path: Path, force: bool) -> bool:
     """True, after saying so, when ``path`` exists and ``force`` is False: the caller keeps it."""
     if Path(path).exists() and not force:
         print(f"  {path} exists; kept (pass --force to regenerate)", flush=True)
         return True
     return False
-
-
-
-
-
-
-
-
-
-
 
 
 def save_figure(fig, name: str, directory: Path | None = None, dpi: int = 150) -> Path:

@@ -94,7 +94,7 @@ def checkpoint_path(fast: bool = False) -> Path:
     """Where the checkpoint of the fast (``fast``) or the full configuration lives.
 
     The one place that decides it: ``train`` writes there, ``missing_inputs`` and
-    ``make_figures`` read there, the notebook saves there. No fallback to the other
+    ``make_figures`` read there. No fallback to the other
     configuration's file, so a fast run never writes over the full detector and a
     full run never trains into (or twice beside) the fast one.
     """
@@ -142,8 +142,6 @@ def read_noise(command: str = "pset4 train --force") -> dict | None:
 def solution() -> Q4_solution:
     """The graded filter reading the noise file of the data folder (``noise_path``)."""
     return type("Q4_solution", (Q4_solution,), {"noise_file": noise_path()})()
-
-
 
 
 def generate_data(force: bool = False, fast: bool = False) -> None:
@@ -238,14 +236,6 @@ def train_or_reuse(fast: bool, force: bool, train_set, test_set):
         save_detector(path, model, config, history)
         info = {"config": asdict(config), "history": history}
     return model, info, found is not None, time.perf_counter() - start
-
-
-
-
-
-
-
-
 
 
 def _sha256(path: Path) -> str:
@@ -385,8 +375,6 @@ def training_summary(info: dict, train_images: int) -> dict:
     }
 
 
-
-
 def missing_inputs(fast: bool = False) -> list[tuple[Path, str]]:
     """(path, command that makes it) of each input of ``make_figures`` that is missing.
 
@@ -471,8 +459,6 @@ def checked_checkpoint(fast: bool = False) -> dict:
     return read_checkpoint(checkpoint_path(fast))
 
 
-
-
 def track(name: str, remove_outliers: bool, use_visibility: bool = True) -> dict:
     """Filter data set ``name``'s detections from t = 1 on; return arrays for figures/metrics.
 
@@ -493,32 +479,6 @@ def track(name: str, remove_outliers: bool, use_visibility: bool = True) -> dict
             "covs": covs, "accepted": result.accepted, "nis": result.nis,
             "missing": np.isnan(z[1:]).all(axis=1),
             "detection_nis": detection_nis(detections[1:], result)}
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 
 
 def render_comparison_figure():

@@ -696,8 +696,6 @@ def test_missing_inputs_are_named_per_folder_and_command(tmp_path, monkeypatch):
     assert cli.missing_problem("pset4 figures", fast=False) is None
 
 
-
-
 @pytest.mark.parametrize("fast", [False, True], ids=["full", "fast"])
 @pytest.mark.parametrize("stage", sorted(STAGE_MODULES))
 def test_each_stage_lists_its_missing_inputs_until_they_exist(stage, fast, tmp_path,

@@ -379,7 +379,6 @@ def test_missing_data_names_the_command(tmp_path, monkeypatch):
         p2_stage.DATA.load()
 
 
-
 def test_pset4_data_refuses_a_kept_file_it_would_not_read_before_writing(tmp_path, monkeypatch):
     from pset4.errors import BadInputError
 
