@@ -167,6 +167,7 @@ if __name__ == "__main__":  # the starter's main: 4b, 4c and 4d on data/Q4B_*, d
             ax.set_ylabel("z (m)")
             ax.set_title(f"{name} vs z")
         fig.suptitle(title)
+        fig.subplots_adjust(left=0.03, right=0.97, wspace=0.35)
         return fig
 
     def filtered(detections, visible, remove_outliers):
@@ -176,13 +177,14 @@ if __name__ == "__main__":  # the starter's main: 4b, 4c and 4d on data/Q4B_*, d
         return means
 
     try:
-        files = {"Q4B_predictions.npy": (TRAJECTORY_FRAMES, 3),
-                 "Q4B_data/Q4B_positions_gt.npy": (TRAJECTORY_FRAMES, 3),
-                 "Q4D_predictions.npy": (TRAJECTORY_FRAMES, 3),
-                 "Q4D_data/Q4D_positions_gt.npy": (TRAJECTORY_FRAMES, 3)}
-        b_detections, b_truth, d_detections, d_truth = read_main_inputs(__file__, files)
+        frames = (TRAJECTORY_FRAMES, 3)
+        b_truth, d_truth = read_main_inputs(__file__, {
+            "Q4B_data/Q4B_positions_gt.npy": frames, "Q4D_data/Q4D_positions_gt.npy": frames})
+        b_detections, d_detections = read_main_inputs(__file__, {
+            "Q4B_predictions.npy": frames, "Q4D_predictions.npy": frames}, made_by="pset4 train")
         visibility = Path(__file__).resolve().parent / "data" / "Q4D_visible.npy"
-        d_visible = (read_main_inputs(__file__, {visibility.name: (TRAJECTORY_FRAMES,)})[0]
+        d_visible = (read_main_inputs(__file__, {visibility.name: (TRAJECTORY_FRAMES,)},
+                                      made_by="pset4 train")[0]
                      if visibility.exists() else None)
         figures = {
             "4b_trajectory": tracks_figure(b_truth, b_detections,

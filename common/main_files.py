@@ -13,26 +13,44 @@ import numpy as np
 from common.checks import check_shape
 
 
-def read_main_inputs(script, files: dict) -> list[np.ndarray]:
+def read_main_inputs(script, files: dict, made_by: str = "pset4 data") -> list[np.ndarray]:
     """The arrays of ``files`` ({file name: trailing shape}) in the data/ folder beside
     ``script``, in order; only numpy and ``common``, as in the autograder's archive.
 
-    Raises ``FileNotFoundError`` (a missing file) or ``ValueError`` (an unreadable one, or
-    one of another shape), each with a one-line message naming the file.
+    Raises ``FileNotFoundError`` (a missing file, naming ``made_by``, the command that
+    makes it) or ``ValueError`` (an unreadable one, or one of another shape), each with a
+    one-line message naming the file.
     """
     folder = Path(script).resolve().parent / "data"
     arrays = []
     for name, shape in files.items():
         path = folder / name
         if not path.is_file():
-            raise FileNotFoundError(f"{path} is missing: the course's data files go in "
-                                    f"{folder} (`pset4 data` makes them)")
+            raise FileNotFoundError(f"{path} is missing: the course's files go in {folder} "
+                                    f"(`{made_by}` makes it there, or in $PSET4_ROOT/data "
+                                    "when PSET4_ROOT is set: copy it here)")
         try:
             array = np.load(path, allow_pickle=False)
         except (OSError, ValueError) as error:
-            raise ValueError(f"{path}: not a readable .npy file ({error})") from None
+            raise ValueError(f"{path}: not a readable .npy file ({numpy_reason(error, path)})") \
+                from None
         arrays.append(check_shape(str(path), array, shape))
     return arrays
+
+
+def numpy_reason(error: Exception, path) -> str:
+    """Why numpy refused the file at ``path``, without its advice to allow pickles (which
+    would run code from the file): no .npy header at all, or an array of Python objects."""
+    text = " ".join(str(error).split())
+    if "allow_pickle" not in text:
+        return text
+    try:
+        with open(path, "rb") as file:
+            header = file.read(6)
+    except OSError:
+        header = b""
+    return ("it holds Python objects, not numbers" if header == b"\x93NUMPY"
+            else "it has no .npy header: not a file written by numpy.save")
 
 
 def check_rows(name: str, states: np.ndarray, measurements: np.ndarray) -> None:

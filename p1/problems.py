@@ -364,6 +364,10 @@ if __name__ == "__main__":  # the starter's main: figures 1a, 1c, 1d from data.n
     import matplotlib.pyplot as plt
 
     here = Path(__file__).resolve().parent
+    if not (here / "data.npz").is_file():
+        print(f"problems.py: error: {here / 'data.npz'} is missing: `pset4 data --only p1` "
+              "makes it (the course ships it beside problems.py)", file=sys.stderr)
+        sys.exit(2)
     try:
         with np.load(here / "data.npz", allow_pickle=False) as data:
             left, right = (torch.from_numpy(data[key]) for key in ("left_image", "right_image"))

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.main_files import numpy_reason
 from pset4.errors import BadInputError, MissingInputError
 
 
@@ -35,7 +36,7 @@ def load_array(path: Path, expected: tuple, *, command: str, allow_nan_rows: boo
     try:
         array = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as error:
-        raise BadInputError(f"not a readable .npy file ({error})", path=path,
+        raise BadInputError(f"not a readable .npy file ({numpy_reason(error, path)})", path=path,
                             command=command) from None
     if not isinstance(array, np.ndarray) or array.dtype.kind not in "fiu":
         kind = type(array).__name__ if not isinstance(array, np.ndarray) else array.dtype

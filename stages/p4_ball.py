@@ -152,7 +152,12 @@ def generate_data(force: bool = False, fast: bool = False) -> None:
     smaller set.
     """
     del fast
-    generate_datasets(force=force, data_dir=data_dir())
+    layout = dataset_layout(data_dir())
+    for name, counts in generate_datasets(force=force, data_dir=data_dir()).items():
+        folder = layout[name][0][0].parent
+        print(f"  {folder}: {counts['rendered']} images rendered, {counts['kept']} kept"
+              + (f" ({counts['broken']} broken ones replaced)" if counts["broken"] else ""),
+              flush=True)
 
 
 def train_outputs(fast: bool = False) -> list[Path]:

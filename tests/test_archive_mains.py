@@ -98,7 +98,7 @@ def test_each_main_writes_its_figures_from_the_archive(archive, script, tmp_path
 
 @pytest.mark.parametrize("script, missing", [("p2.py", "Q2E_measurement.npy"),
                                              ("p3.py", "Q3D_measurement.npy"),
-                                             ("p4.py", "Q4B_predictions.npy"),
+                                             ("p4.py", "Q4B_positions_gt.npy"),
                                              ("p1/problems.py", "data.npz")])
 def test_each_main_without_its_data_says_so_in_one_line_and_exits_2(archive, script, missing):
     result = run_main(archive, script)
@@ -106,6 +106,30 @@ def test_each_main_without_its_data_says_so_in_one_line_and_exits_2(archive, scr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and missing in lines[0] and "error" in lines[0], result.stderr
     assert not (archive / Path(script).parent / "outputs").exists()
+
+
+@pytest.mark.parametrize("name, command", [("Q4B_predictions.npy", "`pset4 train`"),
+                                           ("Q4B_data/Q4B_positions_gt.npy", "`pset4 data`")])
+def test_a_missing_file_of_p4_names_the_command_that_makes_it(archive, tmp_path, name, command):
+    code = tmp_path / "code"
+    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
+    write_data(code)
+    (code / "data" / name).unlink()
+    result = run_main(code, "p4.py")
+    assert result.returncode == 2
+    [line] = result.stderr.strip().splitlines()
+    assert line.startswith(f"p4.py: error: {code / 'data' / name} is missing") and command in line
+
+
+def test_a_text_file_named_npy_is_said_to_be_no_npy_file(archive, tmp_path):
+    code = tmp_path / "code"
+    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
+    write_data(code)
+    (code / "data" / "Q2E_state.npy").write_text("0.1 0.2 0.3\n")
+    result = run_main(code, "p2.py")
+    assert result.returncode == 2
+    [line] = result.stderr.strip().splitlines()
+    assert "no .npy header" in line and "pickle" not in line
 
 
 def test_a_state_file_of_another_shape_is_one_line_naming_it(archive, tmp_path):
