@@ -10,8 +10,8 @@ to ``outputs/metrics.json`` under the stage's name. Benchmarks are modules of
 ``benchmarks/`` with ``run(fast: bool) -> (table: str, numbers: dict)``.
 
 Every command first checks the environment (``PSET4_ROOT``, ``PSET4_FAST``,
-``PSET4_THREADS``), removes the temporaries that killed runs left in the folders the
-stages write (never those of a run still going), and checks that
+``PSET4_THREADS``), removes the temporaries that killed runs left in the folders it
+writes (never those of a run still going), and checks that those folders are writable and
 ``outputs/metrics.json`` is readable. A user's mistake is printed as one line naming
 the file and the command that fixes it, exit status 2; a bug keeps its traceback.
 """
@@ -57,11 +57,13 @@ def say(message: str) -> None:
     print(f"[pset4] {message}", flush=True)
 
 
-def _writes(step: str, args) -> list[Path]:
+def _writes(step: str, args, force: bool | None = None) -> list[Path]:
     """The folders that ``step`` ("data", "train", "figures") of the selected stages writes
-    in (each stage's ``writes``)."""
+    in (each stage's ``writes``); with ``force=True``, every folder it may write in (where
+    a killed run may have left a temporary)."""
+    force = args.force if force is None else force
     return [folder for stage in stages.selected(args.only)
-            for folder in stage.writes(step, args.force, args.fast)]
+            for folder in stage.writes(step, force, args.fast)]
 
 
 def _raise_all(command: str, problems: list) -> None:
@@ -155,7 +157,9 @@ def early_input_problems(args) -> list:
 
 
 def cmd_data(args) -> None:
-    _raise_all("pset4 data", preflight_problems(_writes("data", args), metrics=False))
+    sweep(_writes("data", args, force=True))
+    writes = _writes("data", args)
+    _raise_all("pset4 data", preflight_problems(writes, metrics=False))
     for name, generate in _stage_steps("generate_data", args.only):
         say(f"data: {name}")
         generate(args.force, args.fast)
@@ -164,7 +168,9 @@ def cmd_data(args) -> None:
 def cmd_train(args) -> None:
     # Check before training (minutes) that its checkpoints, predictions and metrics can be
     # saved, and the training inputs of each stage.
-    problems = preflight_problems([*_writes("train", args), paths.output_dir()])
+    sweep([*_writes("train", args, force=True), paths.output_dir()])
+    writes = [*_writes("train", args), paths.output_dir()]
+    problems = preflight_problems(writes)
     problems += validation_problems(args.fast, args.only, "validate_training_inputs")
     _raise_all("pset4 train", problems)
     for name, train in _stage_steps("train", args.only):
@@ -180,7 +186,9 @@ def configuration(fast: bool) -> str:
 
 def cmd_figures(args) -> None:
     # Read and check every stage's inputs first: a problem stops before anything is written.
-    problems = preflight_problems([paths.output_dir(), *_writes("figures", args)])
+    writes = [paths.output_dir(), *_writes("figures", args)]
+    sweep(writes)
+    problems = preflight_problems(writes)
     missing = missing_problem("pset4 figures", args.fast, args.only)
     if missing is not None:
         problems.append(missing)
@@ -194,6 +202,7 @@ def cmd_figures(args) -> None:
 
 
 def cmd_bench(args) -> None:
+    sweep([paths.output_dir()])
     _raise_all("pset4 bench", preflight_problems([paths.output_dir()]))
     for module_name in BENCHMARKS:
         say(f"benchmark: {module_name}")
@@ -203,11 +212,13 @@ def cmd_bench(args) -> None:
 
 
 def cmd_zip(args) -> None:
+    sweep([paths.output_dir()])
     _raise_all("pset4 zip", preflight_problems([paths.output_dir()], metrics=False))
     say(f"autograder archive: {build_zip()}")
 
 
 def cmd_report(args) -> None:
+    sweep([paths.output_dir()])
     _raise_all("pset4 report", preflight_problems([paths.output_dir()]))
     say(f"report: {build_report()}")
 
@@ -218,8 +229,9 @@ def stage_commands() -> dict:
     def runner(name: str, stage_name: str):
         def run(args):
             command = stages.stage(stage_name).commands[name]
-            _raise_all(f"pset4 {name}", preflight_problems(
-                command.writes(args.force, args.fast), metrics=False))
+            sweep(command.writes(True, args.fast))
+            writes = command.writes(args.force, args.fast)
+            _raise_all(f"pset4 {name}", preflight_problems(writes, metrics=False))
             command.run(args.force, args.fast)
         return run
 
@@ -283,6 +295,8 @@ def _stage_list(text: str) -> list[str]:
 def cmd_all(args) -> None:
     table = commands()
     # Every folder that some step writes, checked before the first step writes anything.
+    sweep([*_writes("data", args, force=True), *_writes("train", args, force=True),
+           paths.output_dir(), *_writes("figures", args)])
     writes = [*_writes("data", args), *_writes("train", args), paths.output_dir(),
               *_writes("figures", args)]
     _raise_all("pset4 all", preflight_problems(writes) + early_input_problems(args))
@@ -342,19 +356,12 @@ def user_error_text(error: BaseException) -> str | None:
     return None
 
 
-def swept_folders() -> list[Path]:
-    """Where killed runs may leave temporaries: outputs/ and every folder a stage writes."""
-    folders = [paths.output_dir()]
-    for stage in stages.selected():
-        for step in ("data", "train", "figures"):
-            folders += [*stage.writes(step, True, False), *stage.writes(step, True, True)]
-    return [folder for folder in dict.fromkeys(folders)
-            if not any(folder.is_relative_to(other) and folder != other for other in folders)]
-
-
-def sweep(folders=None) -> list:
-    """Remove the stale temporaries of killed runs (``swept_folders``); say so."""
-    removed = sweep_stale_temporaries(*(folders or swept_folders()))
+def sweep(folders) -> list:
+    """Remove the stale temporaries that killed runs left in ``folders`` (the folders the
+    command writes: only those, so that a command imports no stage it does not run); say
+    so. Temporaries of a run still going are kept."""
+    folders = list(dict.fromkeys(Path(folder) for folder in folders))
+    removed = sweep_stale_temporaries(*folders)
     if removed:
         say(f"removed {len(removed)} temporary file(s) left by killed runs, such as "
              f"{removed[0]}")
@@ -364,7 +371,8 @@ def sweep(folders=None) -> list:
 def run(args) -> int:
     """Run the parsed command ``args.function(args)`` as ``pset4`` does; its exit status.
 
-    The environment is checked, stale temporaries swept; a user's mistake is printed as
+    The environment is checked (each command sweeps the stale temporaries of the folders
+    it writes before it checks them); a user's mistake is printed as
     one line (exit status 2), a bug keeps its traceback. The progress bars draw only on a
     terminal or in a notebook (``common.progress.progress_bar``).
     """
@@ -373,7 +381,6 @@ def run(args) -> int:
 
         check_environment()
         args.fast = args.fast or fast_mode()
-        sweep()
         args.function(args)
     except Exception as error:
         text = user_error_text(error)

@@ -17,7 +17,6 @@ def test_a_user_error_is_one_line_and_status_2(monkeypatch, capsys):
         raise BadInputError("expected shape (N, 6), got (99, 3)", path=Path("x.npy"))
 
     monkeypatch.setattr(cli, "cmd_data", fail)
-    monkeypatch.setattr(cli, "sweep", lambda: [])
     monkeypatch.delenv("PSET4_FAST", raising=False)
     assert cli.main(["data", "--only", "p2"]) == 2
     assert capsys.readouterr().out.strip().splitlines() == [
