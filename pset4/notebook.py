@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from argparse import Namespace
 
+import stages
 from pset4 import cli, paths
 from pset4.errors import MissingInputError
 from pset4.metrics import jsonable, load_metrics
@@ -47,6 +48,10 @@ def run_step(step: str, stage: str, fast: bool, force: bool = False) -> dict:
     command runs it (its inputs checked first, its metrics stored in outputs/metrics.json);
     returns the stage's metrics. A user's mistake is raised, with its one-line message."""
     commands = {"data": cli.cmd_data, "train": cli.cmd_train, "figures": cli.cmd_figures}
+    if step not in commands:
+        raise ValueError(f"step: expected one of {', '.join(commands)}, got {step!r}")
+    if stage not in stages.names():
+        raise ValueError(f"stage: expected one of {', '.join(stages.names())}, got {stage!r}")
     paths.check_environment()
     commands[step](Namespace(only=[stage], fast=fast, force=force))
     return load_metrics().get(stage, {})

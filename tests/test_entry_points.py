@@ -32,3 +32,13 @@ def test_only_refuses_an_empty_stage_name(text):
     with pytest.raises(argparse.ArgumentTypeError, match="unknown stage ''"):
         _stage_list(text)
     assert _stage_list(" p2 ,p3") == ["p2", "p3"]
+
+
+@pytest.mark.parametrize("step, stage, named, value", [
+    ("draw", "p2", "step", "draw"), ("figures", "p5", "stage", "p5"),
+    ("figures", "p2,p3", "stage", "p2,p3")])
+def test_the_notebooks_step_refuses_an_unknown_step_or_stage(step, stage, named, value):
+    from pset4.notebook import run_step
+
+    with pytest.raises(ValueError, match=rf"{named}: expected one of .*got '{value}'"):
+        run_step(step, stage, fast=True)
