@@ -8,6 +8,7 @@ through ``stages.stage`` and ``stages.selected``.
 """
 
 import ast
+import functools
 import json
 from pathlib import Path
 
@@ -60,6 +61,7 @@ def imports(path: Path, name: str, known: set[str]) -> set[str]:
     return found
 
 
+@functools.cache
 def graph() -> dict[str, set[str]]:
     files = module_files()
     return {name: imports(path, name, set(files)) for name, path in files.items()}
