@@ -563,7 +563,8 @@ visible frames reaches #num(p4.D_bound_exact_detections_rmse) m, and ours is
 #fig("4d_with_rejection", caption: [4d: the same with `remove_outliers=True`: the estimate on the
   frames where no ball is seen (a missing measurement: the filter only predicts) is marked.])
 
-The code (`p4.py`: visibility to missing rows, the gate's calibration, the filter call; and
-the update of the shared loop `common/kalman.py`):
+The code: visibility to missing rows and the filter call (`p4.py`), the gate's calibration
+on the test images (`ball/evaluation.py`), and the update of the shared loop
+(`common/kalman.py`):
 
 #text(size: 7.5pt, raw(sys.inputs.at("outlier_code", default: "(built by pset4 report)"), lang: "python", block: true))
