@@ -51,11 +51,6 @@ def stereo_project_jacobian(points: np.ndarray) -> np.ndarray:
     return np.concatenate([project_jacobian(points), disparity_row[..., None, :]], axis=-2)
 
 
-def in_front(states: np.ndarray) -> np.ndarray:
-    """Mask (...) of states (..., 6) in front of the camera (z > 0), where h is defined."""
-    return states[..., 2] > 0
-
-
 class Q3_solution(Q2_solution):
     """The stereo fly tracker: problem 2's filter with the measurement z = (u_L, v_L, d_L)."""
 

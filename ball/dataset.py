@@ -65,7 +65,7 @@ def encode_png(image: np.ndarray, level: int = PNG_COMPRESS_LEVEL) -> bytes:
         return struct.pack(">I", len(payload)) + tag + payload + struct.pack(">I", crc)
 
     header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8-bit RGB
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", data)
+    return (PNG_SIGNATURE + chunk(b"IHDR", header) + chunk(b"IDAT", data)
             + chunk(b"IEND", b""))
 
 
@@ -417,7 +417,7 @@ def _not_ours(name: str, folder: Path, what: str, path: Path, count: int, missin
     return error(f"{count} {what} image(s) of {name} ({folder}); this data set was not made by "
                  "this version of `pset4 data` (its positions differ), so they are not "
                  "re-rendered alone: restore them, or re-render every data set, replacing "
-                 "these files", path=path, command="pset4 data --force --only p4")
+                 "these files", path=path, command=RERENDER)
 
 
 def _images_are_ours(paths, positions, blank) -> bool:

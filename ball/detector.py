@@ -60,8 +60,6 @@ from pset4.device import choose_device, free_cpu_threads
 from pset4.errors import BadInputError, MissingInputError
 from pset4.reads import load_array
 
-#: Printed when data is missing.
-MAKE_DATA = "run `pset4 data` to render it"
 #: Version of the checkpoint's contents; older checkpoints (no fitted camera, no
 #: ``locator`` for the balls the CNN does not see whole) are refused.
 CHECKPOINT_FORMAT = 3
@@ -764,7 +762,7 @@ def train_detector(train_set: BallImageDataset, test_set: BallImageDataset | Non
 
 
 def save_detector(path: Path, model: BallNet, config: DetectorConfig, history: dict,
-                    extra: dict | None = None) -> Path:
+                  extra: dict | None = None) -> Path:
     """Write the model's weights, config, fitted camera and history to ``path`` atomically.
 
     Only tensors and plain lists, dicts, numbers and strings: it loads with

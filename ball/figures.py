@@ -35,11 +35,6 @@ def plot_learning_curve(ax, history: dict, baseline_mse: float | None = None):
     return lines
 
 
-#: How each route of ``ball.detector.locate`` is named in the figures.
-ROUTE_NAMES = {"cnn": "CNN (ball in view)", "silhouette": "silhouette fit (ball cut by the border)",
-               "guess": "no ball: mean white-image position"}
-
-
 def plot_test_examples(axes, images, truth, predictions, camera: dict, routes, half: int = 60):
     """Test images (N, 480, 640, 3) with the true (N, 3) and predicted (N, 3) centres
     projected through the fitted ``camera``, one ax per image; ``routes`` (N,) says which
@@ -256,4 +251,3 @@ def partly_visible_errors(ax, model, data_dir) -> dict:
     ax.set_title("Q4A balls cut by the image border: error of the silhouette fit", fontsize=10)
     ax.legend(fontsize="small")
     return out
-

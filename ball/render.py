@@ -474,5 +474,3 @@ def image_seed(set_number: int, index: int) -> np.random.Generator:
 
 
 # ----------------------------------------------------------------------------- data sets
-
-

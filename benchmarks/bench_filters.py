@@ -1,4 +1,4 @@
-"""Benchmark: per-step cost of issue 19's filters, against filterpy's equivalent where there is one.
+"""Benchmark: per-step cost of the filters beyond the EKF, against filterpy's where there is one.
 
 Each filter runs one trajectory of the mono problem (99 steps) in this process, interleaved
 with its filterpy counterpart call by call (order alternating), so a load change of the

@@ -2,7 +2,8 @@
 
 :func:`compare` simulates Monte Carlo runs whose x_0 is drawn from the filters' own prior
 N(p0, P0) (a consistency test judges a filter against the model it assumes), filters
-them mono (u_L, v_L) and stereo (u_L, v_L, d_L) with every filter, and runs the
+them with every filter under one model (mono ``Q2_solution`` or stereo ``Q3_solution``),
+and runs the
 reference (:func:`common.reference.rao_blackwellised_filter`) in independent replicas on
 the first runs. It returns a plain dict; :func:`plot_comparison` draws it.
 """

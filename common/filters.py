@@ -337,8 +337,6 @@ def inverse_depth_predict(mean, cov, A, Q):
 # ----------------------------------------------------------------- the filters
 
 
-IEKF_STEPS = FilterSteps(predict, iterated_update)
-UKF_STEPS = FilterSteps(predict, unscented_update)
 INVERSE_DEPTH_STEPS = FilterSteps(inverse_depth_predict, update)
 
 
@@ -375,5 +373,5 @@ def run_inverse_depth(model, observations, mean0, cov0) -> FilterResult:
                         result.nis, result.accepted)
 
 
-#: The filters compared in issue 19, by name.
+#: The filters compared beside the EKF (figures 2f and 3), by name.
 FILTERS = {"ekf": run_ekf, "iekf": run_iekf, "ukf": run_ukf, "inverse_depth": run_inverse_depth}

@@ -2,7 +2,7 @@
 and p3.py and by the report's stages alike.
 
 Positions in the camera frame (x right, y down, z forward, metres), measurements in pixels
-(u column, v row); matplotlib is imported inside the functions.
+(u column, v row); matplotlib is imported when the module is (``common.plotting``).
 """
 
 from __future__ import annotations
@@ -17,7 +17,6 @@ from common.metrics import posterior_std
 def plot_simulation(states, observations):
     """Figure 2c: the simulated trajectory in 3D and its measurements in the image."""
     import matplotlib.pyplot as plt
-
 
     fig = plt.figure(figsize=(12, 5))
     ax3 = plotting.new_3d_axes(fig, 121)
@@ -35,7 +34,6 @@ def plot_simulation(states, observations):
 
 def plot_predicted_measurements(ax, measurements, obs_means, obs_covs, every: int = 1):
     """Predicted measurements with 95 % ellipses over the measurements, on an image-plane ax."""
-
     plotting.plot_image_measurements(ax, measurements, label="measurement", color="black", s=6)
     ax.plot(obs_means[:, 0], obs_means[:, 1], color="tab:blue", lw=0.9, zorder=3,
             label="predicted measurement")
@@ -48,7 +46,6 @@ def plot_predicted_measurements(ax, measurements, obs_means, obs_covs, every: in
 
 def plot_estimated_positions(fig, position, states, means, covs, title, every: int = 10):
     """Estimated positions with 95 % ellipsoids (every ``every`` steps) over the true trajectory."""
-
     ax = plotting.new_3d_axes(fig, position)
     plotting.plot_trajectory_3d(ax, states[:, :3], color="black")
     ax.plot(*means[:, :3].T, color="tab:blue", lw=1.0, label="EKF estimate")

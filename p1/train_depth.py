@@ -28,7 +28,6 @@ import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from common.progress import progress_bar
@@ -174,8 +173,8 @@ def train(config: DepthTrainConfig = DEFAULT, rig: StereoRig | None = None, devi
     return model, info
 
 
-def save_depth_checkpoint(path: Path, model: DepthNet, config: DepthTrainConfig, rig: StereoRig,
-                    info: dict) -> Path:
+def save_depth_checkpoint(path: Path, model: DepthNet, config: DepthTrainConfig,
+                          rig: StereoRig, info: dict) -> Path:
     """Write the weights, configuration, rig and training info to ``path`` atomically."""
     payload = {"state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
                "config": asdict(config) | {"channels": list(config.channels)},
@@ -352,8 +351,3 @@ def train_and_save(checkpoint: Path, config: DepthTrainConfig, force: bool,
     print(f"  {label}: {info['train_seconds']:.0f} s of training, held-out abs rel "
           f"{plain['abs_rel']:.3f}, a1 {plain['a1']:.3f}; wrote {checkpoint}", flush=True)
     return summary
-
-
-def history_arrays(summary: dict) -> dict:
-    """The loss history of a summary as numpy arrays."""
-    return {k: np.asarray(v) for k, v in summary["history"].items()}

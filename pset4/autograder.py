@@ -16,7 +16,7 @@ from pset4.paths import CODE_ROOT
 MODULES = ("p1/problems.py", "p2.py", "p3.py", "p4.py", "plot_helper.py")
 #: The packages of the shared mathematics whose modules go in when the archive's code imports
 #: them: ``common/``. None of the tooling (``pset4/``) or of problem 4's renderer and
-#: detector (``ball/``), which the problems import only inside their stage functions.
+#: detector (``ball/``) or of the stages (``stages/``): the graded files import none of them.
 PACKAGES = ("common",)
 
 

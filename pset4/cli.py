@@ -133,7 +133,7 @@ def validation_problems(fast: bool, only=None, function: str = "validate_inputs"
     return problems
 
 
-#: The steps that make or remake inputs of later steps (``pset4 all``, ``python pN.py``).
+#: The steps that make or remake inputs of later steps (``pset4 all``).
 MAKING_STEPS = ("data", "train")
 
 
@@ -146,8 +146,8 @@ def _mended_on_the_way(error, force: bool) -> bool:
 
 
 def early_input_problems(args) -> list:
-    """For a command whose first steps make inputs of its later ones (``pset4 all``,
-    ``python pN.py``): every problem of the selected stages' training and figure inputs
+    """For a command whose first steps make inputs of its later ones (``pset4 all``):
+    every problem of the selected stages' training and figure inputs
     (``validate_training_inputs``, ``validate_inputs``) that no step of this run mends, found
     before its first step writes. Without ``--force`` an existing bad file is kept by every
     step, so it is reported now; a missing one that ``pset4 data`` or ``train`` makes is not."""
@@ -260,7 +260,7 @@ def commands() -> dict:
 
 
 def add_run_options(parser: argparse.ArgumentParser) -> None:
-    """``--fast`` and ``--force``, the options of every command (and of ``python pN.py``)."""
+    """``--fast`` and ``--force``, the options of every command."""
     parser.add_argument("--fast", action="store_true",
                         help="small configuration (as PSET4_FAST=1), for CI and quick checks")
     parser.add_argument("--force", action="store_true",
@@ -310,17 +310,16 @@ def cmd_all(args) -> None:
     print(summary(), flush=True)
 
 
-def summary(only=None) -> str:
-    """Where everything this run made is (what exists), and the headline numbers of the
-    metrics of every stage (of those named in ``only`` when given: each stage's
-    ``headlines``)."""
+def summary() -> str:
+    """Where everything this run made is (what exists), and the headline numbers of every
+    stage's metrics (each stage's ``headlines``)."""
     output = paths.output_dir()
     places = [("report", output / "pset4_report.pdf"), ("autograder", output / "autograder.zip"),
               ("figures", paths.figure_dir()), ("metrics", paths.metrics_path()),
               ("data", paths.data_dir())]
     lines = [f"  {label:11s} {path}" for label, path in places if path.exists()]
     metrics = load_metrics()
-    for stage in stages.selected(only):
+    for stage in stages.selected():
         for label, text in stage.headlines.items():
             try:
                 lines.append(f"  {label:60s} {text(metrics[stage.name])}")
@@ -343,8 +342,6 @@ def user_error_text(error: BaseException) -> str | None:
     (permissions, read-only or full file system, a file in the way of a folder). Anything
     else keeps its traceback.
     """
-
-
     if isinstance(error, (UserError, NoiseFileError)):
         return str(error)
     if isinstance(error, (FileNotFoundError, FileExistsError)) and error.errno is None:

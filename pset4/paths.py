@@ -91,46 +91,35 @@ def check_environment(environ=None) -> None:
     raise_all("bad environment values", problems)
 
 
-def _root_at_import() -> Path | None:
-    """``PSET4_ROOT``'s folder, or None when its value is bad (using a folder then raises)."""
-    try:
-        return work_root(os.environ.get("PSET4_ROOT"))
-    except BadEnvironmentError:
-        return None
+#: Set one of these to a folder to point it elsewhere (a test, a notebook); None (the
+#: default) means the folder of the work root, read from ``PSET4_ROOT`` at each call.
+DATA_DIR: Path | None = None
+OUTPUT_DIR: Path | None = None
+FIGURE_DIR: Path | None = None
+METRICS_PATH: Path | None = None
 
 
-#: Where data/ and outputs/ live: the repository, unless ``PSET4_ROOT`` names another folder.
-#: Read them through the functions below, at call time (a test or a notebook may point
-#: them elsewhere after the import). With a bad ``PSET4_ROOT`` they are None and each
-#: function raises the ``BadEnvironmentError`` that says why.
-WORK_ROOT = _root_at_import()
-DATA_DIR = None if WORK_ROOT is None else WORK_ROOT / "data"
-OUTPUT_DIR = None if WORK_ROOT is None else WORK_ROOT / "outputs"
-FIGURE_DIR = None if OUTPUT_DIR is None else OUTPUT_DIR / "figures"
-METRICS_PATH = None if OUTPUT_DIR is None else OUTPUT_DIR / "metrics.json"
-
-
-def _folder(value) -> Path:
-    if value is None:
-        work_root(os.environ.get("PSET4_ROOT"))  # raises the BadEnvironmentError
-    return Path(value)
+def current_root() -> Path:
+    """The folder of data/ and outputs/, from ``PSET4_ROOT`` now (``work_root``): a bad
+    value raises the ``BadEnvironmentError`` that says why."""
+    return work_root(os.environ.get("PSET4_ROOT"))
 
 
 def data_dir() -> Path:
     """The data folder: data/ of the work root."""
-    return _folder(DATA_DIR)
+    return Path(DATA_DIR) if DATA_DIR is not None else current_root() / "data"
 
 
 def output_dir() -> Path:
     """The results folder: outputs/ of the work root."""
-    return _folder(OUTPUT_DIR)
+    return Path(OUTPUT_DIR) if OUTPUT_DIR is not None else current_root() / "outputs"
 
 
 def figure_dir() -> Path:
     """Where the figures go: outputs/figures/."""
-    return _folder(FIGURE_DIR)
+    return Path(FIGURE_DIR) if FIGURE_DIR is not None else output_dir() / "figures"
 
 
 def metrics_path() -> Path:
     """The metrics of every stage: outputs/metrics.json."""
-    return _folder(METRICS_PATH)
+    return Path(METRICS_PATH) if METRICS_PATH is not None else output_dir() / "metrics.json"

@@ -5,7 +5,6 @@ was found and the command that remakes it. Never a silent conversion.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -56,23 +55,6 @@ def load_array(path: Path, expected: tuple, *, command: str, allow_nan_rows: boo
         raise BadInputError(f"expected finite values, got {array[first]} at index {first}",
                             path=path, command=command)
     return array
-
-
-def load_json(path: Path, *, command: str, what: str = "file") -> dict:
-    """Read a JSON object from ``path``; ``MissingInputError`` / ``BadInputError`` naming
-    ``command`` when it is absent, corrupt or not an object."""
-    path = Path(path)
-    if not path.exists():
-        raise MissingInputError(f"{what} is missing", path=path, command=command)
-    try:
-        value = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise BadInputError(f"not a readable JSON file ({error})", path=path,
-                            command=command) from None
-    if not isinstance(value, dict):
-        raise BadInputError(f"expected a JSON object, got {type(value).__name__}", path=path,
-                            command=command)
-    return value
 
 
 #: The first bytes of every PNG file, and its last chunk (an empty IEND with its CRC).

@@ -97,4 +97,3 @@ def build_report(output: Path | None = None, template: Path = TEMPLATE) -> Path:
             typst.compile(str(source), output=str(tmp), root=str(paths.output_dir()),
                           sys_inputs=sources())
     return Path(output)
-

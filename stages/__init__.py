@@ -103,6 +103,10 @@ def stage(name: str) -> Stage:
     found = importlib.import_module(MODULES[name]).STAGE
     if not isinstance(found, Stage) or found.name != name:
         raise TypeError(f"{MODULES[name]}.STAGE: expected the Stage {name!r}, got {found!r}")
+    listed = {command for command, (owner, _) in COMMANDS.items() if owner == name}
+    if set(found.commands) != listed:
+        raise TypeError(f"{MODULES[name]}.STAGE.commands: expected {sorted(listed)} "
+                        f"(stages.COMMANDS), got {sorted(found.commands)}")
     return found
 
 

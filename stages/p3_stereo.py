@@ -17,7 +17,7 @@ from common.metrics import STATE_NAMES, by_axis, posterior_std, rmse
 from common.particle import bootstrap_filter
 from common.plotting import plot_consistency
 from p2 import Q2_solution
-from p3 import DATA_SEED, Q3_solution, in_front
+from p3 import DATA_SEED, Q3_solution
 from pset4 import paths
 from pset4.atomic import save_figure
 from stages import Stage
@@ -58,6 +58,12 @@ def validate_inputs(fast: bool = False, directory=None) -> None:
     """Read and check every input of :func:`make_figures` (the Q3D files, and that the EKFs
     can follow the measurements); write nothing."""
     filter_data_set(*DATA.load(directory), directory)
+
+
+def in_front(states: np.ndarray) -> np.ndarray:
+    """Mask (...) of states (..., 6) in front of the camera (z > 0), where h is defined (the
+    particle filter's support)."""
+    return states[..., 2] > 0
 
 
 def simulate_runs(runs: int, seed: int = MONTE_CARLO_SEED, steps: int = STEPS):

@@ -47,11 +47,10 @@ from ball.detector import (
     save_detector,
     train_detector,
 )
-from ball.evaluation import (  # noqa: F401
+from ball.evaluation import (
     calibrate_gate,
     detection_nis,
     detector_metrics,
-    mse_table,
     tracking_metrics,
 )
 from ball.figures import (
@@ -209,22 +208,6 @@ def fit_detector(config: DetectorConfig, train_set, test_set, progress: bool = T
     return model, history
 
 
-def train_and_save(config: DetectorConfig, path, progress: bool = True, train_set=None,
-                   test_set=None) -> dict:
-    """Train the detector with ``config`` on Q4A_data, save its checkpoint at ``path``
-    (``checkpoint_path(fast)`` is the configuration's) and return its history
-    (``fit_detector``). For the notebook: shows a tqdm bar. ``train_set``, ``test_set``:
-    the Q4A data sets already read (default: read them here)."""
-    check_files_writable([path])
-    if train_set is None:
-        train_set = BallImageDataset.from_folder("train", data_dir=data_dir(), progress=progress)
-    if test_set is None:
-        test_set = BallImageDataset.from_folder("test", data_dir=data_dir(), progress=progress)
-    model, history = fit_detector(config, train_set, test_set, progress)
-    save_detector(path, model, config, history)
-    return history
-
-
 def train_or_reuse(fast: bool, force: bool, train_set, test_set):
     """``(model, checkpoint entries, reused, seconds)``: the configuration's detector,
     trained on the data sets given and saved, unless its checkpoint was trained with the
@@ -244,7 +227,6 @@ def train_or_reuse(fast: bool, force: bool, train_set, test_set):
 
 
 def _sha256(path: Path) -> str:
-
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
@@ -336,7 +318,6 @@ def train(force: bool = False, fast: bool = False) -> dict:
     metrics (``detector_metrics``) with ``kept_predictions``, the data sets whose
     predictions file was kept.
     """
-
     # Every image is read (its current cache, or the PNG decoded) before anything is
     # written: a truncated frame stops the command before minutes of training.
     sets = {name: BallImageDataset.from_folder(name, data_dir=data_dir())
@@ -501,8 +482,6 @@ def make_figures(fast: bool = False) -> dict:
     nothing in data/ is written.
     The blank frames of Q4D are read from its images (``ball_dataset.blank_frames``).
     """
-
-
     model, info = detector_from_checkpoint(checked_checkpoint(fast), checkpoint_path(fast))
     y_dir = y_direction(info["camera"])
     blank = np.asarray(ball_dataset.blank_frames(data_dir()), dtype=bool)

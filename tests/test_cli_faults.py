@@ -52,7 +52,7 @@ def _log(what):
 
 def generate_data(force, fast):
     _log("data")
-    path = paths.DATA_DIR / "fake.bin"
+    path = paths.data_dir() / "fake.bin"
     if keep_existing(path, force):
         return
     with atomic_path(path, force=True) as tmp, open(tmp, "wb") as fh:
@@ -82,7 +82,7 @@ def make_figures(fast):
     _log("figures")
     fig, ax = plt.subplots(figsize=(2, 2))
     ax.plot([0, 1], [0, 1])
-    save_figure(fig, "fake", directory=paths.FIGURE_DIR, dpi=40)
+    save_figure(fig, "fake", directory=paths.figure_dir(), dpi=40)
     return {"drawn": 1}
 
 
