@@ -95,12 +95,9 @@ DATA_SEED = 402
 if __name__ == "__main__":  # the starter's main: 2c's simulation, 2e's filter on data/Q2E_*
     import sys
 
-    import matplotlib.pyplot as plt
-
-    from common import plotting
     from common.fly_figures import (
-        plot_estimated_positions,
-        plot_predicted_measurements,
+        figure_mono_estimated_positions,
+        figure_mono_predicted_measurements,
         plot_simulation,
     )
     from common.main_files import check_rows, read_main_inputs, write_main_figures
@@ -113,13 +110,9 @@ if __name__ == "__main__":  # the starter's main: 2c's simulation, 2e's filter o
             __file__, {"Q2E_measurement.npy": (None, 2), "Q2E_state.npy": (None, 6)})
         check_rows("Q2E_state.npy", states, measurements)
         means, covs, obs_means, obs_covs = Q2_solution().EKF(measurements)
-        fig, ax = plt.subplots(figsize=(8, 6))
-        plotting.setup_image_axes(ax, "2e: predicted measurements (95 % ellipses)")
-        plot_predicted_measurements(ax, measurements, obs_means, obs_covs)
-        figures["2e_predicted_measurements"] = fig
-        fig = plt.figure(figsize=(8, 7))
-        plot_estimated_positions(fig, 111, states, means, covs, "2e: EKF position estimates")
-        figures["2e_estimated_positions"] = fig
+        figures["2e_predicted_measurements"] = figure_mono_predicted_measurements(
+            measurements, obs_means, obs_covs)
+        figures["2e_estimated_positions"] = figure_mono_estimated_positions(states, means, covs)
         for path in write_main_figures(__file__, figures):
             print(f"wrote {path}")
     except (OSError, ValueError, np.linalg.LinAlgError) as error:

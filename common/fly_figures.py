@@ -60,6 +60,43 @@ def plot_estimated_positions(fig, position, states, means, covs, title, every: i
     return ax
 
 
+def figure_mono_predicted_measurements(measurements, obs_means, obs_covs,
+                                       title: str = "2e: predicted measurements (95 % "
+                                                    "ellipses) over measurements"):
+    """2e: predicted measurements (N, 2) with 95 % ellipses of S (N, 2, 2) over the
+    measurements (N, 2), in the 640 x 480 image."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 6))
+    plotting.setup_image_axes(ax, title)
+    plot_predicted_measurements(ax, measurements, obs_means, obs_covs)
+    return fig
+
+
+def figure_mono_estimated_positions(states, means, covs,
+                                    title: str = "2e: EKF position estimates over the true "
+                                                 "trajectory (mono)"):
+    """2e: estimated positions (N, 6) with 95 % ellipsoids over the true states (N, 6)."""
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(8, 7))
+    plot_estimated_positions(fig, 111, states, means, covs, title)
+    return fig
+
+
+def figure_consistency(nees_summary: dict, nis_summary: dict, times, title: str):
+    """NEES and NIS averaged over Monte Carlo runs (``common.consistency.consistency_summary``
+    of each), with their 95 % bands, over ``times`` (s)."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True, constrained_layout=True)
+    plotting.plot_consistency(axes[0], nees_summary, "NEES", times)
+    plotting.plot_consistency(axes[1], nis_summary, "NIS", times)
+    axes[1].set_xlabel("time (s)")
+    fig.suptitle(title)
+    return fig
+
+
 def _image_limits(*pixel_sets, margin: float = 25.0):
     points = np.concatenate([np.asarray(p).reshape(-1, 2) for p in pixel_sets])
     lo, hi = points.min(axis=0) - margin, points.max(axis=0) + margin

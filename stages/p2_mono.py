@@ -12,8 +12,9 @@ import numpy as np
 
 from common import plotting, process
 from common.fly_figures import (
-    plot_estimated_positions,
-    plot_predicted_measurements,
+    figure_consistency,
+    figure_mono_estimated_positions,
+    figure_mono_predicted_measurements,
     plot_simulation,
 )
 from common.kalman import run_filter
@@ -82,15 +83,9 @@ def make_figures(fast: bool = False) -> dict:
     states_sim, observations_sim = course_simulation(Q2_solution, DATA_SEED, 100)
     save_figure(plot_simulation(states_sim, observations_sim), "2c_simulation")
 
-    fig, ax = plt.subplots(figsize=(8, 6))
-    plotting.setup_image_axes(ax, "2e: predicted measurements (95 % ellipses) over measurements")
-    plot_predicted_measurements(ax, measurements, obs_means, obs_covs)
-    save_figure(fig, "2e_predicted_measurements")
-
-    fig = plt.figure(figsize=(8, 7))
-    plot_estimated_positions(fig, 111, states, means, covs,
-                             "2e: EKF position estimates over the true trajectory (mono)")
-    save_figure(fig, "2e_estimated_positions")
+    save_figure(figure_mono_predicted_measurements(measurements, obs_means, obs_covs),
+                "2e_predicted_measurements")
+    save_figure(figure_mono_estimated_positions(states, means, covs), "2e_estimated_positions")
 
     times = process.DT * np.arange(1, len(states) + 1)
     stds = posterior_std(covs)
@@ -103,13 +98,10 @@ def make_figures(fast: bool = False) -> dict:
     runs = MONTE_CARLO_RUNS[fast]
     mc_states, mc_result = monte_carlo(Q2_solution, runs)
     nees, nis = consistency(mc_states, mc_result)
-    fig, (ax_nees, ax_nis) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
     times = process.DT * np.arange(1, len(nees["per_step"]) + 1)
-    plotting.plot_consistency(ax_nees, nees, "NEES", times)
-    plotting.plot_consistency(ax_nis, nis, "NIS", times)
-    ax_nis.set_xlabel("time (s)")
-    fig.suptitle(f"Mono EKF consistency over {runs} Monte Carlo runs")
-    save_figure(fig, "2_consistency")
+    save_figure(figure_consistency(nees, nis, times,
+                                   f"Mono EKF consistency over {runs} Monte Carlo runs"),
+                "2_consistency")
     comparison = compare_filters(Q2_solution(), fast, "2f_filters",
                                  "Mono: mean NEES of each filter over Monte Carlo runs")
 

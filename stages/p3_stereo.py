@@ -11,11 +11,14 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from common import process
-from common.fly_figures import figure_estimated_positions, figure_predicted_measurements
+from common.fly_figures import (
+    figure_consistency,
+    figure_estimated_positions,
+    figure_predicted_measurements,
+)
 from common.kalman import run_filter
 from common.metrics import STATE_NAMES, by_axis, posterior_std, rmse
 from common.particle import bootstrap_filter
-from common.plotting import plot_consistency
 from p2 import Q2_solution
 from p3 import DATA_SEED, Q3_solution
 from pset4 import paths
@@ -178,16 +181,6 @@ def figure_mono_vs_stereo_std(times, mono_covs, stereo_covs, mono_mc=None, stere
     return fig
 
 
-def figure_consistency(nees_summary, nis_summary, times):
-    """NEES (6-D) and NIS (3-D) of the stereo EKF averaged over Monte Carlo runs, with bands."""
-    fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True, constrained_layout=True)
-    plot_consistency(axes[0], nees_summary, "NEES", times)
-    plot_consistency(axes[1], nis_summary, "NIS", times)
-    axes[1].set_xlabel("time (s)")
-    fig.suptitle(f"Stereo EKF consistency over {nees_summary['runs']} Monte Carlo runs")
-    return fig
-
-
 def figure_pf_rmse(times, curves: dict, runs: int, particles: int):
     """Position RMSE over time (over runs) per axis: EKF vs particle filter, mono and stereo.
 
@@ -243,7 +236,9 @@ def make_figures(fast: bool = False, data_dir=None, figure_dir=None) -> dict:
                                           posterior_std(mc_stereo.covs).mean(axis=0)),
                 "3_mono_vs_stereo_std", figure_dir)
     nees, nis = consistency(mc_states, mc_stereo)
-    save_figure(figure_consistency(nees, nis, times), "3_consistency", figure_dir)
+    save_figure(figure_consistency(nees, nis, times, f"Stereo EKF consistency over "
+                                   f"{nees['runs']} Monte Carlo runs"),
+                "3_consistency", figure_dir)
 
     stereo_rmse, mono_rmse = rmse(mc_stereo.means - mc_states), rmse(mc_mono.means - mc_states)
     stereo_std = posterior_std(mc_stereo.covs).mean(axis=(0, 1))

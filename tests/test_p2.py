@@ -11,6 +11,7 @@ from scipy.stats import chi2
 import p2
 import pset4.paths
 from common import process
+from common.fly_figures import plot_predicted_measurements
 from common.kalman import run_filter
 from stages import p2_mono as p2_stage
 
@@ -339,7 +340,7 @@ def test_a_data_file_with_missing_measurements_filters_and_plots(tmp_path):
     # Predicting across a gap widens the covariance: the step after it is the widest nearby.
     assert np.trace(covs[3, :3, :3]) > np.trace(covs[2, :3, :3])
     fig, ax = plt.subplots()
-    p2_stage.plot_predicted_measurements(ax, loaded, obs_means, obs_covs)
+    plot_predicted_measurements(ax, loaded, obs_means, obs_covs)
     plt.close(fig)
 
 

@@ -17,6 +17,7 @@ import p3
 from common import process
 from common.camera import BASELINE, FOCAL, K
 from common.consistency import consistency_summary, normalized_squared
+from common.fly_figures import figure_consistency
 from common.kalman import run_filter
 from common.metrics import rmse
 from p3 import Q3_solution, to_right_image
@@ -140,7 +141,7 @@ def test_stereo_ekf_is_consistent_over_monte_carlo_runs(tmp_path):
     times = process.DT * np.arange(1, states.shape[1] + 1)
     from pset4.atomic import save_figure
 
-    path = save_figure(p3_stage.figure_consistency(nees, nis, times), "consistency", tmp_path)
+    path = save_figure(figure_consistency(nees, nis, times, "t"), "consistency", tmp_path)
     assert path.stat().st_size > 10_000
 
 
