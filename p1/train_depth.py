@@ -23,9 +23,11 @@ consistency term (``p1/depth_checkpoint_no_lr.pt``, fast: ``outputs/depth/``).
 from __future__ import annotations
 
 import json
+import math
+import pickle
 import shutil
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import torch
@@ -39,6 +41,7 @@ from p1.synthetic import TEST_SEED, TRAIN_SEED, StereoRig, make_dataset
 from pset4 import paths
 from pset4.atomic import atomic_path, keep_existing
 from pset4.device import choose_device, free_cpu_threads
+from pset4.errors import BadInputError, MissingInputError
 
 #: The shipped checkpoints (committed) and their evaluation summaries.
 SHIPPED_CHECKPOINT = Path(__file__).with_name("depth_checkpoint.pt")
@@ -50,7 +53,6 @@ HELD_OUT_PAIRS = 64
 @dataclass(frozen=True)
 class DepthTrainConfig:
     """Hyper-parameters of one training run (the loss weights are Godard et al.'s)."""
-
     steps: int = 1000
     batch_size: int = 8
     learning_rate: float = 2e-3
@@ -197,8 +199,6 @@ def checkpoint_command(path: Path) -> str:
 
 
 def _bad(path: Path, message: str):
-    from pset4.errors import BadInputError
-
     return BadInputError(f"not a depth checkpoint of pset4 train-depth: {message}", path=path,
                          command=checkpoint_command(path))
 
@@ -217,8 +217,6 @@ def _check_keys(path: Path, where: str, value, expected) -> None:
 def _check_number(path: Path, where: str, value, kind: type, low=None, high=None) -> None:
     """``value`` must be a ``kind`` (int: a whole number, float: any finite real; never a
     bool unless ``kind`` is bool) within [low, high]."""
-    import math
-
     if kind is bool:
         ok = isinstance(value, bool)
     elif kind is int:
@@ -245,8 +243,6 @@ def checked_payload(payload, path: Path) -> tuple[DepthTrainConfig, StereoRig]:
     values of their types, a rig of :class:`StereoRig`'s fields (sizes multiples of 32,
     positive lengths). Returns (config, rig); ``BadInputError`` naming the file, the entry,
     the expected and the actual value, and the command that remakes it, otherwise."""
-    from dataclasses import fields
-
     _check_keys(path, "the checkpoint", payload, ("state_dict", "config", "rig", "info"))
     config, rig = payload["config"], payload["rig"]
     _check_keys(path, "config", config, [f.name for f in fields(DepthTrainConfig)])
@@ -284,9 +280,7 @@ def load_depth_checkpoint(path: Path, device=None):
     its weights do not fit its configuration. Only tensors and plain values are unpickled
     (``weights_only``): a planted object is refused, never run.
     """
-    import pickle
 
-    from pset4.errors import MissingInputError
 
     path = Path(path)
     if not path.exists():

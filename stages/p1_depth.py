@@ -12,15 +12,18 @@ study (:mod:`p1.depth_seed_study`), when its JSON exists, is quoted under ``seed
 
 from __future__ import annotations
 
+import json
+import pickle
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
+import torch
 
 from p1.depth_eval import EDGE_FRACTION, INTERIOR, evaluate_depth
-from p1.depth_seed_study import load_study
+from p1.depth_seed_study import STUDY_PATH, load_study
 from p1.problems import generate_image_left
 from p1.synthetic import TEST_SEED, make_dataset
 from p1.train_depth import (
@@ -36,7 +39,7 @@ from p1.train_depth import HELD_OUT_PAIRS as TRAIN_HELD_OUT_PAIRS
 from pset4 import paths
 from pset4.atomic import save_figure
 from pset4.device import free_cpu_threads
-from pset4.errors import BadInputError, MissingInputError, UserError
+from pset4.errors import BadInputError, MissingInputError, UserError, raise_all
 from stages import Command, Stage
 
 #: Held-out pairs evaluated at figure time, by ``fast``: the full run evaluates the same
@@ -158,8 +161,6 @@ def training_curve_figure(infos: dict):
 
 def synthetic_pair_figure(data, width, i=0):
     """The generator's ground truth at work: a pair, its disparities and the rebuilt left view."""
-    import torch
-
     right = torch.from_numpy(data["right_image"][i:i + 1])
     disp_l = torch.from_numpy(data["disparities"][i:i + 1, :1])
     rebuilt = generate_image_left(right, disp_l)[0].numpy()
@@ -215,8 +216,6 @@ def missing_inputs(fast: bool = False) -> list[tuple[Path, str]]:
 def read_checkpoint(path: Path):
     """``load_depth_checkpoint(path)`` on the CPU, with a ``pset4.errors`` kind naming the file
     and the command that remakes it when it is missing, corrupt or of another format."""
-    import pickle
-
     command = CHECKPOINT_COMMANDS.get(Path(path), "pset4 train-depth --force")
     if not Path(path).exists():
         raise MissingInputError("checkpoint is missing (restore it from the repository, or "
@@ -263,10 +262,7 @@ def check_study(rows, path: Path) -> None:
 def validate_inputs(fast: bool = False) -> None:
     """Read and check every input of ``make_figures``: the shipped checkpoint, the ablation
     (if present, and trained on the same rig) and the seed study JSON (if present)."""
-    import json
 
-    from p1.depth_seed_study import STUDY_PATH
-    from pset4.errors import raise_all
 
     problems = []
     rigs = {}
@@ -295,8 +291,6 @@ def validate_inputs(fast: bool = False) -> None:
 
 def make_figures(fast: bool) -> dict:
     """Evaluate the shipped checkpoint(s) on held-out pairs; draw the 1e figures; metrics."""
-    import torch
-
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(free_cpu_threads())
     try:
