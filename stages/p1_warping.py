@@ -17,7 +17,6 @@ with known disparity, beside the L1 of no warping at all on the same pixels.
 
 from __future__ import annotations
 
-import zipfile
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -30,10 +29,9 @@ from p1.problems import (
     generate_image_left,
     generate_image_right,
 )
-from p1.stereo_pair import DATA_PATH, fill_holes, load_pair, write_data
+from p1.stereo_pair import DATA_PATH, read_pair, write_data
 from pset4 import paths
 from pset4.atomic import save_figure
-from pset4.errors import BadInputError, MissingInputError
 from stages import Stage
 
 #: Colour map of disparities and of error maps.
@@ -245,78 +243,10 @@ def missing_inputs(fast: bool = False) -> list[tuple[Path, str]]:
     return [] if DATA_PATH.exists() else [(DATA_PATH, "pset4 data")]
 
 
-#: The arrays of ``p1/data.npz`` and the channels of each: (B, C, H, W).
-PAIR_CHANNELS = {"left_image": 3, "right_image": 3, "disparities": 2}
 
 
-def check_pair(arrays: dict, path: Path = DATA_PATH, command: str = "pset4 data --force"):
-    """Raise ``BadInputError`` (naming ``path`` and ``command``) unless ``arrays`` is a pair.
-
-    A pair: ``left_image``, ``right_image`` (B, 3, H, W) finite real values in [0, 1];
-    ``disparities`` (B, 2, H, W) fractions of W, finite and >= 0; ``disparities_known``
-    (B, 2, H, W) bool. The older format, without ``disparities_known`` and NaN where
-    unknown (never inf), is a pair too (:func:`read_pair` converts it).
-    """
-    older = "disparities_known" not in arrays
-    missing = sorted(set(PAIR_CHANNELS) - set(arrays))
-    if missing:
-        raise BadInputError(f"expected the arrays {', '.join(PAIR_CHANNELS)}, "
-                            f"{', '.join(missing)} missing", path=path, command=command)
-    shape = None
-    for name, channels in PAIR_CHANNELS.items():
-        array = np.asarray(arrays[name])
-        if array.dtype.kind != "f" or array.ndim != 4 or array.shape[1] != channels:
-            raise BadInputError(f"{name}: expected real (B, {channels}, H, W), got "
-                                f"{array.dtype} {array.shape}", path=path, command=command)
-        if shape is not None and (array.shape[0], *array.shape[2:]) != shape:
-            raise BadInputError(f"{name}: expected B, H, W = {shape} like left_image, got "
-                                f"{array.shape}", path=path, command=command)
-        shape = (array.shape[0], *array.shape[2:])
-        if name == "disparities" and older:
-            bad, expected = np.isinf(array) | (array < 0), "values >= 0 or NaN"
-        elif name == "disparities":
-            bad, expected = ~(array >= 0) | np.isinf(array), "finite values >= 0"
-        else:
-            bad, expected = ~((array >= 0) & (array <= 1)), "finite values in [0, 1]"
-        if bad.any():
-            first = tuple(int(i) for i in np.argwhere(bad)[0])
-            raise BadInputError(f"{name}: expected {expected}, got {array[first]} at index "
-                                f"{first}", path=path, command=command)
-    if not older:
-        known = np.asarray(arrays["disparities_known"])
-        if known.dtype != bool or known.shape != np.shape(arrays["disparities"]):
-            raise BadInputError(f"disparities_known: expected bool of the shape of disparities "
-                                f"{np.shape(arrays['disparities'])}, got {known.dtype} "
-                                f"{known.shape}", path=path, command=command)
 
 
-def read_pair(path: Path = DATA_PATH) -> dict[str, np.ndarray]:
-    """The checked arrays of ``p1/data.npz``: ``MissingInputError`` if it is absent,
-    ``BadInputError`` (run ``pset4 data --force``) if it is corrupt or not a pair.
-
-    A file of the older format (NaN where unknown) is returned in the current one: its
-    holes filled by ``fill_holes`` and ``disparities_known`` where it was finite.
-    """
-    path = Path(path)
-    if not path.exists():
-        raise MissingInputError("the stereo pair is missing", path=path, command="pset4 data")
-    try:
-        with np.load(path, allow_pickle=False) as archive:
-            arrays = {name: archive[name] for name in archive.files}
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, AttributeError) \
-            as error:
-        raise BadInputError(f"not a readable .npz file ({error})", path=path,
-                            command="pset4 data --force") from None
-    check_pair(arrays, path)
-    if "disparities_known" not in arrays:  # the older format: NaN where unknown
-        known = np.isfinite(arrays["disparities"])
-        if not known.any(axis=(-2, -1)).all():
-            raise BadInputError("disparities: expected some known (finite) values in each "
-                                "map, got a map of NaN only", path=path,
-                                command="pset4 data --force")
-        arrays = arrays | {"disparities": fill_holes(arrays["disparities"]),
-                           "disparities_known": known}
-    return arrays
 
 
 def validate_inputs(fast: bool = False) -> None:
@@ -330,7 +260,7 @@ def make_figures(fast: bool) -> dict:
 
     ``fast`` changes nothing: everything runs on one 741 x 500 pair in a few seconds.
     """
-    pair = pair_tensors(read_pair() if DATA_PATH.exists() else load_pair())
+    pair = pair_tensors(read_pair())  # checked by validate_inputs first
     with torch.no_grad():
         rebuilt = view_synthesis(pair)
         metrics = synthesis_metrics(pair, rebuilt)

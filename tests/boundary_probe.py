@@ -1252,7 +1252,11 @@ def run_scenario(scenario: Scenario, template: Path, base: Path, index: int) -> 
     env["PSET4_ROOT"] = str(root)
     env.update({k: v.format(root=root) for k, v in scenario.env.items()})
     if scenario.command[0].endswith(".py"):
-        argv = [sys.executable, str(REPO / scenario.command[0]), *scenario.command[1:]]
+        # A starter's main reads data/ beside itself: run copies of the graded files placed
+        # in the root, as in the unpacked archive (common/ comes from PYTHONPATH).
+        for name in ("p2.py", "p3.py", "p4.py"):
+            shutil.copy(REPO / name, root / name)
+        argv = [sys.executable, str(root / scenario.command[0]), *scenario.command[1:]]
     else:
         argv = [sys.executable, "-m", cli_module(), *scenario.command]
     if scenario.read_only:

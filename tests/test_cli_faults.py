@@ -597,9 +597,8 @@ def small_pair(rng, batch=1, height=4, width=6) -> dict:
 
 
 def test_p1_pair_is_read_and_checked(tmp_path):
-    from p1.stereo_pair import save_npz
+    from p1.stereo_pair import read_pair, save_npz
     from pset4.errors import BadInputError, MissingInputError
-    from stages.p1_warping import read_pair
 
     rng = np.random.default_rng(1)
     path = save_npz(tmp_path / "data.npz", small_pair(rng))

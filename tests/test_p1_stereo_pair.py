@@ -19,11 +19,11 @@ from p1.stereo_pair import (  # noqa: E402
     fill_holes,
     forward_warp_disparity,
     load_motorcycle,
-    load_pair,
+    read_pair,
     save_npz,
     write_data,
 )
-from stages.p1_warping import pair_tensors, read_pair, synthesis_metrics, view_synthesis  # noqa: E402
+from stages.p1_warping import pair_tensors, synthesis_metrics, view_synthesis  # noqa: E402
 
 
 @lru_cache(maxsize=1)
@@ -147,7 +147,7 @@ def test_write_data_is_atomic_kept_and_byte_identical(tmp_path):
     write_data(force=True, path=path)
     assert path.read_bytes() == first  # rebuilt byte for byte
     assert not list(tmp_path.glob("*.tmp"))
-    loaded = load_pair(path)
+    loaded = read_pair(path)
     for name, array in _arrays().items():
         np.testing.assert_array_equal(loaded[name], array)
     with np.load(path) as archive:
