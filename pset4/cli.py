@@ -361,7 +361,7 @@ def sweep(folders) -> list:
     removed = sweep_stale_temporaries(*folders)
     if removed:
         say(f"removed {len(removed)} temporary file(s) left by killed runs, such as "
-             f"{removed[0]}")
+            f"{removed[0]}")
     return removed
 
 
