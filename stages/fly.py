@@ -120,6 +120,11 @@ def course_simulation(model_class, seed: int, T: int = 100):
     return model_class(np.random.RandomState(seed)).simulation(T)
 
 
+def writes(command: str, force: bool, fast: bool) -> list[Path]:
+    """The folders a fly stage's ``command`` writes in: data/ for data, the figures."""
+    return {"data": [paths.data_dir()], "figures": [paths.figure_dir()]}.get(command, [])
+
+
 @contextmanager
 def data_must_filter(path: Path, command: str):
     """Run the block's filters on a data set: a ``FilterDivergenceError`` there is the data's

@@ -20,7 +20,6 @@ from common.fly_figures import (
 from common.kalman import run_filter
 from common.metrics import STATE_NAMES, posterior_std
 from p2 import DATA_SEED, Q2_solution
-from pset4 import paths
 from pset4.atomic import save_figure
 from stages import Stage
 from stages.fly import (
@@ -30,6 +29,7 @@ from stages.fly import (
     course_simulation,
     per_axis_errors,
     prior_comparison,
+    writes,
 )
 
 #: The course's data/Q2E_state.npy (99, 6) and Q2E_measurement.npy (99, 2), rows t = 1..99.
@@ -121,8 +121,7 @@ STAGE = Stage(
     make_figures=make_figures,
     missing_inputs=lambda fast: DATA.missing(),
     validate_inputs=validate_inputs,
-    writes=lambda command, force, fast: {"data": [paths.data_dir()],
-                                         "figures": [paths.figure_dir()]}.get(command, []),
+    writes=writes,
     headlines={"2f  mono EKF posterior std, x / z (m)":
                lambda m: f"{m['monte_carlo']['mean_std']['x']:.3f} / "
                          f"{m['monte_carlo']['mean_std']['z']:.3f}"},

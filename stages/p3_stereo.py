@@ -21,10 +21,9 @@ from common.metrics import STATE_NAMES, by_axis, posterior_std, rmse
 from common.particle import bootstrap_filter
 from p2 import Q2_solution
 from p3 import DATA_SEED, Q3_solution
-from pset4 import paths
 from pset4.atomic import save_figure
 from stages import Stage
-from stages.fly import FlyDataSet, compare_filters, consistency, prior_comparison
+from stages.fly import FlyDataSet, compare_filters, consistency, prior_comparison, writes
 
 #: The course's data/Q3D_state.npy (99, 6) and Q3D_measurement.npy (99, 3), rows t = 1..99.
 DATA = FlyDataSet("Q3D", Q3_solution, DATA_SEED, "p3")
@@ -282,8 +281,7 @@ STAGE = Stage(
     make_figures=make_figures,
     missing_inputs=lambda fast: DATA.missing(),
     validate_inputs=validate_inputs,
-    writes=lambda command, force, fast: {"data": [paths.data_dir()],
-                                         "figures": [paths.figure_dir()]}.get(command, []),
+    writes=writes,
     headlines={"3e  position RMSE z, mono / stereo EKF (m)":
                lambda m: f"{m['mono_rmse']['z']:.3f} / {m['stereo_rmse']['z']:.3f}"},
 )
