@@ -3,71 +3,77 @@
 Positions are in the frame of the course's ball labels (x right, y *up*, z forward,
 metres). The state x = (p, v) follows the problem-2 process model (A, Q of
 ``common.process``); the *measurement* is the detector's estimate of the ball centre,
-z_t = H x_t + v_t with H = [I3 | 0] and v_t ~ N(0, R), R the diagonal covariance of the
-detector's residuals on the test images whose ball is wholly in view, stored by
-``pset4 train`` in data/Q4_observation_noise.json with the outlier gate.
+z_t = H x_t + v_t with H = [I3 | 0] and v_t ~ N(0, R).
 
-Outlier rejection (part d): a frame whose detector says "no ball visible" (its
-visibility, data/Q4*_visible.npy, at most ``VISIBLE_THRESHOLD``) becomes a missing
-measurement, a row of NaN: the filter only predicts (``measurements_for_filter``). A
-detection whose normalised innovation squared rᵀ S⁻¹ r (r = z - H x̂⁻, S = H P⁻ Hᵀ + R)
-exceeds the gate is rejected too. Without a visibility file (the course's own
-predictions file) the gate alone works; without rejection (part c) the raw detections
-are used. The loop is the shared ``common.kalman.run_filter``.
+R and the outlier gate belong to the detections they filter
+(``common.observation_noise.resolve``): those that ``pset4 train`` stored in
+data/Q4_observation_noise.json for the predictions now in data/, else refitted from
+data/Q4B_predictions.npy against Q4B's ground truth. ``Q4_solution().noise().source`` says
+which. data/ is that of ``$PSET4_ROOT`` when set, else the one beside this file.
 
-``python p4.py`` filters data/Q4B_* and data/Q4D_* as the starter's main does (PNGs into
-outputs/ beside it); ``pset4 train`` and ``pset4 figures`` make the report's figures.
+Outlier rejection (part d), inside ``KF(observations, mu_0, sigma_0, True)``, as the
+course's main calls it on the predictions file alone:
+
+1. a detection that repeats exactly elsewhere in the sequence is the detector's answer to
+   an image without a ball (a deterministic detector gives one output for one white
+   image): a missing measurement, the filter only predicts;
+2. a detection whose normalised innovation squared rᵀ S⁻¹ r (r = z - H x̂⁻,
+   S = H P⁻ Hᵀ + R: where the observation model expects the measurement, and how sure it
+   is) exceeds the gate is rejected too.
+
+The loop is the shared ``common.kalman.run_filter``. ``python p4.py`` filters
+data/Q4B_* and data/Q4D_* as the starter's main does (PNGs into outputs/).
 """
 
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 
 import numpy as np
 
-from common import process
+from common import observation_noise, process
 from common.checks import as_real_array, check_shape
-from common.kalman import gate_threshold, run_filter
-from common.noise_file import read_noise_file
+from common.kalman import run_filter
+from common.main_files import data_folder
 
-#: Without a calibrated gate the filter rejects an NIS over chi2.ppf(GATE_PROBABILITY, 3)
-#: = 30.7, which Gaussian errors exceed once in 10⁶ frames (with a warning).
-GATE_PROBABILITY = 0.999999
-#: Used, with a warning, only when no trained detector has stored its R yet: the
-#: residual variances of the accuracy goal (0.05 m in x, y; 0.10 m in z), m².
-DEFAULT_R = np.diag([0.05**2, 0.05**2, 0.10**2])
-#: The noise file's name in the data folder.
-NOISE_FILE = "Q4_observation_noise.json"
-#: A frame counts as "ball visible" when the detector's probability exceeds this.
-VISIBLE_THRESHOLD = 0.5
 #: Frames in each trajectory (row 0 is t = 0).
 TRAJECTORY_FRAMES = 1000
 
 
-class Q4_solution:
-    """The ball tracker: linear Kalman filter on 3D detections (model functions batch over x)."""
+def starter_prior(first_position) -> tuple[np.ndarray, np.ndarray]:
+    """The course main's prior: mu_0 = (the first ground-truth position (3,) m, zero
+    velocity) and sigma_0 = blockdiag(0.01 I3, 0 I3)."""
+    position = check_shape("first_position", first_position, (3,))
+    return np.concatenate([position, np.zeros(3)]), process.INITIAL_COV.copy()
 
-    #: The noise file of R and the gate that ``pset4 train`` writes: data/ beside this file,
-    #: as in the repository and in the autograder's archive (a subclass may name another).
-    noise_file = Path(__file__).resolve().parent / "data" / NOISE_FILE
+
+class Q4_solution:
+    """The ball tracker: linear Kalman filter on 3D detections (model functions batch over x).
+
+    ``data_dir``: the folder of the predictions and noise file that R and the gate belong
+    to (default: ``common.main_files.data_folder``: $PSET4_ROOT/data, else data/ beside
+    this file). ``Q4_solution()`` is the course's call.
+    """
+
+    def __init__(self, data_dir=None):
+        self.data_dir = Path(data_folder(__file__) if data_dir is None else data_dir)
 
     #: A (6, 6) = [[I3, dt I3], [0, 0.8 I3]], dt = 0.1 s.
     system_matrix = staticmethod(process.system_matrix)
     #: Q (6, 6) = blockdiag(0 I3, 0.05 I3) (m²/s²; the noise enters the velocity).
     process_noise_covariance = staticmethod(process.process_noise_covariance)
 
-    @classmethod
-    def observation_noise_covariance(cls) -> np.ndarray:
-        """R (3, 3) m²: the detector's test-set residual covariance from the noise file;
-        ``DEFAULT_R`` with a warning when there is none."""
-        noise = read_noise_file(cls.noise_file)
-        if noise is None:
-            diagonal = ", ".join(f"{v:.4g}" for v in np.diag(DEFAULT_R))
-            warnings.warn(f"{cls.noise_file} not found (run `pset4 train`); using the "
-                          f"default R = diag({diagonal}) m²", stacklevel=2)
-            return DEFAULT_R.copy()
-        return noise["R"]
+    def noise(self) -> observation_noise.ObservationNoise:
+        """R, the gate and where they came from, for the predictions in ``data_dir``."""
+        return observation_noise.resolve(self.data_dir)
+
+    def observation_noise_covariance(self) -> np.ndarray:
+        """R (3, 3) m², constant and diagonal, fitted to the detections (see ``noise``)."""
+        return self.noise().R
+
+    def outlier_gate(self) -> float:
+        """The NIS above which a detection is rejected (see ``noise``)."""
+        return self.noise().gate
 
     @staticmethod
     def observation(x) -> np.ndarray:
@@ -75,38 +81,40 @@ class Q4_solution:
         return check_shape("x", x, (6,), allow_batch=True)[..., :3]
 
     @staticmethod
-    def observation_state_jacobian(x) -> np.ndarray:
-        """H (..., 3, 6) = [I3 | 0] for states x (..., 6)."""
+    def observation_state_jacobian(x=None) -> np.ndarray:
+        """H = [I3 | 0]: (3, 6), or (..., 3, 6) for states x (..., 6); H is constant, so
+        x may be left out (the starter calls it without one)."""
+        if x is None:
+            return np.eye(3, 6)
         x = check_shape("x", x, (6,), allow_batch=True)
         return np.broadcast_to(np.eye(3, 6), x.shape[:-1] + (3, 6))
 
-    @classmethod
-    def outlier_gate(cls) -> float:
-        """The NIS above which a detection is rejected, from the noise file (``pset4 train``
-        calibrates it); the chi-square floor with a warning when there is none."""
-        noise = read_noise_file(cls.noise_file)
-        if noise is None or noise["gate"] is None:
-            floor = gate_threshold(3, GATE_PROBABILITY)
-            warnings.warn(f"no calibrated gate in {cls.noise_file} (run `pset4 train`); "
-                          f"using chi2.ppf({GATE_PROBABILITY}, 3) = {floor:.1f}", stacklevel=2)
-            return floor
-        return noise["gate"]
+    def filter(self, observations, mu_0, sigma_0, remove_outliers: bool = False):
+        """The ``common.kalman.FilterResult`` of observations (N, 3) of t = 1..N (see ``KF``).
 
-    def filter(self, observations, mu_0, sigma_0, remove_outliers: bool):
-        """The ``common.kalman.FilterResult`` of observations (N, 3) of t = 1..N (see ``KF``)."""
+        Its ``accepted`` (N,) is False where a detection was not used (missing, repeated or
+        over the gate).
+        """
         if not (isinstance(remove_outliers, (bool, np.bool_)) or (
                 isinstance(remove_outliers, (int, np.integer)) and remove_outliers in (0, 1))):
             raise ValueError(f"remove_outliers: expected True or False, got "
                              f"{type(remove_outliers).__name__} {remove_outliers!r}")
-        gate = self.outlier_gate() if remove_outliers else None
-        return run_filter(self, observations, mu_0, sigma_0, nis_gate=gate,
+        z, gate = as_real_array("observations", observations), None
+        if remove_outliers:
+            if z.ndim in (2, 3):  # other shapes: run_filter's own message
+                repeated = np.stack([observation_noise.repeated_rows(run)
+                                     for run in z.reshape((-1,) + z.shape[-2:])])
+                z = np.where(repeated.reshape(z.shape[:-1])[..., None], np.nan, z)
+            gate = self.outlier_gate()
+        return run_filter(self, z, mu_0, sigma_0, nis_gate=gate,
                           prior_names=("mu_0", "sigma_0"))
 
-    def KF(self, observations, mu_0, sigma_0, remove_outliers):
+    def KF(self, observations, mu_0, sigma_0, remove_outliers=False):
         """Kalman filter over detections (N, 3) m of t = 1..N from x_0 ~ N(mu_0 (6,), sigma_0).
 
-        With ``remove_outliers`` a detection failing the NIS gate is not used. A row of
-        NaN is a missing detection (predict only). Returns ``(state_means (N+1, 6),
+        With ``remove_outliers`` (part d) a detection that repeats exactly elsewhere in the
+        sequence (the detector's answer without a ball) or fails the NIS gate is not used.
+        A row of NaN is a missing detection (predict only). Returns ``(state_means (N+1, 6),
         state_covs (N+1, 6, 6), predicted_obs_means (N, 3), predicted_obs_covs (N, 3,
         3))``, the state arrays starting with mu_0 / sigma_0 (t = 0). One trajectory
         only: a batch (B, N, 3) is refused with a ``ValueError`` before filtering.
@@ -126,18 +134,6 @@ def with_initial_state(result, mu_0, sigma_0):
     """Posterior means (N+1, 6) and covariances (N+1, 6, 6) of a FilterResult, t = 0 first."""
     return (np.concatenate([np.asarray(mu_0)[None], result.means]),
             np.concatenate([np.asarray(sigma_0)[None], result.covs]))
-
-def measurements_for_filter(detections, visible, remove_outliers: bool) -> np.ndarray:
-    """The filter's measurements (N, 3) m of detections (N, 3) and visibility (N,) or None.
-
-    With ``remove_outliers`` a frame whose visibility is at most ``VISIBLE_THRESHOLD``
-    becomes a row of NaN (missing: predict only); otherwise (part c), or without a
-    visibility file, the raw detections.
-    """
-    z = np.array(detections, dtype=float)
-    if remove_outliers and visible is not None:
-        z[np.asarray(visible) <= VISIBLE_THRESHOLD] = np.nan
-    return z
 
 
 if __name__ == "__main__":  # the starter's main: 4b, 4c and 4d on data/Q4B_*, data/Q4D_*
@@ -170,11 +166,18 @@ if __name__ == "__main__":  # the starter's main: 4b, 4c and 4d on data/Q4B_*, d
         fig.subplots_adjust(left=0.03, right=0.97, wspace=0.35)
         return fig
 
-    def filtered(detections, visible, remove_outliers):
-        z = measurements_for_filter(detections, visible, remove_outliers)
-        means, _, _, _ = Q4_solution().KF(z[1:], process.INITIAL_MEAN, process.INITIAL_COV,
-                                          remove_outliers)
-        return means
+    def filtered(solution, truth, detections, remove_outliers):
+        """The course main's call: ``KF(detections[1:], (truth[0], 0), P0, remove_outliers)``;
+        returns the means (1000, 6) and a line of what the filter did."""
+        mu_0, sigma_0 = starter_prior(truth[0])
+        means, _, _, _ = solution.KF(detections[1:], mu_0, sigma_0, remove_outliers)
+        result = solution.filter(detections[1:], mu_0, sigma_0, remove_outliers)
+        rmse = float(np.sqrt(np.mean(np.sum((means[1:, :3] - truth[1:]) ** 2, axis=1))))
+        repeated = int(observation_noise.repeated_rows(detections[1:]).sum()) \
+            if remove_outliers else 0
+        rejected = int((~result.accepted).sum())
+        return means, (f"RMSE {rmse:.3f} m; rejected {rejected} of {len(result.accepted)} "
+                       f"detections ({repeated} repeated, {rejected - repeated} over the gate)")
 
     try:
         frames = (TRAJECTORY_FRAMES, 3)
@@ -182,19 +185,20 @@ if __name__ == "__main__":  # the starter's main: 4b, 4c and 4d on data/Q4B_*, d
             "Q4B_data/Q4B_positions_gt.npy": frames, "Q4D_data/Q4D_positions_gt.npy": frames})
         b_detections, d_detections = read_main_inputs(__file__, {
             "Q4B_predictions.npy": frames, "Q4D_predictions.npy": frames}, made_by="pset4 train")
-        visibility = Path(__file__).resolve().parent / "data" / "Q4D_visible.npy"
-        d_visible = (read_main_inputs(__file__, {visibility.name: (TRAJECTORY_FRAMES,)},
-                                      made_by="pset4 train")[0]
-                     if visibility.exists() else None)
-        figures = {
-            "4b_trajectory": tracks_figure(b_truth, b_detections,
-                                           filtered(b_detections, None, False), "4b: Q4B"),
-            "4c_no_rejection": tracks_figure(d_truth, d_detections,
-                                             filtered(d_detections, d_visible, False),
-                                             "4c: Q4D without outlier rejection"),
-            "4d_with_rejection": tracks_figure(d_truth, d_detections,
-                                               filtered(d_detections, d_visible, True),
-                                               "4d: Q4D with outlier rejection")}
+        solution = Q4_solution()
+        noise = solution.noise()
+        print(f"{noise.source}: R = diag({', '.join(f'{v:.3g}' for v in np.diag(noise.R))}) "
+              f"m², gate NIS {noise.gate:.3g}")
+        figures = {}
+        for name, truth, detections, remove, title in (
+                ("4b_trajectory", b_truth, b_detections, False, "4b: Q4B"),
+                ("4c_no_rejection", d_truth, d_detections, False,
+                 "4c: Q4D without outlier rejection"),
+                ("4d_with_rejection", d_truth, d_detections, True,
+                 "4d: Q4D with outlier rejection")):
+            means, summary = filtered(solution, truth, detections, remove)
+            print(f"{title}: {summary}")
+            figures[name] = tracks_figure(truth, detections, means, f"{title}: {summary}")
         for path in write_main_figures(__file__, figures):
             print(f"wrote {path}")
     except (OSError, ValueError, np.linalg.LinAlgError) as error:

@@ -18,37 +18,15 @@ from ball.detector import (
     mse_breakdown,
     project_labels,
 )
-from ball.noise import normalized_errors, residual_covariance
-from common import process
+from common import observation_noise
 from common.consistency import normalized_squared
-from common.kalman import gate_threshold
+from common.kalman import gate_threshold, run_filter
 from common.metrics import posterior_std, rms_norm, rmse
-from p4 import GATE_PROBABILITY, VISIBLE_THRESHOLD, Q4_solution
+from common.observation_noise import GATE_PROBABILITY, calibrate_gate, residual_covariance
+from p4 import Q4_solution, starter_prior
 
-#: The gate: a detection is rejected when its NIS exceeds GATE_MARGIN times the largest
-#: normalised error rᵀ R⁻¹ r of the detector on the Q4A test images whose ball is in view
-#: (held out from its training, like R, and from the sequences it filters), and at least
-#: chi2.ppf(GATE_PROBABILITY, 3) = 30.7, the level that Gaussian errors would exceed
-#: once in 10⁶ frames. The detector's errors are heavier-tailed than Gaussian, and the
-#: 1,000 frames of a sequence reach further into that tail than the test images; a
-#: wrong detection is metres away (an NIS of 10⁴ or more). A gate an order of magnitude
-#: above the largest calibration error leaves a wide gap on both sides.
-GATE_MARGIN = 10.0
-
-
-def calibrate_gate(predictions, truth, R) -> dict:
-    """The NIS gate from detections (N, 3) of known positions ``truth`` (N, 3) m and R.
-
-    Returns ``{"nis": threshold, "max_normalized_error": ..., "images": N, "margin":
-    GATE_MARGIN, "chi2_floor": ..., "gaussian_largest": ...}`` (see ``GATE_MARGIN``).
-    """
-    largest = float(normalized_errors(predictions, truth, R).max())
-    floor = gate_threshold(3, GATE_PROBABILITY)
-    return {"nis": max(floor, GATE_MARGIN * largest), "max_normalized_error": largest,
-            "images": len(truth), "margin": GATE_MARGIN, "chi2_floor": floor,
-            # About where the largest of N Gaussian errors would lie, for comparison.
-            "gaussian_largest": gate_threshold(3, 1 - 1 / len(truth))}
-
+#: An image counts as "ball visible" when the detector's probability exceeds this.
+VISIBLE_THRESHOLD = 0.5
 
 def _pixel_rmse(camera: dict, predictions, truth) -> np.ndarray:
     """RMS (u, v) pixel error (2,) of predicted positions (N, 3) m, missed ones (NaN) left out."""
@@ -148,7 +126,7 @@ def occlusion_bound(tracker: Q4_solution, truth: np.ndarray, blank: np.ndarray) 
     """
     z = np.array(truth[1:], dtype=float)
     z[np.asarray(blank)[1:]] = np.nan
-    result = tracker.filter(z, process.INITIAL_MEAN, process.INITIAL_COV, False)
+    result = tracker.filter(z, *starter_prior(truth[0]), False)
     return rms_norm(result.means[:, :3] - truth[1:])
 
 
@@ -203,14 +181,13 @@ def tracking_metrics(tracker: Q4_solution, B: dict, D_plain: dict, D_gated: dict
     out["rejection_recall"] = hits / max(int(is_blank.sum()), 1)
     out["rejected_frames"] = int(rejected.sum())
     missing = D_gated.get("missing", np.zeros_like(rejected))
-    out["D_frames_missing_not_visible"] = int(missing.sum())
+    out["D_frames_repeated"] = int(missing.sum())
     out["D_frames_over_gate"] = int((rejected & ~missing).sum())
-    out["D_visibility_used"] = D_gated.get("visible") is not None
     out["blank_frames"] = int(is_blank.sum())
     out["gate_threshold_nis"] = gate
     out["gate_chi2_floor"] = gate_threshold(3, GATE_PROBABILITY)
     # The NIS of the raw detections against the gated filter's predictions, blank frames
-    # included (where the visibility head made them missing, this is what the gate would see).
+    # included (where the repeated-detection rule dropped them, this is what the gate would see).
     nis = D_gated.get("detection_nis", D_gated["nis"])
     seen = ~is_blank & np.isfinite(nis)
     out["D_max_visible_nis"] = float(np.max(nis[seen])) if seen.any() else None

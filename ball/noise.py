@@ -1,8 +1,8 @@
 """Problem 4's observation noise: R from the detector's residuals, and its JSON file.
 
-``pset4 train`` estimates R (3, 3) m² (``residual_covariance``) and the NIS gate from
-the detector's errors on the in-view Q4A test images and stores them with
-``save_noise``; the filter reads them back through ``read_noise_file``, whose checks live in
+``pset4 train`` estimates R (3, 3) m² (``common.observation_noise.residual_covariance``)
+and the NIS gate from the detector's errors on the in-view Q4A test images and stores them
+with ``save_noise``; the filter reads them back through ``read_noise_file``, whose checks live in
 ``common.noise_file`` (the autograder's archive holds that module, not this one). numpy
 only: reading R never loads torch.
 """
@@ -16,32 +16,8 @@ import numpy as np
 
 from common import noise_file
 from common.checks import check_shape
-from common.consistency import normalized_squared
 from pset4.atomic import atomic_path
 from pset4.errors import BadInputError
-
-
-def residual_covariance(predictions, truth) -> np.ndarray:
-    """Diagonal observation-noise covariance R (3, 3) in m² from detector residuals.
-
-    ``predictions`` and ``truth`` (N, 3) in metres. R_kk = mean over the N samples
-    of (prediction - truth)_k²: the per-axis mean squared residual, i.e. the
-    variance about zero, so that a systematic bias of the detector counts as noise
-    rather than making the filter over-confident. Rows with NaN are ignored.
-    """
-    p = check_shape("predictions", predictions, (None, 3))
-    t = check_shape("truth", truth, (p.shape[0], 3))
-    residual = p - t
-    residual = residual[np.isfinite(residual).all(axis=1)]
-    if len(residual) < 2:
-        raise ValueError(f"predictions: expected at least 2 finite rows, got {len(residual)}")
-    return np.diag(np.mean(residual**2, axis=0))
-
-
-def normalized_errors(predictions, truth, R) -> np.ndarray:
-    """rᵀ R⁻¹ r (N,) of the residuals r = predictions - truth (N, 3) m; R (3, 3) m²."""
-    r = np.asarray(predictions, dtype=float) - np.asarray(truth, dtype=float)
-    return normalized_squared(r, np.broadcast_to(np.asarray(R, dtype=float), (len(r), 3, 3)))
 
 
 def save_noise(R: np.ndarray, path: Path, note: str = "", model: str = "",

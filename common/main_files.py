@@ -1,11 +1,16 @@
-"""The files of the starter's mains (``python p2.py`` .. ``python p4.py``): the course's
-arrays in the data/ folder beside the script, the PNGs into outputs/ beside it.
+"""The files of the starter's mains (``python p2.py`` .. ``python p4.py``) and of the graded
+``Q4_solution``: the course's arrays in data/, the PNGs into outputs/.
 
-Only numpy and ``common``, as in the autograder's archive.
+One rule, the commands' own: with ``PSET4_ROOT`` set, that folder's data/ and outputs/;
+without it, the folders beside the script, as in the starter (:func:`work_root`). Figures
+are written atomically and never through a link. Only numpy and ``common``, as in the
+autograder's archive.
 """
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -13,22 +18,50 @@ import numpy as np
 from common.checks import check_shape
 
 
+def work_root(script) -> Path:
+    """The folder of data/ and outputs/ for ``script``: ``PSET4_ROOT`` (a leading ``~``
+    expanded, a relative path made absolute) when set, else the folder of ``script``.
+
+    An empty ``PSET4_ROOT`` raises ``ValueError`` (it would silently mean the current folder).
+    """
+    value = os.environ.get("PSET4_ROOT")
+    if value is None:
+        return Path(script).resolve().parent
+    if not value.strip():
+        raise ValueError("PSET4_ROOT is set but empty: unset it (data/ and outputs/ then lie "
+                         "beside the script) or name a folder")
+    return Path(os.path.abspath(os.path.expanduser(value.strip())))
+
+
+def data_folder(script) -> Path:
+    """Where ``script``'s main and ``Q4_solution`` read the course's arrays: data/ of
+    :func:`work_root`."""
+    return work_root(script) / "data"
+
+
+def output_folder(script) -> Path:
+    """Where ``script``'s main writes its PNGs: outputs/ of :func:`work_root`."""
+    return work_root(script) / "outputs"
+
+
 def read_main_inputs(script, files: dict, made_by: str = "pset4 data") -> list[np.ndarray]:
-    """The arrays of ``files`` ({file name: trailing shape}) in the data/ folder beside
-    ``script``, in order; only numpy and ``common``, as in the autograder's archive.
+    """The arrays of ``files`` ({file name: trailing shape}) in ``data_folder(script)``, in
+    order; only numpy and ``common``, as in the autograder's archive.
 
     Raises ``FileNotFoundError`` (a missing file, naming ``made_by``, the command that
     makes it) or ``ValueError`` (an unreadable one, or one of another shape), each with a
     one-line message naming the file.
     """
-    folder = Path(script).resolve().parent / "data"
+    folder = data_folder(script)
     arrays = []
     for name, shape in files.items():
         path = folder / name
-        if not path.is_file():
+        if not path.exists():
             raise FileNotFoundError(f"{path} is missing: the course's files go in {folder} "
-                                    f"(`{made_by}` makes it there, or in $PSET4_ROOT/data "
-                                    "when PSET4_ROOT is set: copy it here)")
+                                    f"(`{made_by}` makes it there)")
+        if not path.is_file():
+            raise ValueError(f"{path}: expected a regular .npy file, got a folder, pipe or "
+                             "device")
         try:
             array = np.load(path, allow_pickle=False)
         except (OSError, ValueError) as error:
@@ -61,19 +94,41 @@ def check_rows(name: str, states: np.ndarray, measurements: np.ndarray) -> None:
 
 
 def write_main_figures(script, figures: dict) -> list[Path]:
-    """Save each figure of ``figures`` ({name: matplotlib Figure}) as outputs/<name>.png
-    beside ``script`` (the folder is made when missing); return the paths.
+    """Save each figure of ``figures`` ({name: matplotlib Figure}) as <name>.png in
+    ``output_folder(script)`` (made when missing); return the paths.
 
     A name already taken by anything but a regular file (a folder, a link) is refused with
-    ``ValueError`` before anything is written.
+    ``ValueError`` before anything is written. Each PNG is written whole to a temporary
+    file beside it and then renamed over the old one, so a full disk or a kill leaves the
+    earlier PNG as it was, and a link in its place is never followed.
     """
-    folder = Path(script).resolve().parent / "outputs"
+    folder = output_folder(script)
     paths = [folder / f"{name}.png" for name in figures]
+    if folder.is_symlink() or (folder.exists() and not folder.is_dir()):
+        raise ValueError(f"{folder}: expected a folder for the PNGs, got a "
+                         f"{'link' if folder.is_symlink() else 'file'}")
     for path in paths:
         if path.is_symlink() or (path.exists() and not path.is_file()):
             raise ValueError(f"{path}: expected a PNG file or nothing there, got a "
                              f"{'link' if path.is_symlink() else 'folder or device'}")
     folder.mkdir(parents=True, exist_ok=True)
     for path, fig in zip(paths, figures.values()):
-        fig.savefig(path, dpi=120)
+        save_atomically(path, lambda tmp, fig=fig: fig.savefig(tmp, dpi=120, format="png"))
     return paths
+
+
+def save_atomically(path: Path, write) -> None:
+    """Call ``write(temporary path)`` and rename the file over ``path``; on any failure the
+    temporary file is removed and ``path`` is untouched. ``OSError`` names ``path``."""
+    handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(handle)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except OSError as error:
+        Path(tmp).unlink(missing_ok=True)
+        raise OSError(error.errno, f"{path}: cannot be written ({error.strerror or error})") \
+            from None
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

@@ -1,4 +1,10 @@
-"""``pset4 zip``: the code the course's autograder expects, at the top level of one archive."""
+"""``pset4 zip``: the code the course's autograder expects, at the top level of one archive.
+
+Beside the code goes what the graded code reads to give the report's numbers:
+``data/Q4_observation_noise.json``, problem 4's R and gate (``common.observation_noise``),
+when the data folder has one. Unpacked beside the data files, the archive reproduces
+the report.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +12,8 @@ import ast
 import zipfile
 from pathlib import Path
 
+from common.noise_file import NoiseFileError, parse_noise
+from common.observation_noise import NOISE_FILE
 from pset4 import paths
 from pset4.atomic import atomic_path
 from pset4.errors import BadInputError, MissingInputError
@@ -94,16 +102,40 @@ def autograder_files(root: Path = CODE_ROOT) -> list[str]:
     return list(MODULES) + sorted(n for n in names if n not in MODULES)
 
 
-def build_zip(path: Path | None = None, root: Path = CODE_ROOT) -> Path:
+def noise_file_bytes(data_dir: Path) -> bytes | None:
+    """The checked bytes of ``data_dir``'s noise file, None when there is none; a link or a
+    file the graded code would refuse is a ``BadInputError`` naming ``pset4 train --force``."""
+    path = Path(data_dir) / NOISE_FILE
+    if not (path.exists() or path.is_symlink()):
+        return None
+    if path.is_symlink() or not path.is_file():
+        raise BadInputError("is not a regular file; the autograder archive takes only the "
+                            "project's own files", path=path, command="pset4 train --force")
+    data = path.read_bytes()
+    try:
+        parse_noise(data.decode("utf-8"), path)
+    except (UnicodeDecodeError, NoiseFileError) as error:
+        raise BadInputError(f"cannot go into the archive ({error})", path=path,
+                            command="pset4 train --force") from None
+    return data
+
+
+def build_zip(path: Path | None = None, root: Path = CODE_ROOT,
+              data_dir: Path | None = None) -> Path:
     """Write the autograder archive atomically (replacing an earlier one) and return its path.
 
     ``path`` defaults to outputs/autograder.zip. Its files are :func:`autograder_files`,
-    read once each, checked before anything is written.
+    read once each, and ``data/Q4_observation_noise.json`` of ``data_dir`` (default: the
+    data folder) when there is one; all checked before anything is written.
     """
     path = paths.output_dir() / "autograder.zip" if path is None else path
     names = autograder_files(root)
+    contents = {name: (Path(root) / name).read_bytes() for name in names}
+    noise = noise_file_bytes(paths.data_dir() if data_dir is None else data_dir)
+    if noise is not None:
+        contents[f"data/{NOISE_FILE}"] = noise
     with atomic_path(path, force=True) as tmp:
         with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as archive:
-            for name in names:
-                archive.writestr(name, (Path(root) / name).read_bytes())
+            for name, data in contents.items():
+                archive.writestr(name, data)
     return Path(path)

@@ -4,8 +4,7 @@
 ``train`` trains the detector (or reuses a checkpoint of the same configuration),
 estimates R and the gate on the Q4A test images whose ball is in view and writes
 data/Q4B_predictions.npy and data/Q4D_predictions.npy ((1000, 3) float32, the course's
-format: the detector's output on every frame) with data/Q4B_visible.npy and
-data/Q4D_visible.npy ((1000,) float32 probability that a ball is visible);
+format: the detector's output on every frame, the white guess where it sees no ball);
 ``make_figures`` filters them and draws 4a-4d. ``validate_inputs`` and
 ``validate_training_inputs`` check every input first.
 
@@ -17,7 +16,6 @@ figures ``ball.figures``'s.
 
 from __future__ import annotations
 
-import hashlib
 import inspect
 import os
 import textwrap
@@ -47,12 +45,7 @@ from ball.detector import (
     save_detector,
     train_detector,
 )
-from ball.evaluation import (
-    calibrate_gate,
-    detection_nis,
-    detector_metrics,
-    tracking_metrics,
-)
+from ball.evaluation import detection_nis, detector_metrics, tracking_metrics
 from ball.figures import (
     partly_visible_errors,
     plot_learning_curve,
@@ -62,15 +55,10 @@ from ball.figures import (
     y_direction,
 )
 from ball.noise import save_noise
-from common import kalman, process
+from common import kalman, observation_noise
 from common.noise_file import NoiseFileError, read_noise_file
-from p4 import (
-    NOISE_FILE,
-    TRAJECTORY_FRAMES,
-    Q4_solution,
-    measurements_for_filter,
-    with_initial_state,
-)
+from common.observation_noise import NOISE_FILE, calibrate_gate, repeated_rows
+from p4 import TRAJECTORY_FRAMES, Q4_solution, starter_prior, with_initial_state
 from pset4 import paths
 from pset4.atomic import check_writable, save_figure, save_npy
 from pset4.device import choose_device
@@ -81,8 +69,7 @@ from stages import Stage
 #: The checkpoint files ``pset4 train`` writes in the data folder, by ``fast``.
 CHECKPOINT_FILES = {False: "Q4_detector.pt", True: "Q4_detector_fast.pt"}
 #: The trajectories; the detector's (1000, 3) float32 outputs on every frame are
-#: ``Q4{name}_predictions.npy``, its (1000,) float32 probability that a ball is visible
-#: ``Q4{name}_visible.npy`` (optional).
+#: ``Q4{name}_predictions.npy``.
 TRAJECTORIES = ("B", "D")
 #: The training configuration by ``fast``: the full ``pset4 train``, and ``--fast`` (CI,
 #: the notebooks' tests).
@@ -115,11 +102,6 @@ def prediction_path(name: str) -> Path:
     return data_dir() / f"Q4{name}_predictions.npy"
 
 
-def visibility_path(name: str) -> Path:
-    """The detector's (1000,) float32 probability that a ball is visible, of ``name``."""
-    return data_dir() / f"Q4{name}_visible.npy"
-
-
 def config_for(fast: bool = False) -> DetectorConfig:
     """The training configuration of ``--fast`` or of the full run."""
     return CONFIGS[bool(fast)]
@@ -139,8 +121,8 @@ def read_noise(command: str = "pset4 train --force") -> dict | None:
 
 
 def solution() -> Q4_solution:
-    """The graded filter reading the noise file of the data folder (``noise_path``)."""
-    return type("Q4_solution", (Q4_solution,), {"noise_file": noise_path()})()
+    """The graded filter, its R and gate those of the predictions in the data folder."""
+    return Q4_solution(data_dir())
 
 
 def generate_data(force: bool = False, fast: bool = False) -> None:
@@ -160,9 +142,8 @@ def generate_data(force: bool = False, fast: bool = False) -> None:
 
 
 def train_outputs(fast: bool = False) -> list[Path]:
-    """Every file ``train`` writes: the checkpoint, the noise file, detections, visibility."""
-    return [checkpoint_path(fast), noise_path(), *map(prediction_path, TRAJECTORIES),
-            *map(visibility_path, TRAJECTORIES)]
+    """Every file ``train`` writes: the checkpoint, the noise file, the detections."""
+    return [checkpoint_path(fast), noise_path(), *map(prediction_path, TRAJECTORIES)]
 
 
 def check_files_writable(files) -> None:
@@ -226,10 +207,6 @@ def train_or_reuse(fast: bool, force: bool, train_set, test_set):
     return model, info, found is not None, time.perf_counter() - start
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 def foreign_predictions(name: str) -> bool:
     """Whether data set ``name``'s predictions file exists but was not written by ``train``.
 
@@ -244,34 +221,33 @@ def foreign_predictions(name: str) -> bool:
     if noise is None:
         return True
     recorded = noise["raw"].get("predictions_sha256")
-    return recorded is not None and recorded.get(name) != _sha256(path)
+    return recorded is not None and recorded.get(name) != observation_noise.sha256(path)
 
 
 def write_detections(model, force: bool = False, images: dict | None = None) -> dict:
-    """The detector's (1000, 3) float32 positions and (1000,) visibility of Q4B and Q4D.
+    """The detector's (1000, 3) float32 positions of Q4B and Q4D (the course's format: a
+    finite row for every frame, the white guess where no ball is seen).
 
     ``images``: {name: uint8 images (1000, 3, h, w)} already read (default: read them).
 
-    A predictions file that ``train`` did not write (``foreign_predictions``) is kept,
-    and no visibility is written beside it (the filter then gates alone), unless
-    ``force``. Returns {name: sha256} of the predictions files written.
+    A predictions file that ``train`` did not write (``foreign_predictions``) is kept
+    unless ``force``; its R and gate are then refitted from Q4B
+    (``common.observation_noise.resolve``). Returns {name: sha256} of the files written.
     """
     written = {}
     for name in TRAJECTORIES:
         predictions = prediction_path(name)
         if not force and foreign_predictions(name):
             print(f"  kept {predictions}: pset4 train did not write it (the course's own "
-                  "detections?); the filter gates them without visibility (pass --force to "
-                  "replace it)", flush=True)
-            visibility_path(name).unlink(missing_ok=True)  # ours, of other detections
+                  "detections?); R and the gate that filter it are refitted from Q4B's "
+                  "(pass --force to replace it)", flush=True)
             continue
         frames = (images[name] if images is not None
                   else BallImageDataset.from_folder(name, data_dir=data_dir()).images)
-        positions, visible = locate(model, frames)
+        positions, _ = locate(model, frames)
         save_npy(predictions, positions.astype(np.float32), force=True)
-        save_npy(visibility_path(name), visible.astype(np.float32), force=True)
-        written[name] = _sha256(predictions)
-        print(f"  wrote {predictions} and {visibility_path(name).name}", flush=True)
+        written[name] = observation_noise.sha256(predictions)
+        print(f"  wrote {predictions}", flush=True)
     return written
 
 
@@ -312,7 +288,7 @@ def train(force: bool = False, fast: bool = False) -> dict:
     The command checks its inputs first (``validate_training_inputs``). A checkpoint
     trained with the same configuration is reused unless ``force``. Writes
     data/Q4_observation_noise.json (R and the outlier gate from the in-view test
-    residuals) and the detections and visibility of Q4B_data and Q4D_data (derived
+    residuals) and the detections of Q4B_data and Q4D_data (derived
     files, rewritten each time; a predictions file that train did not write, such as
     the course's own, is kept unless ``force``: ``write_detections``). Returns part a's
     metrics (``detector_metrics``) with ``kept_predictions``, the data sets whose
@@ -366,8 +342,7 @@ def missing_inputs(fast: bool = False) -> list[tuple[Path, str]]:
 
     The data files are made by ``ball.dataset.data_command`` (``pset4 data``, or with
     ``--force`` where a plain run would refuse), the rest by ``pset4 train`` of the
-    configuration. The visibility files are optional (the course's own predictions come
-    without one).
+    configuration.
     """
     train_command = f"pset4 train{' --fast' if fast else ''}"
     layout = dataset_layout(data_dir())
@@ -382,10 +357,9 @@ def missing_inputs(fast: bool = False) -> list[tuple[Path, str]]:
 
 
 def load_trajectory_inputs(name: str, fast: bool = False):
-    """(truth (1000, 3) m, detections (1000, 3) m, visibility (1000,) or None) of "B" or "D".
+    """(truth (1000, 3) m, detections (1000, 3) m) of "B" or "D"; row 0 is t = 0.
 
-    Row 0 is t = 0. Every file is checked (shape, dtype, finiteness; visibility in
-    [0, 1]); the visibility file is optional. A bad detections or visibility file names
+    Every file is checked (shape, dtype, finiteness). A bad detections file names
     ``pset4 train [--fast] --force`` (a plain train keeps predictions it did not write).
     """
     retrain = f"pset4 train{' --fast' if fast else ''} --force"
@@ -394,15 +368,7 @@ def load_trajectory_inputs(name: str, fast: bool = False):
                        what="ground-truth positions")
     detections = load_array(prediction_path(name), (TRAJECTORY_FRAMES, 3),
                             command=retrain, allow_nan_rows=True, what="detections")
-    visible = None
-    if visibility_path(name).exists():
-        visible = load_array(visibility_path(name), (TRAJECTORY_FRAMES,),
-                             command=retrain, what="visibility")
-        if visible.min() < 0 or visible.max() > 1:
-            raise BadInputError(f"expected probabilities in [0, 1], got values in "
-                                f"[{visible.min():.3g}, {visible.max():.3g}]",
-                                path=visibility_path(name), command=retrain)
-    return truth, detections, visible
+    return truth, detections
 
 
 def validate_inputs(fast: bool = False) -> None:
@@ -445,25 +411,28 @@ def checked_checkpoint(fast: bool = False) -> dict:
     return read_checkpoint(checkpoint_path(fast))
 
 
-def track(name: str, remove_outliers: bool, use_visibility: bool = True) -> dict:
-    """Filter data set ``name``'s detections from t = 1 on; return arrays for figures/metrics.
+def track(name: str, remove_outliers: bool, repeated: bool = True) -> dict:
+    """Filter data set ``name``'s detections from t = 1 on as the course's main does
+    (``Q4_solution().filter``, the work of ``KF``, from the starter's prior); return arrays
+    for figures and metrics. ``repeated=False`` runs the NIS gate alone (a breakdown).
 
-    ``use_visibility=False`` ignores the visibility file (the NIS gate alone rejects).
-
-    Keys: truth (1000, 3), detections (1000, 3), visible (1000,) or None, means (1000,
-    6), covs (1000, 6, 6) (row 0 = mu_0, sigma_0), accepted (999,), nis (999,),
-    missing (999,) (frames the visibility head dropped), detection_nis (999,)
-    (``detection_nis``).
+    Keys: truth (1000, 3), detections (1000, 3), means (1000, 6), covs (1000, 6, 6) (row 0
+    = mu_0, sigma_0), accepted (999,), nis (999,), missing (999,) (detections dropped as
+    repeated), detection_nis (999,) (``detection_nis``).
     """
-    truth, detections, visible = load_trajectory_inputs(name)
-    visible = visible if use_visibility else None
-    z = measurements_for_filter(detections, visible, remove_outliers)
-    mu_0, sigma_0 = process.INITIAL_MEAN, process.INITIAL_COV
-    result = solution().filter(z[1:], mu_0, sigma_0, remove_outliers)
+    truth, detections = load_trajectory_inputs(name)
+    mu_0, sigma_0 = starter_prior(truth[0])
+    tracker = solution()
+    if remove_outliers and not repeated:
+        result = kalman.run_filter(tracker, detections[1:], mu_0, sigma_0,
+                                   nis_gate=tracker.outlier_gate())
+    else:
+        result = tracker.filter(detections[1:], mu_0, sigma_0, remove_outliers)
     means, covs = with_initial_state(result, mu_0, sigma_0)
-    return {"truth": truth, "detections": detections, "visible": visible, "means": means,
-            "covs": covs, "accepted": result.accepted, "nis": result.nis,
-            "missing": np.isnan(z[1:]).all(axis=1),
+    missing = (repeated_rows(detections[1:]) if remove_outliers and repeated
+               else np.zeros(len(detections) - 1, dtype=bool))
+    return {"truth": truth, "detections": detections, "means": means, "covs": covs,
+            "accepted": result.accepted, "nis": result.nis, "missing": missing,
             "detection_nis": detection_nis(detections[1:], result)}
 
 
@@ -488,13 +457,19 @@ def make_figures(fast: bool = False) -> dict:
     B = track("B", remove_outliers=False)
     D_plain = track("D", remove_outliers=False)
     D_gated = track("D", remove_outliers=True)
-    metrics = tracking_metrics(solution(), B, D_plain, D_gated, blank)
-    if D_gated["visible"] is not None:
-        # The NIS gate alone, as on the course's own predictions (no visibility file).
-        alone = ~track("D", remove_outliers=True, use_visibility=False)["accepted"]
-        hits = int(np.sum(alone & blank[1:]))
-        metrics["D_gate_only_precision"] = hits / max(int(alone.sum()), 1)
-        metrics["D_gate_only_recall"] = hits / max(int(blank[1:].sum()), 1)
+    tracker = solution()
+    metrics = tracking_metrics(tracker, B, D_plain, D_gated, blank)
+    # Breakdown of the rejection: the NIS gate alone, the repeated-detection rule alone.
+    D_gate_only = track("D", remove_outliers=True, repeated=False)
+    metrics["D_gate_only_filtered_rmse"] = float(np.sqrt(np.mean(np.sum(
+        (D_gate_only["means"][1:, :3] - D_gate_only["truth"][1:]) ** 2, axis=1))))
+    for key, rejected in (("gate_only", ~D_gate_only["accepted"]),
+                          ("repeated_only", D_gated["missing"])):
+        hits = int(np.sum(rejected & blank[1:]))
+        metrics[f"D_{key}_precision"] = hits / max(int(rejected.sum()), 1)
+        metrics[f"D_{key}_recall"] = hits / max(int(blank[1:].sum()), 1)
+    metrics["R_source"] = tracker.noise().source
+    print(f"  {metrics['R_source']}", flush=True)
     noise = read_noise()
     baseline = noise["raw"].get("baseline_test_mse") if noise else None
 
@@ -514,8 +489,8 @@ def make_figures(fast: bool = False) -> dict:
     fig.tight_layout()
     save_figure(fig, "4c_no_rejection")
     fig = plt.figure(figsize=(16, 5))
-    how = "visibility + NIS gate" if metrics["D_visibility_used"] else "NIS gate"
-    plot_tracks(fig, D_gated, f"Q4D with rejection ({how} {metrics['gate_threshold_nis']:.0f}):"
+    plot_tracks(fig, D_gated, "Q4D with rejection (repeated detections, NIS gate "
+                 f"{metrics['gate_threshold_nis']:.0f}):"
                  f" RMSE {metrics['D_with_rejection_filtered_rmse']:.3f} m",
                  rejected=~D_gated["accepted"], zoom=True, y_dir=y_dir)
     fig.tight_layout()
@@ -531,7 +506,7 @@ def make_figures(fast: bool = False) -> dict:
 
 def outlier_code() -> str:
     """The source of problem 4's outlier rejection, for the report (4d asks for it)."""
-    parts = (measurements_for_filter, calibrate_gate, Q4_solution.filter, kalman.update)
+    parts = (Q4_solution.filter, repeated_rows, calibrate_gate, kalman.update)
     return "\n\n".join(textwrap.dedent(inspect.getsource(part)).rstrip() for part in parts)
 
 

@@ -12,6 +12,7 @@ import sys
 import zipfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 from archive_only import ARCHIVE_ONLY
 
@@ -44,7 +45,7 @@ def imported_common_modules(files) -> set[str]:
 
 
 def test_zip_content_is_exactly_the_code_the_problems_import(tmp_path):
-    names = zipfile.ZipFile(build_zip(tmp_path / "a.zip")).namelist()
+    names = zipfile.ZipFile(build_zip(tmp_path / "a.zip", data_dir=tmp_path)).namelist()
     modules = {"p1/problems.py", "p2.py", "p3.py", "p4.py", "plot_helper.py"}
     loaded = imported_common_modules([ROOT / m for m in modules])
     expected = modules | {"common/__init__.py" if m == "common" else
@@ -52,6 +53,20 @@ def test_zip_content_is_exactly_the_code_the_problems_import(tmp_path):
     assert sorted(names) == sorted(expected)
     assert "common/kalman.py" in names and "common/camera.py" in names
     assert len(names) == len(set(names))
+
+
+def test_zip_carries_the_noise_file_the_graded_p4_reads(tmp_path):
+    from ball.noise import save_noise
+    from common.observation_noise import NOISE_FILE
+
+    save_noise(np.diag([0.01, 0.02, 0.03]), tmp_path / NOISE_FILE, model="m.pt",
+               gate={"nis": 80.0})
+    archive = zipfile.ZipFile(build_zip(tmp_path / "a.zip", data_dir=tmp_path))
+    assert archive.read(f"data/{NOISE_FILE}") == (tmp_path / NOISE_FILE).read_bytes()
+    (tmp_path / NOISE_FILE).write_text('{"R_diagonal_m2": [1, 2]}')
+    with pytest.raises(BadInputError, match="R_diagonal_m2"):
+        build_zip(tmp_path / "b.zip", data_dir=tmp_path)
+    assert not (tmp_path / "b.zip").exists()
 
 
 def project_copy(tmp_path) -> Path:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import nbformat
 import pytest
+from archive_only import ARCHIVE_ONLY
 from nbclient import NotebookClient
 from pypdf import PdfReader
 
@@ -110,3 +111,52 @@ def test_the_setup_cell_names_what_to_fix_when_the_repository_is_not_found(name,
     last = result.stderr.strip().splitlines()[-1]
     assert last.startswith("FileNotFoundError")
     assert ("REPOSITORY_IN_COLAB" in last) if colab else ("start Jupyter" in last)
+
+
+#: The course's p4 main, run from the unpacked archive (``python -I``, without PSET4_ROOT):
+#: its prior and its call, on the predictions file alone.
+COURSE_P4_CALLS = """
+import json, pathlib, sys
+import numpy as np
+root = pathlib.Path(sys.argv[1]).resolve()
+sys.path.insert(0, str(root))
+""" + ARCHIVE_ONLY + """from p4 import Q4_solution
+out = {}
+for name, flag, key in (("B", False, "B_filtered_rmse"), ("D", False, "D_no_rejection_filtered_rmse"),
+                        ("D", True, "D_with_rejection_filtered_rmse")):
+    state_positions = np.load(root / "data" / f"Q4{name}_data" / f"Q4{name}_positions_gt.npy")
+    observations = np.load(root / "data" / f"Q4{name}_predictions.npy")
+    state_0 = np.concatenate([state_positions[0], np.zeros(3)])
+    sigma_0 = np.eye(6) * 0.01
+    sigma_0[3:, 3:] = 0.0
+    state_mean, _, _, _ = Q4_solution().KF(observations[1:], state_0, sigma_0, flag)
+    error = np.asarray(state_mean)[1:, :3] - state_positions[1:]
+    out[key] = float(np.sqrt(np.mean(np.sum(error ** 2, axis=1))))
+print(json.dumps(out))
+"""
+
+
+def test_the_unpacked_archive_reproduces_problem_4s_numbers(fast_root, tmp_path):
+    """``pset4 zip``'s archive, unpacked beside the data files alone, gives the numbers of
+    metrics.json (what the report quotes) through the course's own call, to 1e-9."""
+    import json
+    import shutil
+    import zipfile
+
+    assert pset4("zip").returncode == 0
+    bare = tmp_path / "bare"
+    zipfile.ZipFile(fast_root / "outputs" / "autograder.zip").extractall(bare)
+    data = fast_root / "data"
+    for name in ("Q4B_predictions.npy", "Q4D_predictions.npy",
+                 "Q4B_data/Q4B_positions_gt.npy", "Q4D_data/Q4D_positions_gt.npy"):
+        (bare / "data" / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(data / name, bare / "data" / name)
+    result = subprocess.run([sys.executable, "-I", "-c", COURSE_P4_CALLS, str(bare)],
+                            cwd=tmp_path, capture_output=True, text=True,
+                            env={"PATH": "", "MPLBACKEND": "Agg"}, timeout=120)
+    assert result.returncode == 0, result.stderr
+    archive = json.loads(result.stdout.strip().splitlines()[-1])
+    report = json.loads((fast_root / "outputs" / "metrics.json").read_text())["p4"]
+    for key, value in archive.items():
+        assert value == pytest.approx(report[key], rel=1e-9, abs=1e-12), key
+    assert report["D_with_rejection_filtered_rmse"] < 0.5 * report["D_no_rejection_filtered_rmse"]

@@ -30,7 +30,8 @@ from ball.detector import (
     train_detector,
     view_status,
 )
-from ball.noise import read_noise_file, residual_covariance
+from ball.noise import read_noise_file
+from common.observation_noise import residual_covariance
 from ball.render import downsample, render_ball
 from common.camera import CX, CY, FOCAL
 from pset4.errors import BadInputError, MissingInputError

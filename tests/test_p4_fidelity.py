@@ -142,7 +142,7 @@ def test_train_and_figures_run_on_course_files_and_never_write_over_them(tmp_pat
     def digest(path):
         return hashlib.sha256(path.read_bytes()).hexdigest()
 
-    # The course's own detections of B, dropped into data/: kept, gated without visibility.
+    # The course's own detections of B, dropped into data/: kept, R refitted from them.
     truth_b = np.load(data / "Q4B_data" / "Q4B_positions_gt.npy")
     course_b = truth_b + np.random.default_rng(6).normal(0, 0.05, truth_b.shape)
     np.save(data / "Q4B_predictions.npy", course_b.astype(np.float32))
@@ -166,10 +166,12 @@ def test_train_and_figures_run_on_course_files_and_never_write_over_them(tmp_pat
     assert all(after[p] == h for p, h in before.items())  # no course file changed
     written = {p.relative_to(data).as_posix() for p in set(after) - set(before)}
     assert written == {"Q4_detector_fast.pt", "Q4_observation_noise.json",
-                       "Q4D_predictions.npy", "Q4D_visible.npy"}
+                       "Q4D_predictions.npy"}
     assert figures["label_y_direction"] == "up"
     assert figures["blank_frames"] == blank[1:].sum()
-    assert figures["D_visibility_used"]
+    assert "refitted" in figures["R_source"] and "Q4B_predictions.npy" in figures["R_source"]
+    R = np.mean((np.load(data / "Q4B_predictions.npy") - truth_b) ** 2, axis=0)
+    np.testing.assert_allclose(figures["R_diagonal_m2"], R, rtol=1e-9)
     assert figures["B_detection_rmse"] == pytest.approx(
         np.sqrt(np.mean(np.sum((course_b[1:].astype(np.float32) - truth_b[1:]) ** 2, axis=1))),
         rel=1e-5)

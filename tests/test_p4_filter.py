@@ -11,14 +11,16 @@ from scipy.stats import chi2
 
 import p4
 from ball import dataset as ball_dataset
-from ball.evaluation import GATE_MARGIN, occlusion_bound
-from common import process
+from ball.evaluation import occlusion_bound
+from common import observation_noise, process
+from common.kalman import run_filter
+from common.observation_noise import GATE_MARGIN, GATE_PROBABILITY, repeated_rows
 from common.consistency import consistency_summary, normalized_squared
 from stages import p4_ball as p4_stage
 
 R_TEST = np.diag([0.03**2, 0.02**2, 0.08**2])
 #: The chi-square gate of Gaussian errors, in place of the detector's calibrated one.
-GATE_TEST = chi2.ppf(p4.GATE_PROBABILITY, 3)
+GATE_TEST = chi2.ppf(GATE_PROBABILITY, 3)
 
 
 class FixedR(p4.Q4_solution):
@@ -121,11 +123,11 @@ def test_gate_rejects_injected_outliers():
     assert np.mean(rejected[~outlier]) < 0.01
 
 
-def test_default_r_with_a_warning_when_no_detector(monkeypatch, tmp_path):
-    monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
-    with pytest.warns(UserWarning, match="pset4 train"):
-        R = p4_stage.solution().observation_noise_covariance()
-    assert np.array_equal(R, p4.DEFAULT_R)
+def test_default_r_said_when_there_is_nothing_to_fit(tmp_path):
+    noise = p4.Q4_solution(tmp_path).noise()
+    assert np.array_equal(noise.R, observation_noise.DEFAULT_R)
+    assert noise.gate == pytest.approx(GATE_TEST)
+    assert "default R" in noise.source and "pset4 train" in noise.source
 
 
 def test_tracking_metrics_score_the_rejection_against_blank_frames(known_noise):
@@ -173,16 +175,38 @@ def test_gate_is_calibrated_on_the_detectors_largest_error():
     assert light["nis"] == pytest.approx(GATE_TEST)
 
 
-def test_stored_gate_is_used_and_its_absence_warned(monkeypatch, tmp_path):
+def test_stored_gate_is_used_while_it_belongs_to_the_predictions(tmp_path):
     from ball.noise import save_noise
 
-    monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
-    path = tmp_path / p4.NOISE_FILE
-    with pytest.warns(UserWarning, match="pset4 train"):
-        assert p4_stage.solution().outlier_gate() == pytest.approx(GATE_TEST)
-    save_noise(R_TEST, path, model="x.pt", gate={"nis": 123.0})
-    assert p4_stage.solution().outlier_gate() == 123.0
-    np.testing.assert_allclose(p4_stage.solution().observation_noise_covariance(), R_TEST)
+    path = tmp_path / observation_noise.NOISE_FILE
+    predictions = tmp_path / "Q4B_predictions.npy"
+    np.save(predictions, np.zeros((4, 3), np.float32))
+    save_noise(R_TEST, path, model="x.pt", gate={"nis": 123.0},
+               extra={"predictions_sha256": {"B": observation_noise.sha256(predictions)}})
+    tracker = p4.Q4_solution(tmp_path)
+    assert tracker.outlier_gate() == 123.0 and str(path) in tracker.noise().source
+    np.testing.assert_allclose(tracker.observation_noise_covariance(), R_TEST)
+
+
+def test_r_is_refitted_from_q4b_when_the_noise_file_is_of_other_predictions(tmp_path):
+    from ball.noise import save_noise
+
+    rng = np.random.default_rng(4)
+    truth = rng.uniform(-1, 1, (1000, 3)) + [0, 0, 6]
+    errors = rng.normal(size=(1000, 3)) * [0.1, 0.3, 0.2] + [0.0, -0.3, 0.1]
+    (tmp_path / "Q4B_data").mkdir()
+    np.save(tmp_path / "Q4B_data" / "Q4B_positions_gt.npy", truth)
+    np.save(tmp_path / "Q4B_predictions.npy", (truth + errors).astype(np.float32))
+    save_noise(R_TEST, tmp_path / observation_noise.NOISE_FILE, model="x.pt",
+               gate={"nis": 123.0}, extra={"predictions_sha256": {"B": "0" * 64}})
+    noise = p4.Q4_solution(tmp_path).noise()
+    detections = np.load(tmp_path / "Q4B_predictions.npy").astype(float)
+    expected = np.mean((detections - truth) ** 2, axis=0)  # the mean square, bias included
+    np.testing.assert_allclose(np.diag(noise.R), expected, rtol=1e-12)
+    assert np.count_nonzero(noise.R - np.diag(np.diag(noise.R))) == 0
+    largest = np.max(np.sum((detections - truth) ** 2 / expected, axis=1))
+    assert noise.gate == pytest.approx(max(GATE_TEST, GATE_MARGIN * largest))
+    assert "refitted" in noise.source and "other predictions" in noise.source
 
 
 # ------------------------------------------------------------ batches and blank frames
@@ -198,47 +222,53 @@ def test_kf_refuses_a_batch_before_filtering(monkeypatch):
     assert not calls
 
 
-def test_frames_without_a_ball_become_missing_measurements():
-    detections = np.arange(15.0).reshape(5, 3)
-    visible = np.array([1.0, 0.2, 0.9, 0.5, 0.0])
-    gated = p4.measurements_for_filter(detections, visible, remove_outliers=True)
-    assert np.isnan(gated[[1, 3, 4]]).all() and np.array_equal(gated[[0, 2]], detections[[0, 2]])
-    # Part c uses the raw detections; without a visibility file the gate works alone.
-    assert np.array_equal(p4.measurements_for_filter(detections, visible, False), detections)
-    assert np.array_equal(p4.measurements_for_filter(detections, None, True), detections)
+def test_repeated_rows_are_those_that_occur_twice_exactly():
+    z = np.arange(18.0).reshape(6, 3)
+    z[[1, 4]] = [0.5, 0.0, 6.0]
+    z[2] = np.nan  # missing rows are never repeated detections
+    z[5] = np.nan
+    z[3] = z[0] + [0.0, 0.0, 1e-12]  # near is not equal
+    assert repeated_rows(z).tolist() == [False, True, False, False, True, False]
+    assert not repeated_rows(np.full((3, 3), np.nan)).any()
+    assert not repeated_rows(np.zeros((1, 3))).any()
 
 
-def test_visibility_and_gate_together_find_the_blank_frames(known_noise):
+def test_repeated_detections_and_the_gate_find_the_blank_frames(known_noise):
     rng = np.random.default_rng(11)
     states, z = process.simulate(FixedR(), rng, 400, process.INITIAL_MEAN)
     truth = states[:, :3]
     blank = np.zeros(400, bool)
     blank[50:64] = blank[200:201] = blank[300:310] = True  # runs, as in the course's D
     corrupted = z.copy()
-    corrupted[blank] = [0.3, -0.2, 30.0]  # a white frame's output, far off
-    visible = np.where(blank, 0.01, 0.99)
+    corrupted[blank] = [0.3, -0.2, 6.0]  # a white frame's output: one row, a plausible place
     corrupted[120] = truth[120] + [2.0, 0.0, 0.0]  # a visible but wrong detection
+    mu_0, sigma_0 = p4.starter_prior(truth[0])
 
-    def run(gate, visibility):
-        measurements = p4.measurements_for_filter(corrupted, visibility, gate)
-        result = FixedR().filter(measurements[1:], process.INITIAL_MEAN, process.INITIAL_COV,
-                                 gate)
-        means, covs = p4.with_initial_state(result, process.INITIAL_MEAN, process.INITIAL_COV)
-        return {"truth": truth, "detections": corrupted, "visible": visibility, "means": means,
-                "covs": covs, "accepted": result.accepted, "nis": result.nis,
-                "missing": np.isnan(measurements[1:]).all(axis=1)}
+    def run(detections, remove, gate_only=False):
+        tracker = FixedR()
+        if gate_only:
+            result = run_filter(tracker, detections[1:], mu_0, sigma_0, nis_gate=GATE_TEST)
+        else:
+            result = tracker.filter(detections[1:], mu_0, sigma_0, remove)
+        means, covs = p4.with_initial_state(result, mu_0, sigma_0)
+        missing = repeated_rows(detections[1:]) if remove and not gate_only else None
+        return {"truth": truth, "detections": detections, "means": means, "covs": covs,
+                "accepted": result.accepted, "nis": result.nis,
+                "missing": np.zeros(399, bool) if missing is None else missing}
 
-    plain = run(False, visible)
-    m = p4_stage.tracking_metrics(p4.Q4_solution(), run(False, None), plain,
-                                  run(True, visible), blank)
-    assert m["D_frames_missing_not_visible"] == blank.sum()
+    m = p4_stage.tracking_metrics(p4.Q4_solution(), run(z, False), run(corrupted, False),
+                                  run(corrupted, True), blank)
+    assert m["D_frames_repeated"] == blank.sum()
     assert m["D_frames_over_gate"] == 1  # the wrong detection at t = 120
     assert m["rejection_recall"] == 1.0
     assert m["rejection_precision"] == pytest.approx(blank.sum() / (blank.sum() + 1))
-    alone = p4_stage.tracking_metrics(p4.Q4_solution(), run(False, None), plain,
-                                      run(True, None), blank)
-    assert alone["rejection_recall"] == 1.0 and not alone["D_visibility_used"]
     assert m["D_with_rejection_filtered_rmse"] < 0.5 * m["D_no_rejection_filtered_rmse"]
+    # The graded call gives the same: KF(z[1:], mu_0, sigma_0, True) is filter's work.
+    means, *_ = FixedR().KF(corrupted[1:], mu_0, sigma_0, True)
+    np.testing.assert_array_equal(means, run(corrupted, True)["means"])
+    # The gate alone lets the plausible white guess in whenever the ball passes near it.
+    alone = ~run(corrupted, True, gate_only=True)["accepted"]
+    assert np.mean(alone[blank[1:]]) < 1.0
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -344,22 +374,14 @@ def data_root(tmp_path, monkeypatch):
     save_noise(R_TEST, p4_stage.noise_path(), model="Q4_detector.pt", gate={"nis": 40.0})
     for k in "BD":
         np.save(p4_stage.prediction_path(k), np.ones((1000, 3), np.float32))
-        np.save(p4_stage.visibility_path(k), np.ones(1000, np.float32))
     p4_stage.validate_inputs(False)  # the fixture itself is valid
     return tmp_path
-
-
-def test_validate_inputs_accepts_the_course_files_without_visibility(data_root):
-    for path in map(p4_stage.visibility_path, p4_stage.TRAJECTORIES):
-        path.unlink()
-    p4_stage.validate_inputs(False)
 
 
 @pytest.mark.parametrize("case, error, match", [
     ("ten_rows", "BadInputError", r"expected shape \(1000, 3\), got \(10, 3\)"),
     ("strings", "BadInputError", "expected a real-valued detections"),
     ("inf", "BadInputError", "expected finite values"),
-    ("visibility_range", "BadInputError", r"probabilities in \[0, 1\]"),
     ("R_two", "BadInputError", "R_diagonal_m2: expected 3 finite positive"),
     ("R_nan", "BadInputError", "R_diagonal_m2"),
     ("R_negative", "BadInputError", "R_diagonal_m2"),
@@ -387,8 +409,6 @@ def test_validate_inputs_refuses_each_bad_input(data_root, case, error, match):
         bad = np.ones((1000, 3))
         bad[5, 1] = np.inf
         np.save(D, bad)
-    elif case == "visibility_range":
-        np.save(p4_stage.visibility_path("B"), np.full(1000, 1.5, np.float32))
     elif case.startswith("R_") or case.startswith("gate_") or case == "other_model":
         value = {"R_two": ("R_diagonal_m2", [0.1, 0.1]), "R_nan": ("R_diagonal_m2", [0.1, None, 1]),
                  "R_negative": ("R_diagonal_m2", [0.1, -0.1, 0.1]),
@@ -461,7 +481,7 @@ def test_a_corrupt_checkpoint_is_retrained_with_a_word(tmp_path, monkeypatch, ca
 
 
 def test_normalized_errors_are_r_transpose_r_inverse_r_row_by_row():
-    from ball.noise import normalized_errors
+    from common.observation_noise import normalized_errors
 
     rng = np.random.default_rng(8)
     predictions, truth = rng.normal(size=(20, 3)), rng.normal(size=(20, 3))

@@ -28,6 +28,7 @@ import ball.render as br
 from ball import dataset as ball_dataset
 from ball.detector import load_small_images
 from common.noise_file import NoiseFileError
+from common.observation_noise import sha256
 from pset4 import paths
 from pset4.errors import BadInputError, MissingInputError
 from stages import p4_ball as p4_stage
@@ -240,6 +241,9 @@ def test_every_field_of_the_noise_file_is_checked(tiny, field, value):
             "baseline_test_mse": 0.2}
     p4_stage.noise_path().write_text(json.dumps(good))
     assert p4_stage.foreign_predictions("B")  # the sha256 differs: not ours
+    good["predictions_sha256"]["B"] = sha256(p4_stage.prediction_path("B"))
+    p4_stage.noise_path().write_text(json.dumps(good))
+    assert not p4_stage.foreign_predictions("B")
     assert p4_stage.solution().observation_noise_covariance()[2, 2] == 0.03
     p4_stage.noise_path().write_text(json.dumps({**good, field: value}))
     tracker = p4_stage.solution()
@@ -283,11 +287,12 @@ sys.path.insert(0, str(root))
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
     try:
-        R, gate = Q4_solution.observation_noise_covariance(), Q4_solution.outlier_gate()
+        tracker = Q4_solution()
+        R, gate = tracker.observation_noise_covariance(), tracker.outlier_gate()
     except ValueError as error:
         print("error:", error)
         raise SystemExit(0)
-print(json.dumps({"R": np.diag(R).tolist(), "gate": gate,
+print(json.dumps({"R": np.diag(R).tolist(), "gate": gate, "source": tracker.noise().source,
                   "warnings": [str(w.message) for w in caught]}))
 """
 
@@ -297,7 +302,9 @@ def run_archive(tmp_path: Path, noise_text: str | None) -> str:
 
     unzipped = tmp_path / "unzipped"
     shutil.rmtree(unzipped, ignore_errors=True)
-    zipfile.ZipFile(build_zip(tmp_path / "a.zip")).extractall(unzipped)
+    (tmp_path / "no_data").mkdir(exist_ok=True)
+    zipfile.ZipFile(build_zip(tmp_path / "a.zip", data_dir=tmp_path / "no_data")).extractall(
+        unzipped)
     assert not (unzipped / "ball").exists() and not (unzipped / "pset4").exists()
     if noise_text is not None:
         (unzipped / "data").mkdir()
@@ -313,10 +320,11 @@ def test_the_archives_q4_reads_its_r_and_gate(tmp_path):
     text = json.dumps({"R_diagonal_m2": [0.011, 0.022, 0.033], "gate": {"nis": 77.5},
                        "model": "Q4_detector.pt"})
     out = json.loads(run_archive(tmp_path, text))
-    assert out == {"R": [0.011, 0.022, 0.033], "gate": 77.5, "warnings": []}
+    assert out["R"] == [0.011, 0.022, 0.033] and out["gate"] == 77.5 and not out["warnings"]
+    assert "Q4_observation_noise.json (pset4 train" in out["source"]
     absent = json.loads(run_archive(tmp_path, None))
-    assert absent["gate"] > 30 and len(absent["warnings"]) == 2
-    assert all("not found" in w or "no calibrated gate" in w for w in absent["warnings"])
+    assert absent["gate"] > 30 and not absent["warnings"]
+    assert "default R" in absent["source"] and "pset4 train" in absent["source"]
     corrupt = run_archive(tmp_path, '{"R_diagonal_m2": [0.01, 0.01], "gate": {"nis": 50}}')
     assert corrupt.startswith("error: ") and "Q4_observation_noise.json: R_diagonal_m2" in corrupt
     assert "not found" not in corrupt
