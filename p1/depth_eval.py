@@ -19,6 +19,7 @@ import torch
 from common.checks import as_real_array
 from p1.problems import _check_tensor_shape
 from p1.synthetic import StereoRig
+from p1.units import pixels_per_unit
 
 #: Depth range evaluated (m), as Monodepth's KITTI evaluation.
 MIN_DEPTH = 1e-3
@@ -75,8 +76,8 @@ def disparity_metrics(pred_disp, gt_disp, rig: StereoRig) -> dict:
 def column_errors(pred_disp, gt_disp) -> dict:
     """Error against the column, averaged over images and rows.
 
-    pred_disp, gt_disp: (N, H, W) fractions of W. Returns {'pixels': (W,) mean |d - d*| W in
-    pixels, 'abs_rel': (W,) mean |d - d*| / d, which is the depth's abs rel |z* - z| / z*}.
+    pred_disp, gt_disp: (N, H, W) in pixels / (W - 1). Returns {'pixels': (W,) mean |d - d*|
+    in pixels, 'abs_rel': (W,) mean |d - d*| / d, which is the depth's abs rel |z* - z| / z*}.
     """
     pred = as_real_array("pred_disp", pred_disp)
     gt = as_real_array("gt_disp", gt_disp)
@@ -85,7 +86,7 @@ def column_errors(pred_disp, gt_disp) -> dict:
                          f"{pred.shape} and {gt.shape}")
     width = pred.shape[-1]
     error = np.abs(pred - gt)
-    return {"pixels": error.mean(axis=(0, 1)) * width,
+    return {"pixels": error.mean(axis=(0, 1)) * pixels_per_unit(width),
             "abs_rel": (error / np.maximum(pred, 1e-12)).mean(axis=(0, 1))}
 
 

@@ -4,7 +4,7 @@ Encoder-decoder with skip connections (after Godard et al., CVPR 2017, section 4
 smaller): a stride-2 encoder to 1/32 of the input, a decoder of 3x3 convolutions + nearest
 upsampling back to half resolution, ELU activations, and a disparity head at each of the
 finest ``scales`` decoder resolutions (1/2, 1/4, ...) giving two channels (left, right) as
-``max_disparity * sigmoid(.)`` (Monodepth: 0.3), fractions of the width W. Disparities are
+``max_disparity * sigmoid(.)`` (Monodepth: 0.3), in pixels / (W - 1). Disparities are
 upsampled bilinearly to the input's size for the losses and the prediction (as Monodepth2,
 Godard et al. 2019), which keeps the costly full-resolution layers out of a CPU budget.
 """
@@ -36,7 +36,7 @@ class DepthNet(nn.Module):
 
     image: (B, 3, H, W) in [0, 1], H and W multiples of 32, at least 64. Channel 0 of each
     output is the left view's disparity, channel 1 the right view's, both in
-    (0, max_disparity), fractions of the width. ``init_disparity`` sets the heads' bias so
+    (0, max_disparity), in pixels / (W - 1). ``init_disparity`` sets the heads' bias so
     that training starts from that disparity everywhere instead of max_disparity / 2 (a
     gentler start for small images).
     ``norm`` adds batch normalisation after every convolution but the heads (not in

@@ -3,8 +3,9 @@ Depth Estimation with Left-Right Consistency", CVPR 2017, section 3.2).
 
 Every loss returns a per-pixel map (B, 1, H, W) of the input's size; :func:`reduce_map`
 is the one place that reduces a map to a scalar (its mean, the 1/N of the paper).
-Images are (B, C, H, W) floats in [0, 1]; disparities (B, 1, H, W) are fractions of the
-width W (conventions of :mod:`p1.problems`: a left pixel x sees the right pixel x - d W).
+Images are (B, C, H, W) floats in [0, 1]; disparities (B, 1, H, W) are in
+the sampler's unit, pixels / (W - 1) (:mod:`p1.problems`: a left pixel x sees the right pixel
+x - d (W - 1)).
 """
 
 from __future__ import annotations
@@ -122,7 +123,7 @@ def smoothness_loss(disp: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
 
     |dx d| exp(-|dx I|) + |dy d| exp(-|dy I|), with forward differences zero-padded at the
     last column / row (:func:`_forward_differences`) and |dx I|, |dy I| the channel means
-    of the absolute image gradients (as Monodepth's code). disp (B, 1, H, W) as a fraction
+    of the absolute image gradients (as Monodepth's code). disp (B, 1, H, W) in pixels / (W - 1)
     of W; image (B, C, H, W) in [0, 1]. The paper's weight 0.1 (and its 1/2^s per scale s)
     is applied by the caller.
     """
@@ -146,7 +147,7 @@ def monodepth_loss(img_l: torch.Tensor, img_r: torch.Tensor, disp_l: torch.Tenso
                    alpha: float = ALPHA) -> dict[str, torch.Tensor]:
     """The single-scale Monodepth loss of a stereo pair and the two predicted disparities.
 
-    img_l, img_r: (B, C, H, W) in [0, 1]; disp_l, disp_r: (B, 1, H, W) >= 0, fractions of W.
+    img_l, img_r: (B, C, H, W) in [0, 1]; disp_l, disp_r: (B, 1, H, W) >= 0, pixels / (W - 1).
     Builds (handout, problem 1)
 
         img'_l  = generate_image_left(img_r, disp_l)

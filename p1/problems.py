@@ -1,9 +1,11 @@
 """Problem 1: stereo flip augmentation, the disparity sampler and view synthesis (Monodepth).
 
-Conventions: images are (B, C, H, W) tensors, pixel centres
-at integer columns x = 0 .. W-1; a disparity is a fraction of the image width W, so it
-shifts by ``disp * W`` pixels, and disparities are >= 0 with d = x_left - x_right.
-A left pixel x therefore sees the same scene point as the right pixel x - d W:
+Conventions: images are (B, C, H, W) tensors, pixel centres at integer columns
+x = 0 .. W-1. The starter's coordinates: "the coordinate system of our image is 0-1", x = 0
+the centre of the first pixel and x = 1 that of the last, so a disparity ``disp`` shifts by
+``disp * (W - 1)`` pixels (a pixel disparity d is d / (W - 1)); disparities are >= 0 with
+d = x_left - x_right. A left pixel x therefore sees the same scene point as the right pixel
+x - disp (W - 1):
 
     img'_l = generate_image_left(img_r, disp_l)   # rebuilds the left view
     img'_r = generate_image_right(img_l, disp_r)  # rebuilds the right view
@@ -124,17 +126,15 @@ class StereoRandomFlip:
         self.generator = generator
         self.transform = transforms.RandomHorizontalFlip(p=1)
 
-    @staticmethod
-    def _flip(left_image, right_image):
-        """Return ``(mirror(right_image), mirror(left_image))``, tensors mirrored along the
-        width (the last dim) or PIL images.
+    def _flip(self, left_image, right_image):
+        """Return ``(self.transform(right_image), self.transform(left_image))``: tensors
+        mirrored along the width (the last dim) or PIL images, swapped.
 
-        The mirror is ``transforms.functional.hflip``, what ``self.transform`` applies,
-        without the transform's draw from torch's global generator (static, so
-        ``StereoRandomFlip._flip(left, right)`` works without an instance).
+        ``self.transform`` is the starter's ``RandomHorizontalFlip(p=1)`` (always flips); a
+        transform put in its place is the one applied.
         """
         _check_pair("left_image", left_image, "right_image", right_image)
-        return transforms.functional.hflip(right_image), transforms.functional.hflip(left_image)
+        return self.transform(right_image), self.transform(left_image)
 
     @classmethod
     def _check_datum(cls, datum) -> None:
@@ -218,7 +218,7 @@ def _centres(count: int, padded: int, dtype: torch.dtype, device: torch.device) 
 
 
 class _ShiftRows(torch.autograd.Function):
-    """out[n, c, y, x] = img[n, c, y, x + disp[n, y, x] W], linear along x, zeros outside.
+    """out[n, c, y, x] = img[n, c, y, x + disp[n, y, x] (W - 1)], linear along x, zeros outside.
 
     One ``grid_sample`` kernel forward and one backward, on a geometry padded to powers of
     two with ``align_corners=False``: there the normalised centre (2 i + 1) / P - 1 maps back
@@ -244,10 +244,11 @@ class _ShiftRows(torch.autograd.Function):
         # any disparity that would overflow grid_sample's un-normalisation overflow here, to
         # +-inf, which nan_to_num moves outside the image with NaN. The grid is two planes
         # (x, then y) of one (2, N, H, W) buffer, seen as (N, H, W, 2).
-        scale = 2.0 * width / padded_width  # d(grid x) / d(disp): exact (a power of two times W)
+        # d(grid x) / d(disp) = 2 (W - 1) / P: a pixel shift of disp (W - 1), the starter's.
+        scale = 2.0 * (width - 1) / padded_width
         centres = _centres(width, padded_width, img.dtype, img.device)
         planes = torch.empty((2, count, height, width), dtype=img.dtype, device=img.device)
-        torch.addcmul(centres, disp, centres.new_tensor(width / padded_width ** 2),
+        torch.addcmul(centres, disp, centres.new_tensor((width - 1) / padded_width ** 2),
                       value=2.0 * padded_width, out=planes[0])
         planes[0].nan_to_num_(nan=-_OUTSIDE, posinf=_OUTSIDE, neginf=-_OUTSIDE)
         grid = planes.permute(1, 2, 3, 0)  # (N, H, W, 2), strides (H W, W, 1, N H W)
@@ -290,12 +291,15 @@ def _shift_rows(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
 
 
 def bilinear_sampler(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
-    """Shift ``img`` along x by a per-pixel disparity: out[..., y, x] = img[..., y, x + disp W].
+    """Shift ``img`` along x by a per-pixel disparity: out[..., y, x] = img[..., y, x + disp (W-1)].
 
     img (B, C, H, W) float (half precision computed in float32); disp (B, 1, H, W) or
-    (B, C, H, W) (one disparity per channel),
-    either batch may be 1; disp is a fraction of the width W, same dtype and device as img.
-    With s = x + disp W and x0 = floor(s), linearly along the row and zero outside the image:
+    (B, C, H, W) (one disparity per channel), either batch may be 1; same dtype and device
+    as img. disp is in the starter's 0-1 image coordinates (x = 0 and x = 1 the first and
+    last pixel centres), so it shifts by disp (W - 1) pixels: the starter's recipe
+    (``grid_sample`` on ``linspace(0, 1, W) + disp`` with ``align_corners=True``, zeros
+    outside), without its rounding. With s = x + disp (W - 1) and x0 = floor(s), linearly
+    along the row and zero outside the image:
 
         out[y, x] = (1 - (s - x0)) img[y, x0] + (s - x0) img[y, x0 + 1]
 
@@ -324,8 +328,8 @@ def bilinear_sampler(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
 def generate_image_left(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
     """Rebuild the left view from the right image ``img`` with the left disparity ``disp``.
 
-    out[x] = img[x - disp W] (a left pixel x sees the right pixel x - d). Shapes as
-    :func:`bilinear_sampler`; disp >= 0 as a fraction of W.
+    out[x] = img[x - disp (W - 1)] (a left pixel x sees the right pixel x - d). Shapes as
+    :func:`bilinear_sampler`; disp >= 0 in the 0-1 coordinates (pixels / (W - 1)).
     """
     _check_disparity(img, disp)
     return bilinear_sampler(img, -disp)
@@ -334,8 +338,8 @@ def generate_image_left(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
 def generate_image_right(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
     """Rebuild the right view from the left image ``img`` with the right disparity ``disp``.
 
-    out[x] = img[x + disp W] (a right pixel x sees the left pixel x + d). Shapes as
-    :func:`bilinear_sampler`; disp >= 0 as a fraction of W.
+    out[x] = img[x + disp (W - 1)] (a right pixel x sees the left pixel x + d). Shapes as
+    :func:`bilinear_sampler`; disp >= 0 in the 0-1 coordinates (pixels / (W - 1)).
     """
     _check_disparity(img, disp)
     return bilinear_sampler(img, disp)
@@ -347,7 +351,7 @@ def _check_disparity(img: torch.Tensor, disp: torch.Tensor) -> None:
     _check_sampler_inputs(img, disp)
     negative = disp.detach() < 0
     if bool(negative.any()):
-        raise ValueError(f"disp: expected disparities >= 0 (fractions of the width), got "
+        raise ValueError(f"disp: expected disparities >= 0 (pixels / (W - 1)), got "
                          f"{int(negative.sum())} negative, the smallest "
                          f"{float(disp.detach().min()):.3g}")
 
@@ -357,11 +361,58 @@ def _as_image(tensor: torch.Tensor) -> np.ndarray:
     return tensor.detach().clamp(0, 1).permute(1, 2, 0).numpy()
 
 
-if __name__ == "__main__":  # the starter's main: figures 1a, 1c, 1d from data.npz beside it
+def _output_folder(here) -> "Path":
+    """Where the main writes: $PSET4_ROOT/outputs/p1 when PSET4_ROOT is set (the commands'
+    rule; ``~`` expanded), else outputs/ beside this file, as the starter."""
+    import os
+    from pathlib import Path
+
+    root = os.environ.get("PSET4_ROOT")
+    if root is None:
+        return Path(here) / "outputs"
+    if not root.strip():
+        raise ValueError("PSET4_ROOT is set but empty: unset it or name a folder")
+    return Path(os.path.abspath(os.path.expanduser(root.strip()))) / "outputs" / "p1"
+
+
+def _save_pngs(folder, images: dict) -> list:
+    """Write each ``{name: (save function, array)}`` as folder/<name>.png: each whole to a
+    temporary file first, then renamed over the old one (a full disk or a kill leaves the
+    earlier PNG), never through a link; everything is checked before the first write."""
+    import os
+    import tempfile
+
+    paths = [folder / f"{name}.png" for name in images]
+    if folder.is_symlink() or (folder.exists() and not folder.is_dir()):
+        raise ValueError(f"{folder}: expected a folder for the PNGs, got a link or a file")
+    for path in paths:
+        if path.is_symlink() or (path.exists() and not path.is_file()):
+            raise ValueError(f"{path}: expected a PNG file or nothing there, got a link, "
+                             "a folder or a device")
+    folder.mkdir(parents=True, exist_ok=True)
+    for path, (save, array) in zip(paths, images.values()):
+        handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+        os.close(handle)
+        try:
+            save(tmp, array)
+            os.replace(tmp, path)
+        except BaseException:
+            os.unlink(tmp)
+            raise
+    return paths
+
+
+if __name__ == "__main__":  # the starter's main: its 15 PNGs of 1a, 1c, 1d from data.npz
     import sys
     from pathlib import Path
 
     import matplotlib.pyplot as plt
+
+    def image_png(path, tensor):
+        plt.imsave(path, _as_image(tensor), format="png")
+
+    def disparity_png(path, disparity):
+        plt.imsave(path, disparity.numpy(), cmap="plasma", format="png")
 
     here = Path(__file__).resolve().parent
     if not (here / "data.npz").is_file():
@@ -376,9 +427,12 @@ if __name__ == "__main__":  # the starter's main: figures 1a, 1c, 1d from data.n
         disp_l, disp_r = disparities[:1, :1], disparities[:1, 1:2]
         with torch.no_grad():
             images = {
+                "a_input_left": left[0], "a_input_right": right[0],
                 "a_flipped_left": flipped_left, "a_flipped_right": flipped_right,
+                "b_input_img": left[0],
                 "b_shift_left_half": bilinear_sampler(left, torch.ones_like(left) * 0.5)[0],
                 "b_shift_right_half": bilinear_sampler(left, torch.ones_like(left) * -0.5)[0],
+                "c_input_left": left[0], "c_input_right": right[0],
                 "c_shift_image_left": generate_image_left(right, disp_l)[0],
                 "c_shift_image_right": generate_image_right(left, disp_r)[0]}
             disparity_maps = {
@@ -389,11 +443,11 @@ if __name__ == "__main__":  # the starter's main: figures 1a, 1c, 1d from data.n
         message = " ".join(str(error).split())
         print(f"problems.py: error: {here / 'data.npz'}: {message}", file=sys.stderr)
         sys.exit(2)
-    outputs = here / "outputs"
-    outputs.mkdir(exist_ok=True)
-    for name, image in images.items():
-        plt.imsave(outputs / f"{name}.png", _as_image(image))
-        print(f"wrote {outputs / name}.png")
-    for name, disparity in disparity_maps.items():
-        plt.imsave(outputs / f"{name}.png", disparity.numpy(), cmap="plasma")
-        print(f"wrote {outputs / name}.png")
+    pngs = {name: (image_png, image) for name, image in images.items()}
+    pngs.update({name: (disparity_png, d) for name, d in disparity_maps.items()})
+    try:
+        for path in _save_pngs(_output_folder(here), pngs):
+            print(f"wrote {path}")
+    except (OSError, ValueError) as error:
+        print(f"problems.py: error: {' '.join(str(error).split())}", file=sys.stderr)
+        sys.exit(2)

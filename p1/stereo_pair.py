@@ -4,13 +4,12 @@ The course's KITTI samples are not available, so the figures use the Middlebury 
 "Motorcycle" pair shipped with scikit-image (``skimage.data.stereo_motorcycle``, no
 download). scikit-image already ships it down-sampled by 4 (block means) from the
 benchmark's 2964 x 2000 to 741 x 500 pixels, its disparity scaled to match; we keep that
-size (data.npz is about 4 MB compressed). A disparity as a fraction of the width W is
-invariant to such a down-sampling only because both axes, the disparity (in pixels) and W
-are scaled by the same factor: d / W = (d / 4) / (W / 4).
+size (data.npz is about 4 MB compressed). Disparities are stored in the sampler's unit,
+pixels / (W - 1) (``p1.units``).
 
 File format of ``p1/data.npz``: ``left_image``, ``right_image`` (1, 3, H, W)
 float32 in [0, 1]; ``disparities`` (1, 2, H, W) float32, channel 0 the left disparity,
-channel 1 the right one, as fractions of W (d = x_left - x_right >= 0), dense: the holes
+channel 1 the right one, in pixels / (W - 1) (d = x_left - x_right >= 0), dense: the holes
 (no ground truth, occluded, or outside the other view) filled by :func:`fill_holes`;
 ``disparities_known`` (1, 2, H, W) bool, True where the disparity was measured. Dense,
 because the starter's main saves the maps with ``plt.imsave``, and one NaN makes such an
@@ -28,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from common.checks import check_shape
+from p1.units import pixels_per_unit
 from pset4.atomic import atomic_path, keep_existing
 from pset4.errors import BadInputError, MissingInputError
 
@@ -120,7 +120,7 @@ def build_pair() -> dict[str, np.ndarray]:
     left, right, disp_left = load_motorcycle()
     width = left.shape[1]
     disp_right = forward_warp_disparity(disp_left)
-    disparities = np.stack([disp_left, disp_right])[None] / np.float32(width)
+    disparities = np.stack([disp_left, disp_right])[None] / np.float32(pixels_per_unit(width))
     return {
         "left_image": np.ascontiguousarray(left.transpose(2, 0, 1)[None]),
         "right_image": np.ascontiguousarray(right.transpose(2, 0, 1)[None]),

@@ -10,11 +10,10 @@ view exactly wherever the point is visible in both views.
 
 Frames and units (the project's, as in the README): camera frame x right, y down, z forward, metres;
 pixel centres at integer coordinates; the right camera sits at +baseline along x; disparity
-d = u_L - u_R = f b / z > 0, stored as a fraction of the image width W (pixel shift d * W),
+d = u_L - u_R = f b / z > 0, stored in the sampler's unit, pixels / (W - 1) (``p1.units``),
 so ``generate_image_left(right_image, disparity_left)`` rebuilds the left view. The rig is
-KITTI-like (f = 0.58 W, b = 0.54 m, camera 1.65 m above the road), which makes the fractions
-independent of the resolution: the road at the bottom row has d ≈ 0.1 W, the backdrop
-d = 0.58 * 0.54 / 18 ≈ 0.0174 W.
+KITTI-like (f = 0.58 W, b = 0.54 m, camera 1.65 m above the road): the road at the bottom
+row has d ≈ 0.1, the backdrop d = 0.58 * 0.54 / 18 * W / (W - 1) ≈ 0.0175.
 
 Everything is deterministic from a seed: pair ``i`` of ``make_dataset(n, seed)`` depends on
 (seed, i) only, not on n.
@@ -27,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.progress import progress_bar
+from p1.units import pixels_per_unit
 
 #: Seeds of the training pairs and of the held-out pairs (disjoint streams).
 TRAIN_SEED = 0
@@ -67,12 +67,12 @@ class StereoRig:
         return self.horizon_fraction * (self.height - 1)
 
     def disparity_fraction(self, depth):
-        """Disparity as a fraction of W for depth z (m): f b / (z W)."""
-        return self.focal_fraction * self.baseline / np.asarray(depth)
+        """Disparity in the sampler's unit, pixels / (W - 1), for depth z (m): f b / (z (W - 1))."""
+        return self.focal * self.baseline / (pixels_per_unit(self.width) * np.asarray(depth))
 
     def depth_from_disparity(self, disparity):
-        """Depth z (m) for a disparity given as a fraction of W (the inverse of the above)."""
-        return self.focal_fraction * self.baseline / np.asarray(disparity)
+        """Depth z (m) for a disparity in pixels / (W - 1) (the inverse of the above)."""
+        return self.focal * self.baseline / (pixels_per_unit(self.width) * np.asarray(disparity))
 
 
 # ----------------------------------------------------------------------------- textures
@@ -296,7 +296,7 @@ def render(scene: Scene, rig: StereoRig, camera_x: float, u, v):
 def render_pair(scene: Scene, rig: StereoRig):
     """Left and right views (3, H, W) float32 in [0, 1] and disparities (2, H, W) float32.
 
-    Disparity channel 0 is the left view's, channel 1 the right view's, as fractions of W.
+    Disparity channel 0 is the left view's, channel 1 the right view's, in pixels / (W - 1).
     """
     v, u = np.mgrid[0:rig.height, 0:rig.width].astype(float)
     views, disparities = [], []
@@ -317,7 +317,7 @@ def make_dataset(count: int, seed: int = TRAIN_SEED, rig: StereoRig | None = Non
     """``count`` stereo pairs in the format of ``p1/data.npz`` (``p1.stereo_pair``).
 
     Returns {'left_image': (N, 3, H, W), 'right_image': (N, 3, H, W), 'disparities':
-    (N, 2, H, W)}, float32; disparities are fractions of W, channel 0 left, channel 1 right.
+    (N, 2, H, W)}, float32; disparities in pixels / (W - 1), channel 0 left, channel 1 right.
     """
     rig = rig or StereoRig()
     if count < 0:
@@ -334,12 +334,12 @@ def make_dataset(count: int, seed: int = TRAIN_SEED, rig: StereoRig | None = Non
 def visible_in_right(scene: Scene, rig: StereoRig, disparity_left: np.ndarray) -> np.ndarray:
     """Mask (H, W) of left pixels whose point the right camera also sees.
 
-    The point at left pixel (u, v) projects to u - d W in the right view; it is visible
+    The point at left pixel (u, v) projects to u - d (W - 1) in the right view; it is visible
     when that column lies inside the image and the right camera's ray there hits the same
     depth (nothing nearer in front of it).
     """
     v, u = np.mgrid[0:rig.height, 0:rig.width].astype(float)
-    u_right = u - disparity_left * rig.width
+    u_right = u - disparity_left * pixels_per_unit(rig.width)
     _, depth_right = render(scene, rig, rig.baseline, u_right, v)
     depth_left = rig.depth_from_disparity(disparity_left)
     inside = (u_right >= 0) & (u_right <= rig.width - 1)

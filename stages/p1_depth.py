@@ -36,6 +36,7 @@ from p1.train_depth import (
     train_and_save,
 )
 from p1.train_depth import HELD_OUT_PAIRS as TRAIN_HELD_OUT_PAIRS
+from p1.units import pixels_per_unit
 from pset4 import paths
 from pset4.atomic import save_figure
 from pset4.device import free_cpu_threads
@@ -54,11 +55,11 @@ def _image(array):
     return np.clip(np.moveaxis(np.asarray(array), 0, -1), 0, 1)
 
 
-def figure3_predictions(data, pred, width, examples=FIGURE3_EXAMPLES):
+def figure3_predictions(data, pred, pixels, examples=FIGURE3_EXAMPLES):
     """Figure 3 of the handout on synthetic pairs: input, predicted and true disparities."""
     fig, axes = plt.subplots(len(examples), 5, figsize=(17, 1.75 * len(examples) + 0.7),
                              squeeze=False, layout="constrained")
-    vmax = float(np.percentile(data["disparities"][list(examples)], 99.5) * width)
+    vmax = float(np.percentile(data["disparities"][list(examples)], 99.5) * pixels)
     titles = ("input: left image", "predicted left disparity", "predicted right disparity",
               "true left disparity", "true right disparity")
     for row, i in enumerate(examples):
@@ -66,7 +67,7 @@ def figure3_predictions(data, pred, width, examples=FIGURE3_EXAMPLES):
                   data["disparities"][i, 1])
         axes[row, 0].imshow(_image(data["left_image"][i]))
         for col, panel in enumerate(panels, start=1):
-            shown = axes[row, col].imshow(panel * width, cmap="magma", vmin=0, vmax=vmax)
+            shown = axes[row, col].imshow(panel * pixels, cmap="magma", vmin=0, vmax=vmax)
         for col in range(5):
             axes[row, col].set_xticks([])
             axes[row, col].set_yticks([])
@@ -112,11 +113,12 @@ def edge_error_figure(results: dict, width: int, band: int):
     return fig
 
 
-def post_processing_figure(data, pred, width, i=0):
-    """One example: the plain, the mirrored and the post-processed left disparity and errors."""
-    truth = data["disparities"][i, 0] * width
-    maps = (pred["left"][i] * width, pred["left_flipped"][i] * width,
-            pred["left_post_processed"][i] * width)
+def post_processing_figure(data, pred, pixels, i=0):
+    """One example: the plain, the mirrored and the post-processed left disparity and errors
+    (``pixels``: pixels per unit of disparity, W - 1)."""
+    truth = data["disparities"][i, 0] * pixels
+    maps = (pred["left"][i] * pixels, pred["left_flipped"][i] * pixels,
+            pred["left_post_processed"][i] * pixels)
     fig, axes = plt.subplots(2, 4, figsize=(17, 4.6))
     vmax = float(np.percentile(truth, 99.5))
     axes[0, 0].imshow(_image(data["left_image"][i]))
@@ -159,7 +161,7 @@ def training_curve_figure(infos: dict):
     return fig
 
 
-def synthetic_pair_figure(data, width, i=0):
+def synthetic_pair_figure(data, pixels, i=0):
     """The generator's ground truth at work: a pair, its disparities and the rebuilt left view."""
     right = torch.from_numpy(data["right_image"][i:i + 1])
     disp_l = torch.from_numpy(data["disparities"][i:i + 1, :1])
@@ -172,9 +174,9 @@ def synthetic_pair_figure(data, width, i=0):
     axes[0, 1].set_title("right view")
     axes[0, 2].imshow(_image(rebuilt))
     axes[0, 2].set_title("left view rebuilt from the right (true disparity)")
-    vmax = float(data["disparities"][i].max() * width)
+    vmax = float(data["disparities"][i].max() * pixels)
     for col, (channel, name) in enumerate(((0, "left"), (1, "right"))):
-        shown = axes[1, col].imshow(data["disparities"][i, channel] * width, cmap="magma",
+        shown = axes[1, col].imshow(data["disparities"][i, channel] * pixels, cmap="magma",
                                     vmin=0, vmax=vmax)
         axes[1, col].set_title(f"true {name} disparity")
     fig.colorbar(shown, ax=axes[1, 1], shrink=0.9, pad=0.01).set_label("disparity (px)")
@@ -315,11 +317,12 @@ def draw_figures(fast: bool) -> dict:
         infos["no_lr"] = ablation_info
     pred, width = result["predictions"], rig.width
     band = result["edges"]["band_columns"]
-    save_figure(figure3_predictions(data, pred, width), "1e_figure3")
+    pixels = pixels_per_unit(width)  # disparities are pixels / (W - 1)
+    save_figure(figure3_predictions(data, pred, pixels), "1e_figure3")
     save_figure(edge_error_figure(results, width, band), "1e_edge_error")
-    save_figure(post_processing_figure(data, pred, width), "1e_post_processing")
+    save_figure(post_processing_figure(data, pred, pixels), "1e_post_processing")
     save_figure(training_curve_figure(infos), "1e_training_curve")
-    save_figure(synthetic_pair_figure(data, width), "1e_synthetic_pair")
+    save_figure(synthetic_pair_figure(data, pixels), "1e_synthetic_pair")
     metrics = headline_numbers(result) | {
         "held_out_pairs": pairs,
         "edge_band_fraction": EDGE_FRACTION,

@@ -30,6 +30,7 @@ from p1.problems import (
     generate_image_right,
 )
 from p1.stereo_pair import DATA_PATH, read_pair, write_data
+from p1.units import pixels_per_unit
 from pset4 import paths
 from pset4.atomic import save_figure
 from stages import Stage
@@ -95,6 +96,7 @@ def synthesis_metrics(pair: dict[str, torch.Tensor], rebuilt: dict[str, torch.Te
     left border strip whose source lies outside the right image, where zeros enter), and
     the left-right disparity disagreement |disp' - disp| in pixels where both are known."""
     width = pair["img_l"].shape[-1]
+    pixels = pixels_per_unit(width)
     known_l, known_r = pair["known_l"], pair["known_r"]
     lr_l, lr_r = rebuilt["lr_known_l"], rebuilt["lr_known_r"]
     return {
@@ -108,8 +110,8 @@ def synthesis_metrics(pair: dict[str, torch.Tensor], rebuilt: dict[str, torch.Te
                                              known_l & rebuilt["in_view_l"]),
         "l1_rebuilt_right": masked_l1(rebuilt["img_r"], pair["img_r"], known_r),
         "l1_unwarped_right": masked_l1(pair["img_l"], pair["img_r"], known_r),
-        "lr_disparity_l1_left_px": width * masked_l1(rebuilt["disp_l"], pair["disp_l"], lr_l),
-        "lr_disparity_l1_right_px": width * masked_l1(rebuilt["disp_r"], pair["disp_r"], lr_r),
+        "lr_disparity_l1_left_px": pixels * masked_l1(rebuilt["disp_l"], pair["disp_l"], lr_l),
+        "lr_disparity_l1_right_px": pixels * masked_l1(rebuilt["disp_r"], pair["disp_r"], lr_r),
     }
 
 
@@ -158,14 +160,15 @@ def figure_flip(pair: dict[str, torch.Tensor]):
     known = torch.flip(pair["known_l"], dims=(-1,))  # where the new right disparity is known
     error = masked_l1(rebuilt_right, flipped["right_image"][None], known)
     width = pair["img_l"].shape[-1]
-    vmax = float(pair["disp_l"].max()) * width
+    pixels = pixels_per_unit(width)  # disparities are pixels / (W - 1)
+    vmax = float(pair["disp_l"].max()) * pixels
     fig, axes = plt.subplots(2, 3, figsize=(15, 7.2), constrained_layout=True)
     rows = [(datum, "original", pair["known_l"]),
             (flipped, "flipped", torch.flip(pair["known_r"], dims=(-1,)))]
     for row, (sample, name, known_left) in zip(axes, rows):
         _show_image(row[0], sample["left_image"][None], f"{name}: left image")
         _show_image(row[1], sample["right_image"][None], f"{name}: right image")
-        _show_map(fig, row[2], sample["left_disparity"][None] * width, known_left,
+        _show_map(fig, row[2], sample["left_disparity"][None] * pixels, known_left,
                   f"{name}: left disparity (grey: unknown)", DISPARITY_CMAP, 0.0, vmax,
                   "disparity (px)")
     fig.suptitle("1a  StereoRandomFlip: both views mirrored AND swapped (new left = mirrored "
@@ -218,17 +221,18 @@ def figure_rebuilt_views(pair, rebuilt, metrics):
 def figure_rebuilt_disparities(pair, rebuilt, metrics):
     """Figure 1d (disparities): disp_l, disp'_l, their difference; the same for the right."""
     width = pair["img_l"].shape[-1]
-    vmax = float(pair["disp_l"].max()) * width
+    pixels = pixels_per_unit(width)  # disparities are pixels / (W - 1)
+    vmax = float(pair["disp_l"].max()) * pixels
     fig, axes = plt.subplots(2, 3, figsize=(16.5, 7.4), constrained_layout=True)
     rows = [("left", "l", "generate_image_left(disp_r, disp_l)"),
             ("right", "r", "generate_image_right(disp_l, disp_r)")]
     for row, (side, s, call) in zip(axes, rows):
         known, both = pair[f"known_{s}"], rebuilt[f"lr_known_{s}"]
-        _show_map(fig, row[0], pair[f"disp_{s}"] * width, known, f"disp_{s} (ground truth)",
+        _show_map(fig, row[0], pair[f"disp_{s}"] * pixels, known, f"disp_{s} (ground truth)",
                   DISPARITY_CMAP, 0.0, vmax, "disparity (px)")
-        _show_map(fig, row[1], rebuilt[f"disp_{s}"] * width, both, f"disp'_{s} = {call}",
+        _show_map(fig, row[1], rebuilt[f"disp_{s}"] * pixels, both, f"disp'_{s} = {call}",
                   DISPARITY_CMAP, 0.0, vmax, "disparity (px)")
-        difference = (rebuilt[f"disp_{s}"] - pair[f"disp_{s}"]).abs() * width
+        difference = (rebuilt[f"disp_{s}"] - pair[f"disp_{s}"]).abs() * pixels
         _show_map(fig, row[2], difference, both,
                   f"|disp'_{s} - disp_{s}|, mean "
                   f"{metrics[f'lr_disparity_l1_{side}_px']:.2f} px", ERROR_CMAP, 0.0, 3.0,

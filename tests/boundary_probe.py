@@ -137,7 +137,7 @@ def _close(actual, expected, rtol=1e-9, atol=1e-9, what="result") -> str | None:
 
 
 def reference_shift(img: np.ndarray, disp: np.ndarray) -> np.ndarray:
-    """numpy: out[..., y, x] = img[..., y, x + disp W], linear along x, zeros outside, a
+    """numpy: out[..., y, x] = img[..., y, x + disp (W - 1)], linear along x, zeros outside, a
     non-finite disparity giving 0; broadcast batches and a 1-channel disparity."""
     img = np.asarray(img, dtype=float)
     disp = np.asarray(disp, dtype=float)
@@ -145,7 +145,7 @@ def reference_shift(img: np.ndarray, disp: np.ndarray) -> np.ndarray:
     channels, height, width = img.shape[1:]
     shape = (batch, channels, height, width)
     img, disp = np.broadcast_to(img, shape), np.broadcast_to(disp, shape)
-    source = np.arange(width) + disp * width
+    source = np.arange(width) + disp * (width - 1)
     finite = np.isfinite(source)
     source = np.where(finite, source, -10.0 * width - 10)
     left = np.floor(source)
@@ -168,7 +168,7 @@ def torch_reference_shift(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor
     shape = (batch,) + tuple(img.shape[1:])
     width = img.shape[-1]
     img, disp = img.expand(shape), disp.expand(shape)
-    source = torch.arange(width, dtype=img.dtype) + disp * width
+    source = torch.arange(width, dtype=img.dtype) + disp * (width - 1)
     left = torch.floor(source).detach()
     weight = source - left
 
@@ -267,7 +267,7 @@ def sampler_cases() -> list[Case]:
         negative("disparity -1e300", img, torch.full_like(disp, -1e300))
         good("float32 disparity 3e38", img.float(), torch.full_like(disp, 3e38).float())
         good("zero disparity", img, torch.zeros_like(disp), 0, 0)
-        good("whole-pixel disparity 2/W", img, torch.full_like(disp, 2 / 8), 0, 0)
+        good("whole-pixel disparity 2/(W-1)", img, torch.full_like(disp, 2 / 7), 0, 0)
         negative("negative disparity -0.3", img, -disp)
         good("img scale 1e300", img * 1e300, disp, 1e-9, 0)
         good("img scale 1e-300", img * 1e-300, disp, 1e-9, 0)
@@ -313,7 +313,7 @@ def flip_cases() -> list[Case]:
                       lambda: StereoRandomFlip(0.5, np.random.default_rng(0)), "error",
                       ("generator",)))
     left, right = _rand(3, 4, 6, seed=1), _rand(3, 4, 6, seed=2)
-    flip = StereoRandomFlip._flip
+    flip = StereoRandomFlip()._flip
 
     def check_pair(result, old_left, old_right):
         new_left, new_right = result
@@ -750,10 +750,14 @@ def kf_cases() -> list[Case]:
         f = getattr(cls, method)
         ref = ((lambda x: np.asarray(x, float)[..., :3]) if method == "observation"
                else (lambda x: np.broadcast_to(np.eye(3, 6), np.shape(x)[:-1] + (3, 6))))
-        for label, x in (("shape (5,)", mu[:5]), ("a string", "x"), ("None", None),
+        nones = (("None", None),) if method == "observation" else ()
+        for label, x in (("shape (5,)", mu[:5]), ("a string", "x"), *nones,
                          ("complex", mu + 1j)):
             cases.append(Case(f"Q4_solution.{method}", label, lambda f=f, x=x: f(x), "error",
                               ("x",)))
+        if method == "observation_state_jacobian":  # H is constant: the starter calls H()
+            cases.append(Case(f"Q4_solution.{method}", "no x (the starter's call)", f, "value",
+                              (), lambda out: _close(out, np.eye(3, 6), 0, 0)))
         for label, x in (("(6,)", mu), ("batch (4, 6)", np.tile(mu, (4, 1))),
                          ("batch (0, 6)", np.zeros((0, 6))), ("a list", mu.tolist())):
             cases.append(Case(f"Q4_solution.{method}", label, lambda f=f, x=x: f(x), "value",

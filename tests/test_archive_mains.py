@@ -34,16 +34,18 @@ runpy.run_path(str(script), run_name="__main__")
 WRITES = {"p2.py": ["2c_simulation", "2e_predicted_measurements", "2e_estimated_positions"],
           "p3.py": ["3_simulation", "3d_predicted_measurements", "3d_estimated_positions"],
           "p4.py": ["4b_trajectory", "4c_no_rejection", "4d_with_rejection"],
-          "p1/problems.py": ["a_flipped_left", "a_flipped_right", "b_shift_left_half",
-                             "b_shift_right_half", "c_shift_image_left", "c_shift_image_right",
-                             "c_input_disp_left", "c_input_disp_right", "c_shift_disp_left",
-                             "c_shift_disp_right"]}
+          # the starter's 15
+          "p1/problems.py": ["a_input_left", "a_input_right", "a_flipped_left",
+                             "a_flipped_right", "b_input_img", "b_shift_left_half",
+                             "b_shift_right_half", "c_input_left", "c_input_right",
+                             "c_shift_image_left", "c_shift_image_right", "c_input_disp_left",
+                             "c_input_disp_right", "c_shift_disp_left", "c_shift_disp_right"]}
 
 
-def run_main(folder: Path, script: str):
+def run_main(folder: Path, script: str, **environment):
     return subprocess.run([sys.executable, "-I", "-c", RUN_AS_STUDENT, script], cwd=folder,
                           capture_output=True, text=True, timeout=120,
-                          env={"PATH": "", "MPLBACKEND": "Agg"})
+                          env={"PATH": "", "MPLBACKEND": "Agg", **environment})
 
 
 def write_data(folder: Path) -> None:
@@ -75,7 +77,9 @@ def write_data(folder: Path) -> None:
 @pytest.fixture(scope="module")
 def archive(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("archive")
-    zipfile.ZipFile(build_zip(folder / "autograder.zip")).extractall(folder / "code")
+    (folder / "no_data").mkdir()  # the archive's code alone, no noise file of this checkout's
+    zipfile.ZipFile(build_zip(folder / "autograder.zip", data_dir=folder / "no_data")).extractall(
+        folder / "code")
     return folder / "code"
 
 
@@ -142,3 +146,54 @@ def test_a_state_file_of_another_shape_is_one_line_naming_it(archive, tmp_path):
     assert result.stderr.strip().splitlines() == [
         f"p2.py: error: {code / 'data' / 'Q2E_state.npy'}: expected shape (N, 6), got (99, 3)"]
 
+
+
+@pytest.mark.parametrize("script, outputs", [("p2.py", "outputs"), ("p4.py", "outputs"),
+                                             ("p1/problems.py", "outputs/p1")])
+def test_with_pset4_root_the_mains_read_its_data_and_write_its_outputs(archive, tmp_path,
+                                                                       script, outputs):
+    """One rule with the commands: PSET4_ROOT's data/ and outputs/ (p1/data.npz stays
+    beside the code, where the course keeps it)."""
+    code, root = tmp_path / "code", tmp_path / "root"
+    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
+    write_data(code)
+    root.mkdir()
+    (code / "data").rename(root / "data")
+    result = run_main(code, script, PSET4_ROOT=str(root))
+    assert result.returncode == 0, result.stderr
+    assert sorted(p.name for p in (root / outputs).iterdir()) == sorted(
+        f"{n}.png" for n in WRITES[script])
+    assert not (code / Path(script).parent / "outputs").exists()
+
+
+@pytest.mark.parametrize("script, png", [("p2.py", "outputs/2c_simulation.png"),
+                                         ("p1/problems.py", "p1/outputs/a_flipped_left.png")])
+def test_a_main_never_writes_through_a_link(archive, tmp_path, script, png):
+    code = tmp_path / "code"
+    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
+    write_data(code)
+    users = tmp_path / "users_file.txt"
+    users.write_text("mine")
+    (code / png).parent.mkdir(parents=True, exist_ok=True)
+    (code / png).symlink_to(users)
+    result = run_main(code, script)
+    assert result.returncode == 2
+    [line] = result.stderr.strip().splitlines()
+    assert str(code / png) in line and "link" in line
+    assert users.read_text() == "mine"
+
+
+def test_a_failed_figure_write_keeps_the_earlier_png(tmp_path):
+    from common.main_files import save_atomically
+
+    path = tmp_path / "2c.png"
+    path.write_bytes(b"the earlier PNG")
+
+    def fails(tmp):
+        Path(tmp).write_bytes(b"half")
+        raise OSError(28, "No space left on device")
+
+    with pytest.raises(OSError, match=r"2c.png: cannot be written \(No space left on device\)"):
+        save_atomically(path, fails)
+    assert path.read_bytes() == b"the earlier PNG"
+    assert [p.name for p in tmp_path.iterdir()] == ["2c.png"]  # no temporary left

@@ -34,7 +34,7 @@ def _images(shape, seed=0):
 @pytest.mark.parametrize("shape", [(3, 4, 6), (2, 3, 4, 6)])
 def test_flip_mirrors_and_swaps_tensors(shape):
     left, right = _images(shape)
-    new_left, new_right = StereoRandomFlip._flip(left, right)
+    new_left, new_right = StereoRandomFlip()._flip(left, right)
     np.testing.assert_array_equal(new_left.numpy(), right.numpy()[..., ::-1])
     np.testing.assert_array_equal(new_right.numpy(), left.numpy()[..., ::-1])
 
@@ -53,11 +53,11 @@ def test_flip_of_pil_images():
     generator = np.random.default_rng(2)
     left = Image.fromarray(generator.integers(0, 256, (4, 6, 3), dtype=np.uint8))
     right = Image.fromarray(generator.integers(0, 256, (4, 6, 3), dtype=np.uint8))
-    new_left, new_right = StereoRandomFlip._flip(left, right)
+    new_left, new_right = StereoRandomFlip()._flip(left, right)
     assert isinstance(new_left, Image.Image)
     np.testing.assert_array_equal(np.asarray(new_left), np.asarray(right)[:, ::-1])
     np.testing.assert_array_equal(np.asarray(new_right), np.asarray(left)[:, ::-1])
-    back_left, back_right = StereoRandomFlip._flip(new_left, new_right)
+    back_left, back_right = StereoRandomFlip()._flip(new_left, new_right)
     np.testing.assert_array_equal(np.asarray(back_left), np.asarray(left))
     np.testing.assert_array_equal(np.asarray(back_right), np.asarray(right))
 
@@ -94,8 +94,8 @@ def test_flipped_synthesis_is_the_mirrored_synthesis():
     disparity equals the mirror of the old left view rebuilt from the old right."""
     left, right = _images((2, 3, 5, 17), seed=5)
     disp_left = 0.3 * torch.rand((2, 1, 5, 17), generator=torch.Generator().manual_seed(6))
-    new_left, new_right = StereoRandomFlip._flip(left, right)
-    new_disp_left, new_disp_right = StereoRandomFlip._flip(disp_left, disp_left)
+    new_left, new_right = StereoRandomFlip()._flip(left, right)
+    new_disp_left, new_disp_right = StereoRandomFlip()._flip(disp_left, disp_left)
     rebuilt = generate_image_right(new_left, new_disp_right)
     torch.testing.assert_close(rebuilt, torch.flip(generate_image_left(right, disp_left), (-1,)),
                                rtol=0, atol=1e-5)
@@ -127,7 +127,7 @@ def test_bad_input():
     with pytest.raises(ValueError, match="left_image"):
         flip({"left": torch.zeros(3, 2, 2)})
     with pytest.raises(ValueError, match="PIL"):
-        StereoRandomFlip._flip(np.zeros((3, 2, 2)), np.zeros((3, 2, 2)))
+        StereoRandomFlip()._flip(np.zeros((3, 2, 2)), np.zeros((3, 2, 2)))
     with pytest.raises(ValueError, match="probability"):
         StereoRandomFlip(probability=1.5)
 
@@ -264,3 +264,14 @@ def test_tensors_that_require_grad_flip_and_keep_their_gradient():
     (out["left_image"] * torch.arange(6.0)).sum().backward()
     assert torch.equal(right.grad, torch.arange(5.0, -1.0, -1.0).expand(3, 4, 6))
     assert left.grad is None
+
+
+def test_flip_applies_self_transform_so_a_replacement_takes_effect():
+    """As the starter: ``_flip`` mirrors with ``self.transform``; one put in its place is used."""
+    left, right = _images((3, 4, 6), seed=4)
+    flip = StereoRandomFlip(probability=1.0)
+    calls = []
+    flip.transform = lambda image: calls.append(image) or image * 2
+    out = flip({"left_image": left, "right_image": right})
+    assert len(calls) == 2
+    assert torch.equal(out["left_image"], right * 2) and torch.equal(out["right_image"], left * 2)

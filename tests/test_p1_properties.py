@@ -33,7 +33,7 @@ SPECIAL = [float("nan"), float("inf"), -float("inf"), 1e30, -1e30, 3e38, -3e38, 
 
 def _numpy_reference(img: np.ndarray, disp: np.ndarray) -> np.ndarray:
     """out[b, c, y, x] = the zero-extended row of img[b, c, y] linearly interpolated at
-    x + disp W (float64); a NaN or infinite disparity samples outside: 0."""
+    x + disp (W - 1) (float64); a NaN or infinite disparity samples outside: 0."""
     batch = img.shape[0] if disp.shape[0] == 1 else disp.shape[0]
     _, channels, height, width = img.shape
     img = np.broadcast_to(img, (batch, channels, height, width)).astype(np.float64)
@@ -41,7 +41,7 @@ def _numpy_reference(img: np.ndarray, disp: np.ndarray) -> np.ndarray:
     out = np.zeros((batch, channels, height, width))
     columns = np.arange(-1, width + 1)
     with np.errstate(invalid="ignore", over="ignore"):
-        source = np.arange(width) + disp * width
+        source = np.arange(width) + disp * (width - 1)
     source = np.where(np.isfinite(source), source, -10.0 * (width + 1))
     for b, c, y in np.ndindex(batch, channels, height):
         row = np.concatenate([[0.0], img[b, c, y], [0.0]])
@@ -113,14 +113,14 @@ def kink_free_inputs(draw):
              *img.shape[2:])
     whole = draw(arrays(np.int64, shape, elements=st.integers(-width - 2, width + 1)))
     fraction = draw(arrays(np.float64, shape, elements=st.floats(0.05, 0.95)))
-    return img, torch.from_numpy((whole + fraction) / width)
+    return img, torch.from_numpy((whole + fraction) / max(width - 1, 1))
 
 
 def _autograd_reference(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
     batch = img.shape[0] if disp.shape[0] == 1 else disp.shape[0]
     _, channels, height, width = img.shape
     shape = (batch, channels, height, width)
-    source = torch.arange(width, dtype=torch.float64) + disp.expand(shape) * width
+    source = torch.arange(width, dtype=torch.float64) + disp.expand(shape) * (width - 1)
     left = torch.floor(source).detach()
     weight = source - left
     padded = F.pad(img, (1, 1)).expand(batch, channels, height, width + 2)

@@ -21,7 +21,7 @@ def _random(shape, seed=0, dtype=torch.float32, scale=1.0, offset=0.0):
 
 
 def _numpy_reference(img: np.ndarray, disp: np.ndarray) -> np.ndarray:
-    """out[b, c, y, x] = linear interpolation of the zero-extended row at x + disp W."""
+    """out[b, c, y, x] = linear interpolation of the zero-extended row at x + disp (W - 1)."""
     batch, channels, height, width = img.shape
     disp = np.broadcast_to(disp, (batch, 1, height, width))
     out = np.zeros_like(img)
@@ -30,7 +30,7 @@ def _numpy_reference(img: np.ndarray, disp: np.ndarray) -> np.ndarray:
         for c in range(channels):
             for y in range(height):
                 row = np.concatenate([[0.0], img[b, c, y], [0.0]])
-                source = np.arange(width) + disp[b, 0, y] * width
+                source = np.arange(width) + disp[b, 0, y] * (width - 1)
                 out[b, c, y] = np.interp(source, columns, row, left=0.0, right=0.0)
     return out
 
@@ -46,9 +46,9 @@ def test_zero_disparity_returns_the_image_exactly(dtype):
 
 @pytest.mark.parametrize("k", [1, 3, -2, -5, 16, 40])
 def test_constant_disparity_shifts_by_whole_pixels_with_zeros_entering(k):
-    width = 16  # a power of two: k / W * W is exact
+    width = 17  # W - 1 a power of two: k / (W - 1) * (W - 1) is exact
     img = _random((2, 3, 4, width), seed=1)
-    out = bilinear_sampler(img, torch.full((1, 1, 4, width), k / width))
+    out = bilinear_sampler(img, torch.full((1, 1, 4, width), k / (width - 1)))
     expected = torch.zeros_like(img)
     if 0 <= k < width:
         expected[..., : width - k] = img[..., k:]
@@ -60,8 +60,8 @@ def test_constant_disparity_shifts_by_whole_pixels_with_zeros_entering(k):
 def test_constant_disparity_on_an_odd_width():
     width, k = 13, 4
     img = _random((1, 2, 3, width), seed=2, dtype=torch.float64)
-    left = generate_image_left(img, torch.full((1, 1, 3, width), k / width, dtype=torch.float64))
-    right = generate_image_right(img, torch.full((1, 1, 3, width), k / width, dtype=torch.float64))
+    left = generate_image_left(img, torch.full((1, 1, 3, width), k / (width - 1), dtype=torch.float64))
+    right = generate_image_right(img, torch.full((1, 1, 3, width), k / (width - 1), dtype=torch.float64))
     torch.testing.assert_close(left[..., k:], img[..., :-k], rtol=0, atol=1e-12)
     torch.testing.assert_close(left[..., :k], torch.zeros_like(left[..., :k]), rtol=0, atol=1e-12)
     torch.testing.assert_close(right[..., :-k], img[..., k:], rtol=0, atol=1e-12)
@@ -78,7 +78,7 @@ def test_random_fractional_disparities_match_numpy_and_scipy(disp_batch):
     # scipy: order-1 spline (linear) interpolation, zeros beyond the edges, rows fixed.
     rows, columns = np.meshgrid(np.arange(6), np.arange(11), indexing="ij")
     for b in range(3):
-        source = columns + disp.numpy()[b % disp_batch, 0] * 11
+        source = columns + disp.numpy()[b % disp_batch, 0] * 10
         for c in range(2):
             expected = map_coordinates(img.numpy()[b, c], [rows, source], order=1,
                                        mode="grid-constant", cval=0.0)
@@ -89,7 +89,7 @@ def test_matches_grid_sample_with_align_corners():
     img = _random((2, 3, 8, 20), seed=5, dtype=torch.float64)
     disp = _random((2, 1, 8, 20), seed=6, dtype=torch.float64, scale=0.4, offset=-0.2)
     height, width = 8, 20
-    x = 2 * (torch.arange(width, dtype=torch.float64) + disp[:, 0] * width) / (width - 1) - 1
+    x = 2 * (torch.arange(width, dtype=torch.float64) + disp[:, 0] * (width - 1)) / (width - 1) - 1
     y = (2 * torch.arange(height, dtype=torch.float64) / (height - 1) - 1).view(1, -1, 1)
     grid = torch.stack([x, y.expand_as(x)], dim=-1)
     expected = F.grid_sample(img, grid, mode="bilinear", padding_mode="zeros",
@@ -104,8 +104,8 @@ def test_left_and_right_are_opposite_shifts():
     assert torch.equal(generate_image_right(img, disp), bilinear_sampler(img, disp))
     # A right view built as R[x] = L[x + 2]: the left view is rebuilt as R[x - 2].
     left = _random((1, 3, 4, 9), seed=9)
-    right = bilinear_sampler(left, torch.full((1, 1, 4, 9), 2 / 9))
-    rebuilt = generate_image_left(right, torch.full((1, 1, 4, 9), 2 / 9))
+    right = bilinear_sampler(left, torch.full((1, 1, 4, 9), 2 / 8))
+    rebuilt = generate_image_left(right, torch.full((1, 1, 4, 9), 2 / 8))
     torch.testing.assert_close(rebuilt[..., 2:-2], left[..., 2:-2])
 
 
@@ -169,12 +169,12 @@ def test_mismatched_dtype_or_device_raise_value_errors():
 def _reference(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
     """An independent autograd reference: gathers on the zero-padded row, float64.
 
-    disp (B or 1, 1 or C, H, W); out[b, c, y, x] = lerp of img[b, c, y] at x + disp W.
+    disp (B or 1, 1 or C, H, W); out[b, c, y, x] = lerp of img[b, c, y] at x + disp (W - 1).
     """
     batch = max(img.shape[0], disp.shape[0])
     channels, height, width = img.shape[1:]
     shape = (batch, channels, height, width)
-    source = torch.arange(width, dtype=torch.float64) + disp.double().expand(shape) * width
+    source = torch.arange(width, dtype=torch.float64) + disp.double().expand(shape) * (width - 1)
     left = torch.floor(source).detach()
     weight = source - left
     index_left = (left.clamp(-1, width) + 1).long()
@@ -191,7 +191,7 @@ def _kink_free_disparity(shape, width, seed):
     shift = torch.tensor([0.13, 0.37, 0.61, 0.83], dtype=torch.float64)
     index = torch.randint(0, 4, shape, generator=generator)
     whole = torch.randint(-4, 4, shape, generator=generator)
-    return (whole + shift[index]) / width
+    return (whole + shift[index]) / (width - 1)
 
 
 @pytest.mark.parametrize("img_shape, disp_shape", [
@@ -253,7 +253,7 @@ def test_one_disparity_per_channel_matches_grid_sample_channel_by_channel():
     out = bilinear_sampler(img, disp)
     y = (2 * torch.arange(height, dtype=torch.float64) / (height - 1) - 1).view(1, -1, 1)
     for c in range(3):
-        x = 2 * (torch.arange(width, dtype=torch.float64) + disp[:, c] * width) / (width - 1) - 1
+        x = 2 * (torch.arange(width, dtype=torch.float64) + disp[:, c] * (width - 1)) / (width - 1) - 1
         grid = torch.stack([x, y.expand_as(x)], dim=-1)
         expected = F.grid_sample(img[:, c:c + 1], grid, mode="bilinear", padding_mode="zeros",
                                  align_corners=True)
@@ -263,15 +263,15 @@ def test_one_disparity_per_channel_matches_grid_sample_channel_by_channel():
 @pytest.mark.parametrize("shape", [(2, 3, 7, 13), (1, 1, 5, 11), (2, 3, 256, 512), (1, 2, 3, 1)])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_exact_whole_pixel_shifts_on_any_size(shape, dtype):
-    """Zero disparity returns img exactly; k / W with W a power of two shifts exactly; on
-    other widths the shift by k / W is exact wherever (k / W) W rounds to k."""
+    """Zero disparity returns img exactly; k / (W - 1) shifts by exactly k pixels wherever
+    (k / (W - 1)) (W - 1) rounds to k (always when W - 1 is a power of two)."""
     img = _random(shape, seed=25, dtype=dtype)
     width = shape[-1]
     assert torch.equal(bilinear_sampler(img, torch.zeros_like(img[:, :1])), img)
     assert torch.equal(bilinear_sampler(img, torch.zeros_like(img)), img)
-    for k in (1, -2, 3):
-        d = torch.tensor(k / width, dtype=dtype)
-        if float(d * width) != k:
+    for k in (1, -2, 3) if width > 1 else ():  # one column: no shift at all
+        d = torch.tensor(k / (width - 1), dtype=dtype)
+        if float(d * (width - 1)) != k:
             continue
         out = bilinear_sampler(img, d.expand_as(img[:, :1]).contiguous())
         expected = torch.zeros_like(img)
@@ -394,3 +394,36 @@ def test_a_negative_disparity_is_refused_by_the_view_synthesis(generate):
         generate(img, torch.full((1, 1, 4, 8), -0.1))
     out = generate(img, torch.full((1, 1, 4, 8), float("nan")))  # NaN samples outside: 0
     assert torch.equal(out, torch.zeros_like(out))
+
+
+def _starter_recipe(img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
+    """The starter's recipe (CONVENTIONS, problem 1): x = linspace(0, 1, W) + disp, scaled to
+    [-1, 1], ``grid_sample`` with ``align_corners=True`` and zeros outside; disp (B, 1 or C,
+    H, W), one grid per channel."""
+    batch, channels, height, width = img.shape
+    out = []
+    for c in range(channels):
+        x = torch.linspace(0, 1, width, dtype=img.dtype).repeat(batch, height, 1)
+        y = torch.linspace(0, 1, height, dtype=img.dtype).repeat(batch, width, 1).transpose(1, 2)
+        grid = torch.stack((x + disp[:, min(c, disp.shape[1] - 1)], y), dim=3)
+        out.append(F.grid_sample(img[:, c:c + 1], (grid - 0.5) * 2, align_corners=True))
+    return torch.cat(out, dim=1)
+
+
+@pytest.mark.parametrize("shape", [(2, 3, 7, 13), (1, 1, 5, 2), (2, 3, 64, 257), (1, 3, 40, 512)])
+@pytest.mark.parametrize("per_channel", [False, True])
+def test_equals_the_starters_recipe(shape, per_channel):
+    """float64: to 1e-12 (both exact but for rounding). float32: the recipe rounds its
+    coordinate (linspace, the sum, the scaling) to about 2 eps (W - 1) pixels, which an
+    image step of height <= 1 turns into that much output; ours rounds less."""
+    batch, channels, height, width = shape
+    disp_shape = (batch, channels if per_channel else 1, height, width)
+    for dtype, tolerance in ((torch.float64, 1e-12),
+                             (torch.float32, 4 * torch.finfo(torch.float32).eps * width)):
+        img = _random(shape, seed=40, dtype=dtype)
+        disp = _random(disp_shape, seed=41, dtype=dtype, scale=1.2, offset=-0.6)
+        torch.testing.assert_close(bilinear_sampler(img, disp), _starter_recipe(img, disp),
+                                   rtol=0, atol=tolerance)
+        half = torch.ones_like(img) * 0.5  # the starter's own test call
+        torch.testing.assert_close(bilinear_sampler(img, half), _starter_recipe(img, half),
+                                   rtol=0, atol=tolerance)

@@ -76,12 +76,12 @@ def test_format_of_the_pair():
     disparities, known = arrays["disparities"], arrays["disparities_known"]
     assert np.isfinite(disparities).all()  # dense: the holes filled
     assert 0.8 < known[:, 0].mean() < 1.0 and 0.8 < known[:, 1].mean() < 1.0
-    assert (disparities > 0).all() and (disparities < 0.1).all()  # fractions of W
+    assert (disparities > 0).all() and (disparities < 0.1).all()  # pixels / (W - 1)
     # The known pixels are scikit-image's ground truth, unchanged, and only those.
     _, _, truth = load_motorcycle()
     np.testing.assert_array_equal(known[0, 0], np.isfinite(truth))
     np.testing.assert_array_equal(disparities[0, 0][known[0, 0]],
-                                  truth[np.isfinite(truth)] / np.float32(741))
+                                  truth[np.isfinite(truth)] / np.float32(740))
 
 
 def _brute_force_fill(disparity: np.ndarray) -> np.ndarray:

@@ -221,20 +221,20 @@ sys.modules["common"] = None  # the notebook runs without the package installed
 import torch
 from problems import StereoRandomFlip, bilinear_sampler, generate_image_left, generate_image_right
 torch.manual_seed(0)
-img = torch.rand(2, 3, 4, 8)
+img = torch.rand(2, 3, 4, 9)  # 0-1 coordinates: disp 0.5 is (W - 1) / 2 = 4 pixels
 out = bilinear_sampler(img, torch.ones_like(img) * 0.5)  # the starter's own test
 assert out.shape == img.shape, out.shape
-assert torch.equal(out[..., :4], img[..., 4:]), "half a width to the left"
-assert torch.all(out[..., 4:] == 0), "zeros enter from the border"
-disp = torch.full((2, 1, 4, 8), 0.25)
-assert torch.equal(generate_image_right(img, disp)[..., :6], img[..., 2:])
-assert torch.equal(generate_image_left(img, disp)[..., 2:], img[..., :6])
-left, right = StereoRandomFlip._flip(img[0], img[1])
+assert torch.equal(out[..., :5], img[..., 4:]), "half the 0-1 range to the left"
+assert torch.all(out[..., 5:] == 0), "zeros enter from the border"
+disp = torch.full((2, 1, 4, 9), 0.25)
+assert torch.equal(generate_image_right(img, disp)[..., :7], img[..., 2:])
+assert torch.equal(generate_image_left(img, disp)[..., 2:], img[..., :7])
+left, right = StereoRandomFlip()._flip(img[0], img[1])
 assert torch.equal(left, img[1].flip(-1)) and torch.equal(right, img[0].flip(-1))
 out = StereoRandomFlip(probability=1.0)({"left_image": img[0], "right_image": img[1]})
 assert torch.equal(out["left_image"], img[1].flip(-1))
 try:
-    bilinear_sampler(img, torch.zeros(2, 2, 4, 8))
+    bilinear_sampler(img, torch.zeros(2, 2, 4, 9))
 except ValueError as error:
     assert "disp: expected shape" in str(error), error
 else:
@@ -260,15 +260,15 @@ def test_bilinear_sampler_takes_one_disparity_per_channel():
     from p1.problems import bilinear_sampler
 
     torch.manual_seed(1)
-    img = torch.rand(2, 3, 5, 10)
+    img = torch.rand(2, 3, 5, 11)  # disp 0.5 is (W - 1) / 2 = 5 pixels
     out = bilinear_sampler(img, torch.ones_like(img) * 0.5)
-    torch.testing.assert_close(out[..., :5], img[..., 5:])
-    assert torch.all(out[..., 5:] == 0)
+    torch.testing.assert_close(out[..., :6], img[..., 5:])
+    assert torch.all(out[..., 6:] == 0)
     disp = torch.zeros_like(img)
     disp[:, 1] = 0.1  # channel 1 shifts by one pixel, the others stay
     out = bilinear_sampler(img, disp)
     torch.testing.assert_close(out[:, 0], img[:, 0])
-    torch.testing.assert_close(out[:, 1, :, :9], img[:, 1, :, 1:])
+    torch.testing.assert_close(out[:, 1, :, :10], img[:, 1, :, 1:])
 
 
 class StarterFlip:
