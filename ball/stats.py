@@ -24,6 +24,9 @@ at every depth.
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 
 from ball.dataset import read_png
@@ -292,22 +295,25 @@ def measure_images(paths, positions, examples: int = 4) -> dict:
     }
 
 
-def profile_axes(ax, stats: dict):
-    """Draw on ``ax`` our radial profile (R, G per ring of r / R, mean and per depth bin)
-    against the course's; returns ``ax``. ``stats`` from ``measure_images``."""
+def profile_axes(ax, stats: dict, reference: dict, labels: tuple[str, str]):
+    """Draw on ``ax`` the radial profile (R, G per ring of r / R) of ``stats`` (mean and per
+    depth bin) against ``reference``'s, both measured by ``measure_images`` (``reference``
+    may be a ``summary``); ``labels`` name where each came from. Returns ``ax``."""
     mids = (PROFILE_EDGES[:-1] + PROFILE_EDGES[1:]) / 2
-    course = np.asarray(stats["course"]["profile"])
+    ours, theirs = labels
     bins = stats["depth_bins"]
     for b, row in enumerate(stats["profile_by_depth"]):
         if np.isfinite(row).all():
             ax.plot(mids, row[:, 0], color="tab:red", lw=0.8, alpha=0.35,
-                    label="ours per depth bin (1 m)" if b == 0 else None)
-    ax.plot(mids, stats["profile"][:, 0], "o-", color="tab:red", label="ours, red")
-    ax.plot(mids, stats["profile"][:, 1], "o-", color="tab:green", label="ours, green = blue")
-    ax.plot(mids, course[:, 0], "ks--", mfc="none", label="course, red")
-    ax.plot(mids, course[:, 1], "k^--", mfc="none", label="course, green")
-    ax.set_xlabel(f"r / R, R = {stats['full_radius_k']:.1f} / z (course "
-                  f"{stats['course']['full_radius_k']:.0f} / z)")
+                    label=f"{ours} per depth bin (1 m)" if b == 0 else None)
+    ax.plot(mids, stats["profile"][:, 0], "o-", color="tab:red", label=f"{ours}, red")
+    ax.plot(mids, stats["profile"][:, 1], "o-", color="tab:green",
+            label=f"{ours}, green = blue")
+    profile = np.asarray(reference["profile"])
+    ax.plot(mids, profile[:, 0], "ks--", mfc="none", label=f"{theirs}, red")
+    ax.plot(mids, profile[:, 1], "k^--", mfc="none", label=f"{theirs}, green")
+    ax.set_xlabel(f"r / R, R = {stats['full_radius_k']:.1f} / z ({theirs}: "
+                  f"{reference['full_radius_k']:.1f} / z)")
     ax.set_ylabel("mean value per ring (of 255)")
     ax.set_title(f"radial profile ({bins[0]:.0f}-{bins[-1]:.0f} m)", fontsize=10)
     ax.set_ylim(-5, 265)
@@ -316,18 +322,21 @@ def profile_axes(ax, stats: dict):
     return ax
 
 
-def comparison_figure(stats: dict, title: str = "our rendered images against the course's "
-                                                 "measured statistics"):
+def comparison_figure(stats: dict, reference: dict | None = None,
+                      labels: tuple[str, str] = ("data/ test images", "course's 2022 test images"),
+                      title: str = "rendered images against the course's"):
     """Figure: example crops, clearly red radius against depth, distinct colours per image
-    and the radial profile (``profile_axes``).
+    and the radial profile (``profile_axes``), of ``stats`` against ``reference``.
 
-    ``stats`` from ``measure_images``. The radius panel draws our points, our fit k / z,
-    the course's 90 / z and the geometric f r / z = 100 / z; the colour panel marks the
-    course's ~200. Returns the matplotlib Figure (not shown, not saved).
+    Both are measured by ``measure_images``, the same code: ``stats`` on the images at
+    hand, ``reference`` (default: ``load_course_measurement``, the course's own test
+    images) as its ``summary``. ``labels`` say where each came from. The radius panel adds
+    the geometric f r / z = 100 / z. Returns the matplotlib Figure (not shown, not saved).
     """
     import matplotlib.pyplot as plt
 
-    course = stats["course"]
+    reference = load_course_measurement() if reference is None else reference
+    ours, theirs = labels
     examples = stats["examples"]
     fig = plt.figure(figsize=(17.0, 4.3), layout="constrained")
     grid = fig.add_gridspec(2, 5, width_ratios=[0.9, 0.9, 2.2, 2.0, 2.2])
@@ -341,50 +350,115 @@ def comparison_figure(stats: dict, title: str = "our rendered images against the
         fig.axes[0].set_ylabel(f"{CROP} x {CROP} px crops", fontsize=8)
 
     ax = fig.add_subplot(grid[:, 2])
-    z = np.linspace(min(stats["depth"].min(), 4.0), max(stats["depth"].max(), 9.0), 200)
-    ax.scatter(stats["depth"], stats["radius"], s=6, color="tab:red", alpha=0.5,
-               label=f"ours ({stats['fitted']} whole balls)")
-    ax.plot(z, stats["radius_k"] / z, color="tab:red", lw=3, alpha=0.6,
-            label=f"our fit {stats['radius_k']:.1f} / z (rms {stats['radius_rms_px']:.2f} px)")
-    ax.plot(z, course["clearly_red_k"] / z, "k--",
-            label=f"course {course['clearly_red_k']:.0f} / z")
-    ax.plot(z, course["geometric_k"] / z, ":", color="grey",
-            label=f"geometric f r / z = {course['geometric_k']:.0f} / z")
+    depths = np.concatenate([stats["depth"], reference["depth"]])
+    z = np.linspace(min(depths.min(), 4.0), max(depths.max(), 9.0), 200)
+    for measured, name, colour, marker in ((stats, ours, "tab:red", "o"),
+                                           (reference, theirs, "black", "x")):
+        ax.scatter(measured["depth"], measured["radius"], s=8, color=colour, marker=marker,
+                   alpha=0.5, lw=0.8, label=f"{name} ({measured['fitted']} whole balls)")
+        ax.plot(z, measured["radius_k"] / z, color=colour, lw=2, alpha=0.6,
+                ls="-" if colour == "tab:red" else "--",
+                label=f"fit {measured['radius_k']:.1f} / z (rms {measured['radius_rms_px']:.2f} px)")
+    ax.plot(z, abs(GEOMETRIC_FOCAL) * BALL_RADIUS / z, ":", color="grey",
+            label=f"geometric f r / z = {abs(GEOMETRIC_FOCAL) * BALL_RADIUS:.0f} / z")
     ax.set_xlabel("depth z (m)")
     ax.set_ylabel("clearly red radius sqrt(area / pi) (px)")
     ax.set_title("ball radius against depth", fontsize=10)
-    ax.legend(fontsize=8, framealpha=1.0)
+    ax.legend(fontsize=7, framealpha=1.0)
     ax.grid(alpha=0.3)
 
     ax = fig.add_subplot(grid[:, 3])
-    colours = stats["distinct_colours_whole"]
-    others = stats["images"] - len(colours)
-    ax.hist(colours, bins=30, color="tab:red", alpha=0.7,
-            label=f"ours ({len(colours)} images with a whole ball;\n{others} partly or wholly "
-                  "out of view left out)")
-    ax.axvline(course["distinct_colours"], color="k", ls="--",
-               label=f"course ~{course['distinct_colours']}")
-    ax.axvline(stats["distinct_colours_median"], color="tab:red",
-               label=f"our median {stats['distinct_colours_median']:.0f}")
+    values = [np.asarray(m["distinct_colours_whole"]) for m in (stats, reference)]
+    bins = np.linspace(min(v.min() for v in values), max(v.max() for v in values), 31)
+    for measured, counts, name, colour in ((stats, values[0], ours, "tab:red"),
+                                           (reference, values[1], theirs, "black")):
+        ax.hist(counts, bins=bins, color=colour, alpha=0.45 if colour == "black" else 0.6,
+                histtype="stepfilled" if colour == "tab:red" else "step", lw=1.2,
+                label=f"{name} ({len(counts)} with a whole ball)")
+        ax.axvline(measured["distinct_colours_median"], color=colour,
+                   ls="-" if colour == "tab:red" else "--",
+                   label=f"median {measured['distinct_colours_median']:.0f}")
     ax.set_xlabel("distinct RGB colours per image")
     ax.set_ylabel("images")
-    ax.set_title("colours per image", fontsize=10)
-    ax.set_ylim(0, ax.get_ylim()[1] * 1.45)  # room for the legend above the bars
-    ax.legend(fontsize=8, loc="upper left", framealpha=1.0)
+    ax.set_title("colours per image (balls wholly in view)", fontsize=10)
+    ax.set_ylim(0, ax.get_ylim()[1] * 1.6)  # room for the legend above the bars
+    ax.legend(fontsize=7, loc="upper left", framealpha=1.0)
 
     ax = fig.add_subplot(grid[:, 4])
-    profile_axes(ax, stats)
+    profile_axes(ax, stats, reference, labels)
 
-    c = stats["convention"]
-
-    def term(offset: float, slope: float, axis: str) -> str:
-        return f"{offset:.1f} {'+' if slope >= 0 else '-'} {abs(slope):.1f} {axis}/z"
+    def convention(c: dict) -> str:
+        def term(offset: float, slope: float, axis: str) -> str:
+            return f"{offset:.1f} {'+' if slope >= 0 else '-'} {abs(slope):.1f} {axis}/z"
+        return (f"u = {term(c['cx'], c['fx'], 'x')}, v = {term(c['cy'], c['fy'], 'y')} "
+                f"(rms {c['rms_px']:.2f} px)")
 
     fig.suptitle(
-        f"{title}\nbackground exactly (255, 255, 255) in "
-        f"{100 * stats['background_pure_images']:.0f} % of the {stats['images']} images "
-        f"(course: all)\nlabels fitted to the ball's centroid: u = {term(c['cx'], c['fx'], 'x')},"
-        f" v = {term(c['cy'], c['fy'], 'y')} (rms {c['rms_px']:.2f} px; course: "
-        f"u = 320 + 500 x/z, v = 240 - 500 y/z)",
-        fontsize=10)
+        f"{title}, measured by the same code (ball.stats)\n"
+        f"background exactly (255, 255, 255): {ours} "
+        f"{100 * stats['background_pure_images']:.0f} % of {stats['images']} images, "
+        f"{theirs} {100 * reference['background_pure_images']:.0f} % of "
+        f"{reference['images']}\nlabels fitted to the ball's centroid: {ours} "
+        f"{convention(stats['convention'])}; {theirs} {convention(reference['convention'])}",
+        fontsize=9)
     return fig
+
+
+#: The course's own Q4A test images measured by ``measure_images`` (``summary``), for the
+#: figure; ``python -m ball.stats FOLDER`` remakes it from a data folder of the course's.
+COURSE_MEASUREMENT = Path(__file__).with_name("course_stats.json")
+#: The summary's fields: what ``comparison_figure`` draws of a reference set.
+SUMMARY_FIELDS = ("images", "fitted", "depth", "radius", "radius_k", "radius_rms_px",
+                  "distinct_colours_whole", "distinct_colours_median", "full_radius_k",
+                  "profile", "background_pure_images", "convention")
+#: |fx| of the course's camera (px), for the geometric radius f r / z.
+GEOMETRIC_FOCAL = 500.0
+
+
+def summary(stats: dict, source: str) -> dict:
+    """The JSON-ready part of ``measure_images``'s ``stats`` that the figure draws
+    (``SUMMARY_FIELDS``, arrays as lists), with ``source``: where the images came from."""
+    def plain(value):
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items()}
+        return np.asarray(value).tolist() if isinstance(value, np.ndarray) else value
+    return {"source": source, **{key: plain(stats[key]) for key in SUMMARY_FIELDS}}
+
+
+def load_course_measurement(path: Path = COURSE_MEASUREMENT) -> dict:
+    """The stored ``summary`` of the course's test images, arrays as numpy arrays."""
+    value = json.loads(Path(path).read_text(encoding="utf-8"))
+    missing = [key for key in SUMMARY_FIELDS if key not in value]
+    if missing:
+        raise ValueError(f"{path}: expected the fields {', '.join(SUMMARY_FIELDS)}, missing "
+                         f"{', '.join(missing)} (remake it: python -m ball.stats FOLDER --force)")
+    return {key: np.asarray(v) if isinstance(v, list) else v for key, v in value.items()}
+
+
+def main(argv=None) -> int:
+    """``python -m ball.stats FOLDER [--force]``: measure FOLDER's Q4A test images (a data
+    folder in the course's layout) and store their ``summary`` as ``COURSE_MEASUREMENT``."""
+    import argparse
+
+    from ball.dataset import dataset_layout
+
+    parser = argparse.ArgumentParser(prog="python -m ball.stats", description=main.__doc__)
+    parser.add_argument("folder", type=Path, help="a data folder holding Q4A_data/testing_set")
+    parser.add_argument("--source", default="", help="where the images came from (stored)")
+    parser.add_argument("--force", action="store_true", help="replace the stored measurement")
+    args = parser.parse_args(argv)
+    if COURSE_MEASUREMENT.exists() and not args.force:
+        parser.error(f"{COURSE_MEASUREMENT} exists; pass --force to replace it")
+    paths, positions_path, _ = dataset_layout(args.folder)["test"]
+    stats = measure_images(paths, np.load(positions_path, allow_pickle=False))
+    source = f"measure_images of the {len(paths)} images of {args.source or args.folder}"
+    text = json.dumps(summary(stats, source), indent=1) + "\n"
+    tmp = COURSE_MEASUREMENT.with_name(f".{COURSE_MEASUREMENT.name}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(COURSE_MEASUREMENT)
+    print(f"wrote {COURSE_MEASUREMENT}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

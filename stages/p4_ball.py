@@ -20,7 +20,6 @@ import inspect
 import os
 import textwrap
 import time
-import warnings
 from dataclasses import asdict
 from pathlib import Path
 
@@ -437,11 +436,16 @@ def track(name: str, remove_outliers: bool, repeated: bool = True) -> dict:
 
 
 def render_comparison_figure():
-    """Figure "4_render_vs_course": ``ball.stats`` measurements of the Q4A test images."""
+    """Figure "4_render_vs_course": the Q4A test images of the data folder against the
+    course's own, both measured by ``ball.stats.measure_images``; each labelled by where it
+    came from (the data folder may hold the course's files too)."""
     paths, positions_path, _ = dataset_layout(data_dir())["test"]
     positions = load_array(positions_path, (len(paths), 3), command="pset4 data",
                            what="test positions")
-    return ball_stats.comparison_figure(ball_stats.measure_images(paths, positions))
+    here = f"{paths[0].parent.relative_to(data_dir().parent)}/"
+    return ball_stats.comparison_figure(ball_stats.measure_images(paths, positions),
+                                        labels=(here, "course's 2022 test set"),
+                                        title=f"{here} images against the course's")
 
 
 def make_figures(fast: bool = False) -> dict:
@@ -495,10 +499,7 @@ def make_figures(fast: bool = False) -> dict:
                  rejected=~D_gated["accepted"], zoom=True, y_dir=y_dir)
     fig.tight_layout()
     save_figure(fig, "4d_with_rejection")
-    try:
-        save_figure(render_comparison_figure(), "4_render_vs_course")
-    except ImportError as error:  # ball.stats is the renderer's; say so, keep going
-        warnings.warn(f"figure 4_render_vs_course not drawn: {error}", stacklevel=2)
+    save_figure(render_comparison_figure(), "4_render_vs_course")
     metrics["label_y_direction"] = y_dir
     metrics["camera_fit"] = dict(info["camera"])
     return metrics

@@ -437,22 +437,30 @@ def test_the_fits_recover_known_constants():
         fit_label_convention(uv, p[:5])
 
 
-def test_comparison_figure_draws_crops_radius_and_colours(tmp_path):
+def test_comparison_figure_draws_both_sets_as_measured_and_labelled(tmp_path):
     import matplotlib.pyplot as plt
 
-    from ball.stats import comparison_figure, measure_images
+    from ball.stats import comparison_figure, load_course_measurement, measure_images, summary
 
     positions = label_to_camera(in_view_positions(np.random.default_rng(10), 8))
-    fig = comparison_figure(measure_images(write_set(tmp_path, positions), positions))
+    stats_ = measure_images(write_set(tmp_path, positions), positions)
+    course = load_course_measurement()
+    assert "course" in course["source"] and course["images"] == 100
+    # The stored measurement is this code's: a summary of a set round-trips unchanged.
+    assert summary(stats_, "x")["radius_k"] == stats_["radius_k"]
+    fig = comparison_figure(stats_, labels=("mine/", "theirs"))
     try:
         crops, radius_ax, colour_ax = fig.axes[:4], fig.axes[4], fig.axes[5]
         assert all(ax.images for ax in crops)
         labels = [line.get_label() for line in radius_ax.get_lines()]
-        assert any("course 90 / z" in text for text in labels)
-        assert any(line.get_xdata()[0] == 200 for line in colour_ax.get_lines())
+        assert f"fit {course['radius_k']:.1f} / z (rms {course['radius_rms_px']:.2f} px)" in labels
+        medians = [line.get_xdata()[0] for line in colour_ax.get_lines()]
+        assert course["distinct_colours_median"] in medians
         profile_ax = fig.axes[6]
-        course = [line for line in profile_ax.get_lines() if line.get_label() == "course, red"]
-        assert list(course[0].get_ydata()) == [255] * 6 + [247, 216, 165, 205]
+        theirs = [line for line in profile_ax.get_lines() if line.get_label() == "theirs, red"]
+        np.testing.assert_allclose(theirs[0].get_ydata(), course["profile"][:, 0])
+        assert any(line.get_label() == "mine/, red" for line in profile_ax.get_lines())
+        assert " ours " not in fig._suptitle.get_text()
     finally:
         plt.close(fig)
 
