@@ -57,11 +57,13 @@ B_TRUTH = Path("Q4B_data") / "Q4B_positions_gt.npy"
 
 @dataclass(frozen=True)
 class ObservationNoise:
-    """R (3, 3) m², the NIS ``gate`` and ``source``: one line saying where they came from."""
+    """R (3, 3) m², the NIS ``gate``, ``source`` (one line saying where they came from) and
+    ``kind``: "noise file", "refitted" or "default" (the three cases of :func:`resolve`)."""
 
     R: np.ndarray
     gate: float
     source: str
+    kind: str
 
 
 def residual_covariance(predictions, truth) -> np.ndarray:
@@ -162,7 +164,8 @@ def resolve(data_dir) -> ObservationNoise:
                 gate = gate_threshold(3, GATE_PROBABILITY)
             return ObservationNoise(noise["R"], float(gate), (
                 f"R and the gate from {data_dir / NOISE_FILE} (pset4 train, "
-                f"{noise['model'] or 'its detector'}: the test images whose ball is in view)"))
+                f"{noise['model'] or 'its detector'}: the test images whose ball is in view)"),
+                "noise file")
         why = (f"{data_dir / NOISE_FILE} was fitted on other predictions than "
                f"{' and '.join(other)}")
     else:
@@ -172,7 +175,7 @@ def resolve(data_dir) -> ObservationNoise:
         B = _load(predictions, (None, 3))
         R, gate = fit(B, _load(truth, (len(B), 3)))
         return ObservationNoise(R, float(gate["nis"]), (
-            f"R and the gate refitted from {predictions} against {truth} ({why})"))
+            f"R and the gate refitted from {predictions} against {truth} ({why})"), "refitted")
     return ObservationNoise(DEFAULT_R.copy(), gate_threshold(3, GATE_PROBABILITY), (
         f"the default R and chi2.ppf({GATE_PROBABILITY}, 3) gate ({why}, and no "
-        f"{predictions.name} with {truth} to fit R from: run `pset4 train`)"))
+        f"{predictions.name} with {truth} to fit R from: run `pset4 train`)"), "default")

@@ -435,8 +435,8 @@ image, by what the image shows:
   images: #num(p4.locator_fit.radius, d: 4) m;
 - *a white image*: nothing can be located, and under squared error the best guess is the mean
   position of the white training images, (#xyz(p4.locator_fit.white_guess, d: 2)) m. What that
-  guess leaves on the white test images is a *floor* that no detector can go below; the frame
-  is flagged not visible, and the filter treats it as a missing measurement.
+  guess leaves on the white test images is a *floor* that no detector can go below. The
+  detector gives that one answer for every white image, which is how the filter of 4d knows it.
 
 Mean squared error over x, y, z (m²), over every image, with its parts (the learning curve's
 training MSE is instead the average of each epoch's mini-batch losses, on balls in view):
@@ -487,9 +487,19 @@ error seen along the ray, $x = (u - c_x) z \/ f_x$.
 == 4b. Kalman filter on the detections
 
 The measurement model is linear, $z = [I_3 | 0] x + v$, so the filter is the ordinary Kalman
-filter (the shared loop of problems 2 and 3 with a constant $H$). $R$ is not guessed: it is the
-diagonal of the detector's mean squared residuals on the test images whose ball is in view,
-$R = "diag"(#xyz(p4.R_diagonal_m2, d: 5))$ m². On `Q4B_data` the raw detections have an RMSE of
+filter (the shared loop of problems 2 and 3 with a constant $H$). Every number of 4b–4d comes
+from the course's own call, `Q4_solution().KF(z[1:], mu_0, sigma_0, remove_outliers)`, with
+its prior ($mu_0$ the first ground-truth position at rest, $sigma_0 = "blockdiag"(0.01 I_3, 0)$)
+on the predictions file alone; the unpacked autograder archive gives the same to $10^(-9)$.
+$R$ is not guessed, and it belongs to the detections it filters: #if p4.R_kind == "noise file" [it
+is the diagonal of our detector's mean squared residuals on the test images whose ball is in
+view, stored by `pset4 train` with the sha256 of the predictions it wrote]
+else if p4.R_kind == "refitted" [these predictions are not our detector's, so it is the diagonal
+of their mean squared residuals on `Q4B_data` against its ground truth] else [no detector has
+stored one and there is nothing to fit it on: it is the default], so
+$R = "diag"(#xyz(p4.R_diagonal_m2, d: 5))$ m². (A predictions file of another detector, such
+as the course's own, gets $R$ and the gate refitted from its `Q4B` residuals against the
+ground truth, and the graded class says so.) On `Q4B_data` the raw detections have an RMSE of
 #num(p4.B_detection_rmse) m (3D) and the filtered estimate #num(p4.B_filtered_rmse) m
 (#num(p4.B_filtered_to_detection_ratio, d: 2) times). The filter's predicted standard
 deviation is #xyz(p4.B_predicted_std_xyz) m against an actual error of
@@ -512,8 +522,8 @@ white measurement noise.
 
 On a blank frame the detector has nothing to see: it returns its best guess for an image
 without a ball, the mean position of the white training images
-(#xyz(p4.locator_fit.white_guess, d: 2) m), and its visibility head says that no ball is visible.
-Part c ignores that flag. Used as a measurement with the small $R$ tuned for real detections,
+(#xyz(p4.locator_fit.white_guess, d: 2) m), the same row for every blank frame. Part c uses it
+as any other detection. Used as a measurement with the small $R$ tuned for real detections,
 each blank frame pulls the estimate most of the way to that fixed point (the gain is large,
 since $R$ is small) and corrupts the velocity; the estimate needs several frames to come back,
 and a run of blank frames holds it there. The raw detections of `Q4D_data` have an RMSE of
@@ -525,16 +535,20 @@ and a run of blank frames holds it there. The raw detections of `Q4D_data` have 
 
 == 4d. Outlier rejection
 
-Two tests, both done by the shared filter loop. First, a frame whose detector says no ball is
-visible becomes a missing measurement (a row of NaN): the step only predicts. Second, the
-filter predicts where the next detection should be and how uncertain it is,
-$hat(z) = H hat(x)^-$ with covariance $S = H P^- H^T + R$, and a detection is rejected when
-its normalised innovation squared $r^T S^(-1) r$, $r = z - hat(z)$, exceeds a gate. The gate
-is calibrated like $R$, on the detector's errors on the #p4.gate_calibration.images test
-images of `Q4A_data` (held out from its training and from the sequences): their largest
-normalised error $r^T R^(-1) r$ is #num(p4.gate_calibration.max_normalized_error, d: 1), where
-Gaussian errors of covariance $R$ would reach about
-#num(p4.gate_calibration.gaussian_largest, d: 1). The gate is
+Two tests, both inside `KF(..., remove_outliers=True)`, so that the course's call on the
+predictions file alone rejects the outliers. First, *a detection that repeats exactly* elsewhere
+in the sequence becomes a missing measurement (a row of NaN): the step only predicts. A
+deterministic detector gives one output for one input, and a blank frame is always the same white
+image, so every blank frame gets the same row, here and in the course's own predictions
+files; the ball moves with random accelerations, so two real detections never agree to the last
+bit. Second, the filter predicts where the next detection should be and how uncertain it is,
+$hat(z) = H hat(x)^-$ with covariance $S = H P^- H^T + R$ (the handout's hint), and a detection
+is rejected when its normalised innovation squared $r^T S^(-1) r$, $r = z - hat(z)$, exceeds a
+gate. The gate is calibrated like $R$, on the detector's errors on the
+#p4.gate_calibration.images test images of `Q4A_data` (held out from its training and from the
+sequences): their largest normalised error $r^T R^(-1) r$ is
+#num(p4.gate_calibration.max_normalized_error, d: 1), where Gaussian errors of covariance $R$
+would reach about #num(p4.gate_calibration.gaussian_largest, d: 1). The gate is
 #if p4.gate_threshold_nis > p4.gate_chi2_floor [#num(p4.gate_calibration.margin, d: 0) times
 that largest error] else [the chi-square level $chi^2_3(1 - 10^(-6)) =
 #num(p4.gate_chi2_floor, d: 1)$, which is larger than #num(p4.gate_calibration.margin, d: 0)
@@ -543,14 +557,17 @@ the largest NIS is #num(p4.B_max_nis, d: 1) (#p4.B_frames_failing_gate frames ab
 on `Q4D_data` the visible frames reach #num(p4.D_max_visible_nis, d: 1), while the blank frames'
 guesses start at #num(p4.D_min_blank_nis, d: 1)#if p4.D_min_blank_nis > p4.gate_threshold_nis [,
 so the two are far apart.] else [: the guess is a plausible position, inside the gate whenever
-the ball passes near it, so what tells a blank frame is the detector's visibility flag; the gate
-remains for wrong detections of frames that show a ball.]
+the ball passes near it, and as a blank run goes on the predicted covariance grows until the
+guess passes. The gate alone reaches a precision of #num(p4.D_gate_only_precision) and a recall
+of #num(p4.D_gate_only_recall) (RMSE #num(p4.D_gate_only_filtered_rmse) m); what tells a blank
+frame is that its detection repeats. The gate remains for wrong detections of frames that show a
+ball.]
 
-Of the #p4.rejected_frames frames not used, #p4.D_frames_missing_not_visible were missing
-(no ball visible) and #p4.D_frames_over_gate failed the gate; against the known blank frames
-(read from the images) the precision is #num(p4.rejection_precision) and the recall
-#num(p4.rejection_recall). The gate alone, as for the course's own predictions file, which has
-no visibility, gives #num(p4.D_gate_only_precision) and #num(p4.D_gate_only_recall). The
+Of the #p4.rejected_frames frames not used, #p4.D_frames_repeated had a repeated detection and
+#p4.D_frames_over_gate failed the gate; against the known blank frames (read from the images,
+#p4.blank_frames of them) the precision is #num(p4.rejection_precision) and the recall
+#num(p4.rejection_recall) (the repeated-detection rule alone: #num(p4.D_repeated_only_precision)
+and #num(p4.D_repeated_only_recall)). The
 filtered RMSE with rejection is #num(p4.D_with_rejection_filtered_rmse) m: on the visible
 frames #num(p4.D_with_rejection_rmse_visible_frames) m, as on the clean sequence
 (#num(p4.B_filtered_rmse) m), and on the blank frames #num(p4.D_with_rejection_rmse_blank_frames)
@@ -561,10 +578,10 @@ visible frames reaches #num(p4.D_bound_exact_detections_rmse) m, and ours is
 #num(p4.D_with_rejection_to_bound_ratio, d: 2) times that bound.
 
 #fig("4d_with_rejection", caption: [4d: the same with `remove_outliers=True`: the estimate on the
-  frames where no ball is seen (a missing measurement: the filter only predicts) is marked.])
+  frames whose detection repeats (no ball seen: the filter only predicts) is marked.])
 
-The code: visibility to missing rows and the filter call (`p4.py`), the gate's calibration
-on the test images (`ball/evaluation.py`), and the update of the shared loop
+The code: the graded filter call with its two tests (`p4.py`), the repeated-detection rule and
+the gate's calibration (`common/observation_noise.py`), and the update of the shared loop
 (`common/kalman.py`):
 
 #text(size: 7.5pt, raw(sys.inputs.at("outlier_code", default: "(built by pset4 report)"), lang: "python", block: true))

@@ -435,6 +435,25 @@ def track(name: str, remove_outliers: bool, repeated: bool = True) -> dict:
             "detection_nis": detection_nis(detections[1:], result)}
 
 
+def graded_calls() -> str:
+    """What the course's p4 main gets from the graded call on the predictions files alone,
+    ``Q4_solution().KF(z[1:], mu_0, sigma_0, remove_outliers)`` from the starter's prior: a
+    line for R and the gate, and one per run (3D RMSE over t = 1..999, frames rejected)."""
+    tracker = solution()
+    noise = tracker.noise()
+    lines = [f"{noise.source}: R = diag({', '.join(f'{v:.3g}' for v in np.diag(noise.R))}) "
+             f"m², gate NIS {noise.gate:.3g}"]
+    for name, remove in (("B", False), ("D", False), ("D", True)):
+        truth, detections = load_trajectory_inputs(name)
+        mu_0, sigma_0 = starter_prior(truth[0])
+        means, *_ = tracker.KF(detections[1:], mu_0, sigma_0, remove)
+        rmse = float(np.sqrt(np.mean(np.sum((means[1:, :3] - truth[1:]) ** 2, axis=1))))
+        used = tracker.filter(detections[1:], mu_0, sigma_0, remove).accepted
+        lines.append(f"Q4{name} KF(..., remove_outliers={remove}): RMSE {rmse:.4f} m, "
+                     f"{int((~used).sum())} of {len(used)} detections rejected")
+    return "\n".join(lines)
+
+
 def render_comparison_figure():
     """Figure "4_render_vs_course": the Q4A test images of the data folder against the
     course's own, both measured by ``ball.stats.measure_images``; each labelled by where it
@@ -472,8 +491,9 @@ def make_figures(fast: bool = False) -> dict:
         hits = int(np.sum(rejected & blank[1:]))
         metrics[f"D_{key}_precision"] = hits / max(int(rejected.sum()), 1)
         metrics[f"D_{key}_recall"] = hits / max(int(blank[1:].sum()), 1)
-    metrics["R_source"] = tracker.noise().source
-    print(f"  {metrics['R_source']}", flush=True)
+    noise_used = tracker.noise()
+    metrics["R_source"], metrics["R_kind"] = noise_used.source, noise_used.kind
+    print(f"  {noise_used.source}", flush=True)
     noise = read_noise()
     baseline = noise["raw"].get("baseline_test_mse") if noise else None
 
