@@ -161,7 +161,8 @@ def write_data(force: bool = False, path: Path = DATA_PATH) -> Path:
 PAIR_CHANNELS = {"left_image": 3, "right_image": 3, "disparities": 2}
 
 
-def check_pair(arrays: dict, path: Path = DATA_PATH, command: str = "pset4 data --force"):
+def check_pair(arrays: dict, path: Path = DATA_PATH,
+               command: str = "pset4 data --force --only p1"):
     """Raise ``BadInputError`` (naming ``path`` and ``command``) unless ``arrays`` is a pair.
 
     A pair: ``left_image``, ``right_image`` (B, 3, H, W) finite real values in [0, 1];
@@ -204,7 +205,7 @@ def check_pair(arrays: dict, path: Path = DATA_PATH, command: str = "pset4 data 
 
 def read_pair(path: Path = DATA_PATH) -> dict[str, np.ndarray]:
     """The checked arrays of ``p1/data.npz``: ``MissingInputError`` if it is absent,
-    ``BadInputError`` (run ``pset4 data --force``) if it is corrupt or not a pair.
+    ``BadInputError`` (run ``pset4 data --force --only p1``) if it is corrupt or not a pair.
 
     A file of the older format (NaN where unknown) is returned in the current one: its
     holes filled by ``fill_holes`` and ``disparities_known`` where it was finite.
@@ -218,14 +219,14 @@ def read_pair(path: Path = DATA_PATH) -> dict[str, np.ndarray]:
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, AttributeError) \
             as error:
         raise BadInputError(f"not a readable .npz file ({error})", path=path,
-                            command="pset4 data --force") from None
+                            command="pset4 data --force --only p1") from None
     check_pair(arrays, path)
     if "disparities_known" not in arrays:  # the older format: NaN where unknown
         known = np.isfinite(arrays["disparities"])
         if not known.any(axis=(-2, -1)).all():
             raise BadInputError("disparities: expected some known (finite) values in each "
                                 "map, got a map of NaN only", path=path,
-                                command="pset4 data --force")
+                                command="pset4 data --force --only p1")
         arrays = arrays | {"disparities": fill_holes(arrays["disparities"]),
                            "disparities_known": known}
     return arrays

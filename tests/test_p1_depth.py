@@ -44,9 +44,10 @@ def test_ground_and_backdrop_disparity_match_the_plane_formula():
     scene = dataclasses.replace(scene_for(0, 0, RIG), boxes=np.zeros((0, 5)))
     left, right, disparities = synthetic.render_pair(scene, RIG)
     rows = np.arange(RIG.height, dtype=float)
-    # Ground y = h seen from height h: z = f h / (v - cy), d = f b / z = b (v - cy) / h px.
-    ground = RIG.baseline * (rows - RIG.cy) / RIG.camera_height / RIG.width
-    wall = RIG.focal_fraction * RIG.baseline / RIG.wall_depth
+    # Ground y = h seen from height h: z = f h / (v - cy), d = f b / z = b (v - cy) / h px;
+    # stored in the sampler's unit, px / (W - 1).
+    ground = RIG.baseline * (rows - RIG.cy) / RIG.camera_height / (RIG.width - 1)
+    wall = RIG.focal_fraction * RIG.width * RIG.baseline / RIG.wall_depth / (RIG.width - 1)
     expected = np.where(ground > wall, ground, wall)
     for channel in range(2):
         np.testing.assert_allclose(disparities[channel], np.repeat(expected[:, None],
@@ -56,20 +57,21 @@ def test_ground_and_backdrop_disparity_match_the_plane_formula():
 
 
 def test_right_view_at_the_true_disparity_shows_the_same_point_exactly():
-    """The left pixel (u, v) sees the point the right camera sees at (u - d W, v)."""
+    """The left pixel (u, v) sees the point the right camera sees at (u - d (W - 1), v)."""
     for index in range(3):
         scene = scene_for(7, index, RIG)
         left, _, disparities = synthetic.render_pair(scene, RIG)
         visible = visible_in_right(scene, RIG, disparities[0])
         v, u = np.mgrid[0:RIG.height, 0:RIG.width].astype(float)
-        colour, depth = render(scene, RIG, RIG.baseline, u - disparities[0] * RIG.width, v)
+        shift = disparities[0] * (RIG.width - 1)  # pixels
+        colour, depth = render(scene, RIG, RIG.baseline, u - shift, v)
         left_hwc = np.moveaxis(left, 0, -1)
         assert visible.mean() > 0.7
         np.testing.assert_allclose(colour[visible], left_hwc[visible], atol=1e-5)
         np.testing.assert_allclose(RIG.disparity_fraction(depth[visible]),
                                    disparities[0][visible], rtol=1e-4)
         # The left border's pixels whose match falls outside the right image are not visible.
-        assert not visible[u - disparities[0] * RIG.width < 0].any()
+        assert not visible[u - shift < 0].any()
 
 
 def test_warping_with_the_true_disparities_rebuilds_both_views():
@@ -204,14 +206,14 @@ def test_metrics_reject_mismatched_shapes():
 def test_column_errors_and_edge_summary():
     gt = np.full((2, 3, 20), 0.1)
     pred = gt.copy()
-    pred[..., :2] += 0.05  # the left border band (10 % of 20 columns) is off by 0.05 W
+    pred[..., :2] += 0.05  # the left border band (10 % of 20 columns) is off by 0.05
     profile = column_errors(pred, gt)["pixels"]
-    np.testing.assert_allclose(profile[:2], 0.05 * 20)
+    np.testing.assert_allclose(profile[:2], 0.05 * 19)  # pixels: disp (W - 1)
     np.testing.assert_allclose(profile[2:], 0.0, atol=1e-12)
     summary = edge_summary(profile, "left")
-    assert summary["edge"] == pytest.approx(1.0)
+    assert summary["edge"] == pytest.approx(0.95)
     assert summary["interior"] == summary["opposite_edge"] == 0.0
-    assert edge_summary(profile, "right")["opposite_edge"] == pytest.approx(1.0)
+    assert edge_summary(profile, "right")["opposite_edge"] == pytest.approx(0.95)
 
 
 def test_metrics_leave_out_masked_ground_truth_and_name_grad_tensors():
