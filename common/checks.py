@@ -10,6 +10,12 @@ SYMMETRY_TOL = 1e-9
 PSD_TOL = 1e-9
 
 
+class GradedFunctionError(ValueError):
+    """A graded function (``observation``, ``observation_state_jacobian`` of a
+    ``Q*_solution``) returned what the filter cannot use: the student's code, named with what
+    it returned and what was expected, in one line (the ``pset4`` command prints it so)."""
+
+
 def as_real_array(name: str, array) -> np.ndarray:
     """``array`` as a float ndarray; ``ValueError`` naming ``name`` unless it holds real numbers.
 

@@ -22,7 +22,13 @@ import numpy as np
 from scipy.linalg import lapack
 from scipy.stats import chi2
 
-from common.checks import as_real_array, check_covariance, check_finite, check_shape
+from common.checks import (
+    GradedFunctionError,
+    as_real_array,
+    check_covariance,
+    check_finite,
+    check_shape,
+)
 
 
 class FilterDivergenceError(np.linalg.LinAlgError):
@@ -176,6 +182,7 @@ def update(model, mean, cov, z, missing, R, threshold):
         raise FilterDivergenceError(
             f"the predicted state x̂⁻ = {_column(mean, first, batched)} is outside the "
             f"model's domain ({error})", trajectory=first) from None
+    z_hat, H = check_model_outputs(model, states, z_hat, H, R.shape[0])
     if batched:
         z_hat, H = z_hat.T, np.ascontiguousarray(H.transpose(1, 2, 0))
     PHt = _matmul(cov, H.swapaxes(0, 1))
@@ -218,6 +225,28 @@ def update(model, mean, cov, z, missing, R, threshold):
         mean_post = np.where(used, mean_post, mean)
         cov_post = np.where(used, cov_post, cov)
     return mean_post, cov_post, z_hat, S, nis, used
+
+
+def check_model_outputs(model, states: np.ndarray, z_hat, H, m: int):
+    """``(z_hat, H)`` as float arrays after checking the shapes that ``model``'s graded
+    functions returned for ``states`` (..., n): ``observation`` (..., m) and
+    ``observation_state_jacobian`` (..., m, n), m the size of R.
+
+    A wrong shape (a student's transposed Jacobian, an h that drops a coordinate) is a
+    ``common.checks.GradedFunctionError`` (a ``ValueError``) naming the function, what it
+    returned and what was expected, in one line, instead of a broadcasting error deep in the
+    update.
+    """
+    lead, n = states.shape[:-1], states.shape[-1]
+    for name, value, expected in (("observation", z_hat, lead + (m,)),
+                                  ("observation_state_jacobian", H, lead + (m, n))):
+        shape = np.shape(value)
+        if shape != expected:
+            raise GradedFunctionError(
+                f"{type(model).__name__}.{name}(x) returned shape {shape} for a state x of "
+                f"shape {states.shape}; expected {expected} (m = {m} measurements, as R "
+                f"= observation_noise_covariance(), n = {n} states)")
+    return np.asarray(z_hat, dtype=float), np.asarray(H, dtype=float)
 
 
 def _check_finite_innovation(mean, z_hat, S, residual, batched: bool) -> None:

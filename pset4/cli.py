@@ -28,6 +28,7 @@ from pathlib import Path
 import matplotlib
 
 import stages
+from common.checks import GradedFunctionError
 from common.noise_file import NoiseFileError
 from pset4 import paths
 from pset4.atomic import check_writable, sweep_stale_temporaries
@@ -335,14 +336,15 @@ USER_ERRNOS = {"EACCES", "EPERM", "EROFS", "ENOSPC", "EDQUOT", "ENOTDIR", "EISDI
 def user_error_text(error: BaseException) -> str | None:
     """The one line to print when ``error`` is a user's mistake, or None when it is a bug.
 
-    User errors: every :class:`~pset4.errors.UserError` and a bad noise file of problem 4
-    (``common.noise_file.NoiseFileError``, read by the graded ``Q4_solution``); a
+    User errors: every :class:`~pset4.errors.UserError`, a bad noise file of problem 4
+    (``common.noise_file.NoiseFileError``, read by the graded ``Q4_solution``), a graded
+    function that returned the wrong shape (``common.checks.GradedFunctionError``); a
     ``FileNotFoundError`` or ``FileExistsError`` raised with only a message (the stages' own
     "run `...`" errors); an ``OSError`` about a file of the user that cannot be written
     (permissions, read-only or full file system, a file in the way of a folder). Anything
     else keeps its traceback.
     """
-    if isinstance(error, (UserError, NoiseFileError)):
+    if isinstance(error, (UserError, NoiseFileError, GradedFunctionError)):
         return str(error)
     if isinstance(error, (FileNotFoundError, FileExistsError)) and error.errno is None:
         return str(error)

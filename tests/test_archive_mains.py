@@ -197,3 +197,27 @@ def test_a_failed_figure_write_keeps_the_earlier_png(tmp_path):
         save_atomically(path, fails)
     assert path.read_bytes() == b"the earlier PNG"
     assert [p.name for p in tmp_path.iterdir()] == ["2c.png"]  # no temporary left
+
+
+@pytest.mark.parametrize("script, old, new, function", [
+    ("p2.py", "return position_jacobian(x, project_jacobian)",
+     "return np.swapaxes(position_jacobian(x, project_jacobian), -1, -2)",
+     "Q2_solution.observation_state_jacobian(x) returned shape (6, 2)"),
+    ("p4.py", 'return check_shape("x", x, (6,), allow_batch=True)[..., :3]',
+     'return check_shape("x", x, (6,), allow_batch=True)[..., :2]',
+     "Q4_solution.observation(x) returned shape (2,)"),
+])
+def test_a_students_mistake_in_a_graded_function_is_named_in_one_line(archive, tmp_path, script,
+                                                                      old, new, function):
+    """The graded files are what students edit: a wrong shape names the function, what it
+    returned and what was expected, instead of a broadcasting error deep in the filter."""
+    code = tmp_path / "code"
+    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
+    write_data(code)
+    source = (code / script).read_text()
+    assert old in source
+    (code / script).write_text(source.replace(old, new))
+    result = run_main(code, script)
+    assert result.returncode == 2
+    [line] = result.stderr.strip().splitlines()
+    assert function in line and "expected" in line, line
