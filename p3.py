@@ -37,10 +37,12 @@ def stereo_noise_covariance(pixel_variance: float = PIXEL_VARIANCE) -> np.ndarra
 def stereo_project(points: np.ndarray) -> np.ndarray:
     """(u_L, v_L, d_L) pixels (..., 3) of left-camera-frame points (..., 3) in metres, z > 0.
 
-    d_L = u_L - u_R = f b / z: the right camera sees the point at x - b.
+    d_L = u_L - u_R = f b / z: the right camera sees the point at x - b. Computed as that
+    difference of the two projections, as the course's Q3D files were (to one ulp).
     """
-    disparity = FOCAL * BASELINE / points[..., 2]
-    return np.concatenate([project(points), disparity[..., None]], axis=-1)
+    left = project(points)
+    right_u = project(points - np.array([BASELINE, 0.0, 0.0]))[..., 0]
+    return np.concatenate([left, (left[..., 0] - right_u)[..., None]], axis=-1)
 
 
 def stereo_project_jacobian(points: np.ndarray) -> np.ndarray:

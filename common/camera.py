@@ -53,13 +53,17 @@ class PinholeCamera:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     def project(self, points) -> np.ndarray:
-        """Pixels (..., 2) = (u, v) of points (..., 3) m; z = 0 gives inf or nan, no warning."""
+        """Pixels (..., 2) = (u, v) of points (..., 3) m; z = 0 gives inf or nan, no warning.
+
+        Computed as K p divided by its third entry, (fx x + cx z) / z, the order in which the
+        course's files were made: the starter's simulation under seed 402 then gives its
+        Q2E measurements to the last bit.
+        """
         p = np.asarray(points, dtype=float)
         pixels = np.empty(p.shape[:-1] + (2,))
         with np.errstate(divide="ignore", invalid="ignore"):
-            inverse_depth = 1.0 / p[..., 2]
-            pixels[..., 0] = self.fx * p[..., 0] * inverse_depth + self.cx
-            pixels[..., 1] = self.fy * p[..., 1] * inverse_depth + self.cy
+            pixels[..., 0] = (self.fx * p[..., 0] + self.cx * p[..., 2]) / p[..., 2]
+            pixels[..., 1] = (self.fy * p[..., 1] + self.cy * p[..., 2]) / p[..., 2]
         return pixels
 
     def jacobian(self, points) -> np.ndarray:
