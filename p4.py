@@ -14,9 +14,10 @@ which. data/ is that of ``$PSET4_ROOT`` when set, else the one beside this file.
 Outlier rejection (part d), inside ``KF(observations, mu_0, sigma_0, True)``, as the
 course's main calls it on the predictions file alone:
 
-1. a detection that repeats exactly elsewhere in the sequence is the detector's answer to
-   an image without a ball (a deterministic detector gives one output for one white
-   image): a missing measurement, the filter only predicts;
+1. a detection that occurs three times or more, exactly, is the detector's answer to an
+   image without a ball (a deterministic detector gives one output for one white image; a
+   real ball's image repeats at most twice, ``common.observation_noise.repeated_rows``): a
+   missing measurement, the filter only predicts;
 2. a detection whose normalised innovation squared rᵀ S⁻¹ r (r = z - H x̂⁻,
    S = H P⁻ Hᵀ + R: where the observation model expects the measurement, and how sure it
    is) exceeds the gate is rejected too.
@@ -112,8 +113,8 @@ class Q4_solution:
     def KF(self, observations, mu_0, sigma_0, remove_outliers=False):
         """Kalman filter over detections (N, 3) m of t = 1..N from x_0 ~ N(mu_0 (6,), sigma_0).
 
-        With ``remove_outliers`` (part d) a detection that repeats exactly elsewhere in the
-        sequence (the detector's answer without a ball) or fails the NIS gate is not used.
+        With ``remove_outliers`` (part d) a detection that occurs three times or more, exactly
+        (the detector's answer without a ball), or fails the NIS gate is not used.
         A row of NaN is a missing detection (predict only). Returns ``(state_means (N+1, 6),
         state_covs (N+1, 6, 6), predicted_obs_means (N, 3), predicted_obs_covs (N, 3,
         3))``, the state arrays starting with mu_0 / sigma_0 (t = 0). One trajectory

@@ -18,9 +18,8 @@ from ball.detector import (
     mse_breakdown,
     project_labels,
 )
-from common import observation_noise
 from common.consistency import normalized_squared
-from common.kalman import gate_threshold, run_filter
+from common.kalman import gate_threshold
 from common.metrics import posterior_std, rms_norm, rmse
 from common.observation_noise import GATE_PROBABILITY, calibrate_gate, residual_covariance
 from p4 import Q4_solution, starter_prior

@@ -143,7 +143,8 @@ def plot_tracks(fig, run: dict, title: str, rejected: np.ndarray | None = None,
             r = np.flatnonzero(rejected & missing) + 1
             if len(r):
                 ax.scatter(est[r, 2], est[r, k], s=6, marker="o", color="tab:purple",
-                           zorder=3, label=f"estimate, repeated detection dropped ({len(r)} frames)")
+                           zorder=3,
+                           label=f"estimate, repeated detection dropped ({len(r)} frames)")
             r = np.flatnonzero(rejected & ~missing) + 1
             if len(r):
                 ax.scatter(det[r, 2], det[r, k], s=18, marker="x", color="tab:red", lw=0.8,

@@ -358,7 +358,8 @@ def comparison_figure(stats: dict, reference: dict | None = None,
                    alpha=0.5, lw=0.8, label=f"{name} ({measured['fitted']} whole balls)")
         ax.plot(z, measured["radius_k"] / z, color=colour, lw=2, alpha=0.6,
                 ls="-" if colour == "tab:red" else "--",
-                label=f"fit {measured['radius_k']:.1f} / z (rms {measured['radius_rms_px']:.2f} px)")
+                label=f"fit {measured['radius_k']:.1f} / z "
+                      f"(rms {measured['radius_rms_px']:.2f} px)")
     ax.plot(z, abs(GEOMETRIC_FOCAL) * BALL_RADIUS / z, ":", color="grey",
             label=f"geometric f r / z = {abs(GEOMETRIC_FOCAL) * BALL_RADIUS:.0f} / z")
     ax.set_xlabel("depth z (m)")

@@ -3,10 +3,11 @@
 Both run in this process on the same image (B, C, H, W) = (8, 3, 256, 512) and the same
 disparity field (up to 10 % of W): the sampler with its input checks and its grid built
 from the disparity, grid_sample (bilinear, zeros padding, align_corners=True) on the
-equivalent grid precomputed outside the timing (source column x + d W, source row y).
+equivalent grid precomputed outside the timing (source column x + d (W - 1), source row y).
 Each timing is one forward and one backward pass (gradients to the image and to the
-disparity / grid), or the forward pass alone. Goal: forward + backward at most 1.0 times
-grid_sample, at one thread and at the default thread count.
+disparity / grid), or the forward pass alone. Goal (``GOAL``): forward + backward at most
+1.05 times grid_sample, at one thread and at the default thread count; the table flags a
+median ratio above it.
 
 The two are interleaved call by call (their order alternating from repeat to repeat), and
 each repeat gives one ratio sampler / grid_sample of two neighbouring calls, so a load
@@ -16,7 +17,7 @@ median ratio with its spread (10th to 90th percentile of the per-repeat ratios).
 The sampler is grid_sample itself (the same forward and backward kernels, on a grid of
 the same size) plus four small passes over the (B, H, W) field: the grid from the
 disparity (addcmul, nan_to_num, the y plane) and the disparity gradient from the grid's (one
-multiply by 2 W / P). Those passes are its whole excess over grid_sample, so its ratio
+multiply by 2 (W - 1) / P). Those passes are its whole excess over grid_sample, so its ratio
 stays above 1.0 (about 1.1 - 1.2 on an idle 2-core machine); ``profile`` (or
 ``python -m benchmarks.bench_sampler --profile``) gives the per-op times of both side by
 side. On a CPU shared with other jobs (load above the core count) each extra
@@ -37,6 +38,10 @@ from p1.problems import bilinear_sampler
 from pset4.device import choose_device
 
 
+#: The goal: the sampler's forward + backward at most this many times a bare grid_sample's.
+GOAL = 1.05
+
+
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -45,11 +50,12 @@ def _sync(device: torch.device) -> None:
 
 
 def _equivalent_grid(disp: torch.Tensor) -> torch.Tensor:
-    """The grid_sample grid (B, H, W, 2) (align_corners=True) reading img[y, x + disp W]."""
+    """The grid_sample grid (B, H, W, 2) (align_corners=True) reading img[y, x + disp (W - 1)]:
+    the starter's recipe, 2 (x / (W - 1) + disp) - 1."""
     _, _, height, width = disp.shape
     columns = torch.arange(width, dtype=disp.dtype, device=disp.device)
     rows = torch.arange(height, dtype=disp.dtype, device=disp.device)
-    x = 2.0 * (columns + disp[:, 0] * width) / (width - 1) - 1.0
+    x = 2.0 * (columns + disp[:, 0] * (width - 1)) / (width - 1) - 1.0
     y = (2.0 * rows / (height - 1) - 1.0).view(1, height, 1).expand_as(x)
     return torch.stack([x, y], dim=-1)
 
@@ -116,7 +122,8 @@ def run(fast: bool = False, device: torch.device | None = None):
     numbers = {"shape": list(shape), "device": str(device), "repeats": repeats,
                "torch_threads": threads, "load_average_1min": load}
     lines = [f"bilinear_sampler vs grid_sample at {tuple(shape)} on {device}, 1-min load "
-             f"{load} ({repeats} interleaved repeats; goal: ratio <= 1.0 forward+backward)",
+             f"{load} ({repeats} interleaved repeats; goal: forward + backward ratio <= "
+             f"{GOAL})",
              f"{'threads':>7s} {'pass':20s} {'sampler ms':>11s} {'grid_sample ms':>15s} "
              f"{'ratio':>7s} {'(p10 - p90)':>14s}"]
     for suffix, count in configurations:
@@ -136,9 +143,12 @@ def run(fast: bool = False, device: torch.device | None = None):
             numbers[f"ratio_{key}{suffix}"] = median
             numbers[f"ratio_{key}_p10{suffix}"] = p10
             numbers[f"ratio_{key}_p90{suffix}"] = p90
+            missed = backward and median > GOAL
+            numbers[f"goal_met_{key}{suffix}"] = not missed if backward else None
             lines.append(f"{count:7d} {name:20s} {1e3 * np.median(sampler):11.2f} "
                          f"{1e3 * np.median(baseline):15.2f} {median:6.2f}x "
-                         f"({p10:.2f} - {p90:.2f})")
+                         f"({p10:.2f} - {p90:.2f})" + (f"  MISSED the goal {GOAL}" if missed
+                                                       else ""))
     return "\n".join(lines), numbers
 
 

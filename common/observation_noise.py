@@ -17,9 +17,11 @@ holds this module.
 
 Part d's outlier rule lives here too (:func:`repeated_rows`): a detector that sees no ball
 answers with the same row for every such image (a deterministic network on one white
-image), so a detection that repeats exactly elsewhere in the sequence carries no
-information about the ball. The ball moves with random accelerations, so two real
-detections never agree to the last bit.
+image), so a detection that occurs ``REPEATS`` times or more, exactly, carries no
+information about the ball. A real ball shows the same image at most twice: the process
+moves the position only through the velocity, so a ball at rest at t = 0 is at the same
+place at t = 1 (the course's Q4B frames 0 and 1 are one image, and its detector gives one
+row for both), and from then on its random accelerations move it.
 """
 
 from __future__ import annotations
@@ -51,6 +53,9 @@ GATE_MARGIN = 10.0
 DEFAULT_R = np.diag([0.05**2, 0.05**2, 0.10**2])
 #: The trajectories whose predictions a noise file records, and where their files live.
 PREDICTIONS = {"B": "Q4B_predictions.npy", "D": "Q4D_predictions.npy"}
+#: A detection that occurs this many times or more, exactly, is a detector's answer without a
+#: ball (:func:`repeated_rows`): a real ball's image repeats at most twice.
+REPEATS = 3
 #: Q4B's ground truth, for refitting R.
 B_TRUTH = Path("Q4B_data") / "Q4B_positions_gt.npy"
 
@@ -110,20 +115,22 @@ def fit(predictions, truth) -> tuple[np.ndarray, dict]:
     return R, calibrate_gate(np.asarray(predictions)[finite], np.asarray(truth)[finite], R)
 
 
-def repeated_rows(observations) -> np.ndarray:
-    """(N,) bool: the rows of observations (N, m) that occur more than once, exactly.
+def repeated_rows(observations, repeats: int | None = None) -> np.ndarray:
+    """(N,) bool: the rows of observations (N, m) that occur ``repeats`` (default
+    ``REPEATS``) times or more, exactly.
 
     Missing rows (all NaN) are never marked. A detector answers an image without a ball
-    with one fixed row; a real detection of a moving ball does not repeat.
+    with one fixed row; a real ball's image repeats at most twice (see the module).
     """
+    repeats = REPEATS if repeats is None else repeats
     z = np.asarray(observations)
     present = ~np.isnan(z).all(axis=1)
     marked = np.zeros(len(z), dtype=bool)
-    if present.sum() < 2:
+    if present.sum() < repeats:
         return marked
     _, inverse, counts = np.unique(z[present], axis=0, return_inverse=True,
                                    return_counts=True)
-    marked[present] = counts[inverse.reshape(-1)] > 1
+    marked[present] = counts[inverse.reshape(-1)] >= repeats
     return marked
 
 

@@ -61,8 +61,9 @@
 project makes its own: for problems 2 and 3 they *are* the course's files, since
 `Q2E_*.npy` and `Q3D_*.npy` are the starter's simulation under its seeds
 (`np.random.seed(402)` and `np.random.seed(315)`, `np.random.multivariate_normal` drawing
-$w_t$ before $v_t$); problem 1 uses a real Middlebury stereo pair; problem 4's ball images
-are rendered to match the course's files in every measured statistic (figure 4a′). Camera
+$w_t$ before $v_t$; to the last bit, the stereo disparities to one ulp); problem 1 uses a real
+Middlebury stereo pair; problem 4's ball images are rendered to the course's measured look
+(figure 4a′ measures both with one code and shows where they still differ). Camera
 frame: x right, y down, z forward (metres); pixel (u, v) = (column, row), v pointing down.
 Problem 4 follows the course's ball labels instead, whose y points *up* the image
 ($v = 240 - 500 y \/ z$); the detector reads that sign from its training labels.
@@ -403,10 +404,11 @@ trajectory is one run of the process model of problem 2 from $p_0$ at rest, 1000
 runs of 1 to 14 frames, as in the course's file. Positions are in the labels' frame: x right,
 y #p4.label_y_direction, z forward.
 
-#fig("4_render_vs_course", caption: [4a′: our images against the course's measured
-  statistics: the clearly red radius against depth (the course's is about $90 \/ z$ px), the
-  number of distinct colours per image (about 200) and the label convention fitted to the
-  ball's centroid.])
+#fig("4_render_vs_course", caption: [4a′: the test images of `data/` against the course's own
+  (its 2022 test set), both measured by the same code (`ball.stats`): the clearly red radius
+  against depth, the number of distinct colours per image, the radial colour profile and the
+  label convention fitted to the ball's centroid. The radius and the labels agree; the colour
+  count and the rim of the profile show where our shading still differs from the course's.])
 
 == 4a. The learned detector
 
@@ -493,9 +495,9 @@ its prior ($mu_0$ the first ground-truth position at rest, $sigma_0 = "blockdiag
 on the predictions file alone; the unpacked autograder archive gives the same to $10^(-9)$.
 $R$ is not guessed, and it belongs to the detections it filters: #if p4.R_kind == "noise file" [it
 is the diagonal of our detector's mean squared residuals on the test images whose ball is in
-view, stored by `pset4 train` with the sha256 of the predictions it wrote]
-else if p4.R_kind == "refitted" [these predictions are not our detector's, so it is the diagonal
-of their mean squared residuals on `Q4B_data` against its ground truth] else [no detector has
+view, stored by `pset4 train` with the sha256 of the predictions it wrote] else if (
+p4.R_kind == "refitted") [these predictions are not our detector's, so it is the diagonal of
+their mean squared residuals on `Q4B_data` against its ground truth] else [no detector has
 stored one and there is nothing to fit it on: it is the default], so
 $R = "diag"(#xyz(p4.R_diagonal_m2, d: 5))$ m². (A predictions file of another detector, such
 as the course's own, gets $R$ and the gate refitted from its `Q4B` residuals against the
@@ -536,12 +538,14 @@ and a run of blank frames holds it there. The raw detections of `Q4D_data` have 
 == 4d. Outlier rejection
 
 Two tests, both inside `KF(..., remove_outliers=True)`, so that the course's call on the
-predictions file alone rejects the outliers. First, *a detection that repeats exactly* elsewhere
-in the sequence becomes a missing measurement (a row of NaN): the step only predicts. A
+predictions file alone rejects the outliers. First, *a detection that occurs three times or
+more, exactly,* becomes a missing measurement (a row of NaN): the step only predicts. A
 deterministic detector gives one output for one input, and a blank frame is always the same white
 image, so every blank frame gets the same row, here and in the course's own predictions
-files; the ball moves with random accelerations, so two real detections never agree to the last
-bit. Second, the filter predicts where the next detection should be and how uncertain it is,
+files. A real ball shows the same image at most twice: the process moves the position only
+through the velocity, so a ball at rest at $t = 0$ is at the same place at $t = 1$ (the
+course's `Q4B` predictions repeat there), and from then on its random accelerations move it, so
+no two real detections agree to the last bit. Second, the filter predicts where the next detection should be and how uncertain it is,
 $hat(z) = H hat(x)^-$ with covariance $S = H P^- H^T + R$ (the handout's hint), and a detection
 is rejected when its normalised innovation squared $r^T S^(-1) r$, $r = z - hat(z)$, exceeds a
 gate. The gate is calibrated like $R$, on the detector's errors on the

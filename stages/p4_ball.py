@@ -16,6 +16,7 @@ figures ``ball.figures``'s.
 
 from __future__ import annotations
 
+import hashlib
 import inspect
 import os
 import textwrap
@@ -156,14 +157,31 @@ def check_files_writable(files) -> None:
         check_writable(folder, command="pset4 train")
 
 
-def reusable_detector(path: Path, config: DetectorConfig):
+def training_data_key(train_set, test_set) -> str:
+    """The sha256 of what a detector is trained and measured on: the Q4A training and test
+    images (the downsampled uint8 copies it sees) and their positions."""
+    digest = hashlib.sha256()
+    for data in (train_set, test_set):
+        for tensor in (data.images, data.positions):
+            array = tensor.numpy()
+            digest.update(str((array.dtype, array.shape)).encode())
+            digest.update(array.tobytes())
+    return digest.hexdigest()
+
+
+def reusable_detector(path: Path, config: DetectorConfig, data_key: str):
     """``(model, checkpoint entries)`` of the checkpoint at ``path`` when it was trained with
-    ``config`` in the current format, else None; an unusable file is said and replaced."""
+    ``config`` on the data of ``data_key`` (``training_data_key``) in the current format,
+    else None; a checkpoint of other data, or an unusable file, is said and replaced."""
     if not Path(path).exists():
         return None
     try:
         payload = read_checkpoint(path)
         if payload.get("config") != asdict(config):
+            return None
+        if payload.get("data_sha256") != data_key:
+            print(f"  {path} was trained on other images or positions than those in the data "
+                  "folder now; training anew", flush=True)
             return None
         return detector_from_checkpoint(payload, path)
     except BadInputError as error:  # a derived file: retrained, but said
@@ -191,17 +209,18 @@ def fit_detector(config: DetectorConfig, train_set, test_set, progress: bool = T
 def train_or_reuse(fast: bool, force: bool, train_set, test_set):
     """``(model, checkpoint entries, reused, seconds)``: the configuration's detector,
     trained on the data sets given and saved, unless its checkpoint was trained with the
-    same configuration (and not ``force``)."""
+    same configuration on the same data (``training_data_key``) and not ``force``."""
     config, path = config_for(fast), checkpoint_path(fast)
     start = time.perf_counter()
-    found = None if force else reusable_detector(path, config)
+    data_key = training_data_key(train_set, test_set)
+    found = None if force else reusable_detector(path, config, data_key)
     if found is not None:
-        print(f"  {path} was trained with this configuration; reusing it "
+        print(f"  {path} was trained with this configuration on these images; reusing it "
               "(pass --force to retrain)", flush=True)
         model, info = found
     else:
         model, history = fit_detector(config, train_set, test_set)
-        save_detector(path, model, config, history)
+        save_detector(path, model, config, history, extra={"data_sha256": data_key})
         info = {"config": asdict(config), "history": history}
     return model, info, found is not None, time.perf_counter() - start
 
@@ -493,6 +512,7 @@ def make_figures(fast: bool = False) -> dict:
         metrics[f"D_{key}_recall"] = hits / max(int(blank[1:].sum()), 1)
     noise_used = tracker.noise()
     metrics["R_source"], metrics["R_kind"] = noise_used.source, noise_used.kind
+    metrics["graded_calls"] = graded_calls()
     print(f"  {noise_used.source}", flush=True)
     noise = read_noise()
     baseline = noise["raw"].get("baseline_test_mse") if noise else None

@@ -44,9 +44,8 @@ def test_an_absurd_measurement_gives_an_infinite_nis_without_an_overflow_warning
     import p4
 
     q = p4.Q4_solution()
-    z = np.full((5, 3), 1e200)
+    z = np.full((5, 3), 1e200) * np.arange(1, 6)[:, None]  # no row repeats: the gate decides
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # no noise file here: the default R
         warnings.simplefilter("error", RuntimeWarning)
         result = q.filter(z, np.r_[0.0, 0.0, 5.0, 0.0, 0.0, 0.0], np.eye(6) * 0.01, True)
     assert np.isinf(result.nis).all() and not result.accepted.any()

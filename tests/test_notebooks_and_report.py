@@ -122,7 +122,8 @@ root = pathlib.Path(sys.argv[1]).resolve()
 sys.path.insert(0, str(root))
 """ + ARCHIVE_ONLY + """from p4 import Q4_solution
 out = {}
-for name, flag, key in (("B", False, "B_filtered_rmse"), ("D", False, "D_no_rejection_filtered_rmse"),
+for name, flag, key in (("B", False, "B_filtered_rmse"),
+                        ("D", False, "D_no_rejection_filtered_rmse"),
                         ("D", True, "D_with_rejection_filtered_rmse")):
     state_positions = np.load(root / "data" / f"Q4{name}_data" / f"Q4{name}_positions_gt.npy")
     observations = np.load(root / "data" / f"Q4{name}_predictions.npy")

@@ -60,8 +60,8 @@ def test_constant_disparity_shifts_by_whole_pixels_with_zeros_entering(k):
 def test_constant_disparity_on_an_odd_width():
     width, k = 13, 4
     img = _random((1, 2, 3, width), seed=2, dtype=torch.float64)
-    left = generate_image_left(img, torch.full((1, 1, 3, width), k / (width - 1), dtype=torch.float64))
-    right = generate_image_right(img, torch.full((1, 1, 3, width), k / (width - 1), dtype=torch.float64))
+    disp = torch.full((1, 1, 3, width), k / (width - 1), dtype=torch.float64)
+    left, right = generate_image_left(img, disp), generate_image_right(img, disp)
     torch.testing.assert_close(left[..., k:], img[..., :-k], rtol=0, atol=1e-12)
     torch.testing.assert_close(left[..., :k], torch.zeros_like(left[..., :k]), rtol=0, atol=1e-12)
     torch.testing.assert_close(right[..., :-k], img[..., k:], rtol=0, atol=1e-12)
@@ -253,7 +253,8 @@ def test_one_disparity_per_channel_matches_grid_sample_channel_by_channel():
     out = bilinear_sampler(img, disp)
     y = (2 * torch.arange(height, dtype=torch.float64) / (height - 1) - 1).view(1, -1, 1)
     for c in range(3):
-        x = 2 * (torch.arange(width, dtype=torch.float64) + disp[:, c] * (width - 1)) / (width - 1) - 1
+        columns = torch.arange(width, dtype=torch.float64)
+        x = 2 * (columns + disp[:, c] * (width - 1)) / (width - 1) - 1
         grid = torch.stack([x, y.expand_as(x)], dim=-1)
         expected = F.grid_sample(img[:, c:c + 1], grid, mode="bilinear", padding_mode="zeros",
                                  align_corners=True)

@@ -31,9 +31,9 @@ from ball.detector import (
     view_status,
 )
 from ball.noise import read_noise_file
-from common.observation_noise import residual_covariance
 from ball.render import downsample, render_ball
 from common.camera import CX, CY, FOCAL
+from common.observation_noise import residual_covariance
 from pset4.errors import BadInputError, MissingInputError
 
 #: The course's label convention: u = 320 + 500 x / z, v = 240 - 500 y / z (y up).

@@ -13,9 +13,9 @@ import p4
 from ball import dataset as ball_dataset
 from ball.evaluation import occlusion_bound
 from common import observation_noise, process
+from common.consistency import consistency_summary, normalized_squared
 from common.kalman import run_filter
 from common.observation_noise import GATE_MARGIN, GATE_PROBABILITY, repeated_rows
-from common.consistency import consistency_summary, normalized_squared
 from stages import p4_ball as p4_stage
 
 R_TEST = np.diag([0.03**2, 0.02**2, 0.08**2])
@@ -222,15 +222,28 @@ def test_kf_refuses_a_batch_before_filtering(monkeypatch):
     assert not calls
 
 
-def test_repeated_rows_are_those_that_occur_twice_exactly():
-    z = np.arange(18.0).reshape(6, 3)
-    z[[1, 4]] = [0.5, 0.0, 6.0]
+def test_repeated_rows_are_those_that_occur_three_times_or_more_exactly():
+    z = np.arange(21.0).reshape(7, 3)
+    z[[1, 4, 6]] = [0.5, 0.0, 6.0]  # a detector's answer without a ball, three times
     z[2] = np.nan  # missing rows are never repeated detections
     z[5] = np.nan
     z[3] = z[0] + [0.0, 0.0, 1e-12]  # near is not equal
-    assert repeated_rows(z).tolist() == [False, True, False, False, True, False]
+    assert repeated_rows(z).tolist() == [False, True, False, False, True, False, True]
     assert not repeated_rows(np.full((3, 3), np.nan)).any()
-    assert not repeated_rows(np.zeros((1, 3))).any()
+    assert not repeated_rows(np.zeros((2, 3))).any()
+
+
+def test_a_ball_at_rest_from_t0_to_t1_keeps_its_two_equal_detections():
+    """The process moves the position only through the velocity: frames 0 and 1 show one
+    image (the course's Q4B predictions repeat there), a real detection, kept."""
+    rng = np.random.default_rng(12)
+    states, z = process.simulate(FixedR(), rng, 50, process.INITIAL_MEAN)
+    assert np.array_equal(states[0, :3], states[1, :3])
+    detections = z.copy()
+    detections[1] = detections[0]  # one image, one detection
+    assert not repeated_rows(detections).any()
+    result = FixedR().filter(detections, *p4.starter_prior(states[0, :3]), True)
+    assert result.accepted[:2].all()
 
 
 def test_repeated_detections_and_the_gate_find_the_blank_frames(known_noise):
@@ -274,14 +287,24 @@ def test_repeated_detections_and_the_gate_find_the_blank_frames(known_noise):
 # ----------------------------------------------------------------------------- checkpoints
 
 
-def _fake_checkpoint(path, config):
+def _fake_checkpoint(path, config, data_key=None):
     from ball.detector import BallNet, save_detector
 
     camera = {"fx": 500.0, "cx": 320.0, "fy": -500.0, "cy": 240.0, "k": 100.0}
     locator = {"radius": 0.2, "lower": [-3.0, -3.0, 4.0], "upper": [3.0, 3.0, 9.0],
                "white_guess": [0.0, 0.0, 6.5]}
     save_detector(path, BallNet(config.width, camera=camera, locator=locator), config,
-                  {"epoch": []})
+                  {"epoch": []}, extra=None if data_key is None else {"data_sha256": data_key})
+
+
+def _tiny_sets(seed=13):
+    """A training and a test set of a few random images (for the checkpoint's data key)."""
+    from ball.detector import BallImageDataset
+
+    rng = np.random.default_rng(seed)
+    images = rng.integers(0, 256, (6, 8, 10, 3), dtype=np.uint8)
+    positions = rng.uniform(-1, 1, (6, 3)) + [0, 0, 6]
+    return BallImageDataset(images, positions), BallImageDataset(images[:2], positions[:2])
 
 
 @pytest.mark.parametrize("present", ["none", "fast", "full", "both"])
@@ -289,10 +312,12 @@ def _fake_checkpoint(path, config):
 def test_one_function_decides_where_each_checkpoint_lives(tmp_path, monkeypatch, present, fast):
     monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
     full_path, fast_path = tmp_path / "Q4_detector.pt", tmp_path / "Q4_detector_fast.pt"
+    train_set, test_set = _tiny_sets()
+    key = p4_stage.training_data_key(train_set, test_set)
     if present in ("fast", "both"):
-        _fake_checkpoint(fast_path, p4_stage.config_for(True))
+        _fake_checkpoint(fast_path, p4_stage.config_for(True), key)
     if present in ("full", "both"):
-        _fake_checkpoint(full_path, p4_stage.config_for(False))
+        _fake_checkpoint(full_path, p4_stage.config_for(False), key)
     before = {p: p.read_bytes() for p in (full_path, fast_path) if p.exists()}
     trained = []
 
@@ -300,9 +325,9 @@ def test_one_function_decides_where_each_checkpoint_lives(tmp_path, monkeypatch,
         trained.append(config)
         return None, {"epoch": []}
 
-    def fake_save(path, model, config, history):
+    def fake_save(path, model, config, history, extra=None):
         trained[-1] = (config, path)
-        _fake_checkpoint(path, config)
+        _fake_checkpoint(path, config, extra["data_sha256"])
 
     monkeypatch.setattr(p4_stage, "fit_detector", fake_fit)
     monkeypatch.setattr(p4_stage, "save_detector", fake_save)
@@ -312,7 +337,7 @@ def test_one_function_decides_where_each_checkpoint_lives(tmp_path, monkeypatch,
     other = full_path if fast else fast_path
     assert (own in listed) == (not own.exists()) and other not in listed
     for _ in range(2):  # a second run reuses what the first trained: never trains twice
-        model, info, reused, _ = p4_stage.train_or_reuse(fast, False, None, None)
+        model, info, reused, _ = p4_stage.train_or_reuse(fast, False, train_set, test_set)
         assert model is not None or trained
     own_existed = present == "both" or present == ("fast" if fast else "full")
     assert trained == ([] if own_existed else [(p4_stage.config_for(fast), own)])
@@ -476,8 +501,32 @@ def test_a_corrupt_checkpoint_is_retrained_with_a_word(tmp_path, monkeypatch, ca
     monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
     path = p4_stage.checkpoint_path(True)
     path.write_bytes(b"not a checkpoint")
-    assert p4_stage.reusable_detector(path, p4_stage.config_for(True)) is None
+    assert p4_stage.reusable_detector(path, p4_stage.config_for(True), "0" * 64) is None
     assert "is not a usable detector checkpoint" in capsys.readouterr().out
+
+
+def test_a_checkpoint_is_reused_only_for_the_data_it_was_trained_on(tmp_path, monkeypatch,
+                                                                  capsys):
+    """The reuse test keys on the data as well as the configuration: a consistent new data
+    set (every image mirrored, its x negated) is trained anew, with a word."""
+    from ball.detector import BallImageDataset
+
+    monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path)
+    train, test = _tiny_sets()
+    key = p4_stage.training_data_key(train, test)
+    images = train.images.permute(0, 2, 3, 1).numpy()
+    mirrored = BallImageDataset(images[:, :, ::-1].copy(),
+                                train.positions.numpy().astype(float) * [-1, 1, 1])
+    assert p4_stage.training_data_key(mirrored, test) != key
+    config, path = p4_stage.config_for(True), p4_stage.checkpoint_path(True)
+    _fake_checkpoint(path, config)  # a checkpoint without a data key: trained anew
+    assert p4_stage.reusable_detector(path, config, key) is None
+    _fake_checkpoint(path, config, key)
+    assert p4_stage.reusable_detector(path, config, key) is not None
+    capsys.readouterr()
+    assert p4_stage.reusable_detector(path, config,
+                                      p4_stage.training_data_key(mirrored, test)) is None
+    assert "trained on other images" in capsys.readouterr().out
 
 
 def test_normalized_errors_are_r_transpose_r_inverse_r_row_by_row():
