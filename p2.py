@@ -13,8 +13,13 @@ import numpy as np
 
 from common import process
 from common.camera import project, project_jacobian
-from common.checks import position_function, position_jacobian
-from common.kalman import run_filter
+from common.checks import (
+    as_real_array,
+    implausible_measurements,
+    position_function,
+    position_jacobian,
+)
+from common.kalman import check_estimates_in_front, run_filter
 
 #: Mono pixel noise: R = diag(5, 5) px².
 PIXEL_VARIANCE = 5.0
@@ -81,10 +86,19 @@ class Q2_solution:
         Returns ``(state_means (N, 6), state_covs (N, 6, 6), predicted_obs_means (N, m),
         predicted_obs_covs (N, m, m))`` with the batch dimension in front when given; the
         initial state is not included. A row of NaN is a missing measurement (predict only).
+        Pixels no camera could measure (``common.checks.implausible_measurements``) are
+        refused with a ``ValueError``, and an estimate pushed behind the camera with a
+        ``common.kalman.FilterDivergenceError``.
         """
         cov0 = process.DEFAULT_INITIAL_COV if sigma_0 is None else sigma_0
-        result = run_filter(self, observations, process.INITIAL_MEAN, cov0,
+        z = as_real_array("observations", observations)
+        if z.ndim in (2, 3) and z.shape[-1] in (2, 3):  # other shapes: run_filter's message
+            problem = implausible_measurements(z.reshape(-1, z.shape[-1]))
+            if problem is not None:
+                raise ValueError(f"observations: {problem}")
+        result = run_filter(self, z, process.INITIAL_MEAN, cov0,
                             prior_names=("mean0", "sigma_0"))
+        check_estimates_in_front(result.means)
         return result.means, result.covs, result.predicted_obs_means, result.predicted_obs_covs
 
 
@@ -100,7 +114,7 @@ if __name__ == "__main__":  # the starter's main: 2c's simulation, 2e's filter o
         figure_mono_predicted_measurements,
         plot_simulation,
     )
-    from common.main_files import check_rows, read_main_inputs, write_main_figures
+    from common.main_files import check_fly_data, read_main_inputs, write_main_figures
 
     np.random.seed(DATA_SEED)  # noqa: NPY002 (the starter seeds the global generator)
     sim_states, sim_observations = Q2_solution().simulation()
@@ -108,7 +122,7 @@ if __name__ == "__main__":  # the starter's main: 2c's simulation, 2e's filter o
     try:
         measurements, states = read_main_inputs(
             __file__, {"Q2E_measurement.npy": (None, 2), "Q2E_state.npy": (None, 6)})
-        check_rows("Q2E_state.npy", states, measurements)
+        check_fly_data(__file__, "Q2E", states, measurements)
         means, covs, obs_means, obs_covs = Q2_solution().EKF(measurements)
         figures["2e_predicted_measurements"] = figure_mono_predicted_measurements(
             measurements, obs_means, obs_covs)

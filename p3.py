@@ -85,7 +85,7 @@ if __name__ == "__main__":  # the starter's main: 3d's stereo filter on data/Q3D
 
     from common import plotting
     from common.fly_figures import figure_estimated_positions, figure_predicted_measurements
-    from common.main_files import check_rows, read_main_inputs, write_main_figures
+    from common.main_files import check_fly_data, read_main_inputs, write_main_figures
 
     def simulation_figure(states, observations):
         """The simulated trajectory in 3D and its measurements in the left and right images."""
@@ -107,7 +107,7 @@ if __name__ == "__main__":  # the starter's main: 3d's stereo filter on data/Q3D
     try:
         measurements, states = read_main_inputs(
             __file__, {MEASUREMENT_FILE: (None, 3), STATE_FILE: (None, 6)})
-        check_rows(STATE_FILE, states, measurements)
+        check_fly_data(__file__, "Q3D", states, measurements)
         means, covs, obs_means, obs_covs = Q3_solution().EKF(measurements)
         figures["3d_predicted_measurements"] = figure_predicted_measurements(
             measurements, obs_means, obs_covs)

@@ -45,7 +45,7 @@ def starter_prior(first_position) -> tuple[np.ndarray, np.ndarray]:
     """The course main's prior: mu_0 = (the first ground-truth position (3,) m, zero
     velocity) and sigma_0 = blockdiag(0.01 I3, 0 I3)."""
     position = check_shape("first_position", first_position, (3,))
-    return np.concatenate([position, np.zeros(3)]), process.INITIAL_COV.copy()
+    return np.concatenate([position, np.zeros(3)]), process.STARTER_INITIAL_COV.copy()
 
 
 class Q4_solution:

@@ -37,7 +37,6 @@ import torch.nn.functional as F
 from p1.problems import bilinear_sampler
 from pset4.device import choose_device
 
-
 #: The goal: the sampler's forward + backward at most this many times a bare grid_sample's.
 GOAL = 1.05
 

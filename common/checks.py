@@ -162,3 +162,40 @@ def position_jacobian(x, jacobian) -> np.ndarray:
     H = np.zeros(J.shape[:-1] + (6,))
     H[..., :3] = J
     return H
+
+
+#: A pixel measurement this many noise standard deviations outside the image, or a disparity
+#: this many below 0, cannot come from the cameras of problems 2 and 3: it is refused.
+IMPLAUSIBLE_SIGMAS = 5.0
+
+
+def implausible_measurements(measurements, pixel_variance: float = 5.0,
+                             size: tuple[int, int] = (640, 480)) -> str | None:
+    """Why the pixel measurements (N, 2) = (u, v) or (N, 3) = (u_L, v_L, d_L) cannot come
+    from the cameras (one line), or None when they can.
+
+    A camera measures inside its image (u in [0, W - 1], v in [0, H - 1], ``size`` = (W, H)),
+    so a measurement more than ``IMPLAUSIBLE_SIGMAS`` noise standard deviations outside it is
+    refused; so is a disparity more than that many standard deviations (the disparity's
+    variance is twice a pixel's) below 0, which no point in front of the cameras gives.
+    Rows that are not finite are left to the filter's own check (a whole row of NaN is a
+    missing measurement).
+    """
+    z = np.asarray(measurements, dtype=float)
+    present = np.isfinite(z).all(axis=1)
+    margin = IMPLAUSIBLE_SIGMAS * np.sqrt(pixel_variance)
+    (width, height) = size
+    bad = present & ((z[:, 0] < -margin) | (z[:, 0] > width - 1 + margin)
+                     | (z[:, 1] < -margin) | (z[:, 1] > height - 1 + margin))
+    what = f"lie more than {IMPLAUSIBLE_SIGMAS:g} sigma ({margin:.1f} px) outside the " \
+           f"{width} x {height} image"
+    if z.shape[1] == 3:
+        disparity_margin = IMPLAUSIBLE_SIGMAS * np.sqrt(2 * pixel_variance)
+        bad |= present & (z[:, 2] < -disparity_margin)
+        what += (f" or have a disparity below -{disparity_margin:.1f} px (a point behind the "
+                 "cameras)")
+    if not bad.any():
+        return None
+    first = int(np.flatnonzero(bad)[0])
+    return (f"expected measurements a camera can make; {int(bad.sum())} of {len(z)} rows {what}, "
+            f"the first row {first}: {np.round(z[first], 1).tolist()}")

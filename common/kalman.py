@@ -249,6 +249,23 @@ def check_model_outputs(model, states: np.ndarray, z_hat, H, m: int):
     return np.asarray(z_hat, dtype=float), np.asarray(H, dtype=float)
 
 
+def check_estimates_in_front(means: np.ndarray) -> None:
+    """Raise :class:`FilterDivergenceError` if a posterior mean ([B,] N, 6) lies behind the
+    camera (z <= 0): measurements pulled the depth through z = 0, and every later estimate
+    is meaningless (the next prediction may even come back in front). Names the first step
+    t and trajectory."""
+    behind = ~(means[..., 2] > 0)
+    if not behind.any():
+        return
+    index = tuple(int(i) for i in np.argwhere(behind)[0])
+    t, b = index[-1] + 1, (index[0] if means.ndim == 3 else 0)
+    where = f"trajectory {b} of {means.shape[0]}" if means.ndim == 3 else "the one trajectory"
+    raise FilterDivergenceError(
+        f"filter diverged at step t = {t} of 1..{means.shape[-2]} ({where}): the estimate's "
+        f"depth is z = {means[index][2]:.4g} m, behind the camera; the measurements pulled it "
+        "through z = 0 (outliers? nis_gate rejects them)", step=t, trajectory=b)
+
+
 def _check_finite_innovation(mean, z_hat, S, residual, batched: bool) -> None:
     """Raise :class:`FilterDivergenceError` if h(x̂⁻), the residual or S is not finite."""
     if np.isfinite(S).all() and np.isfinite(residual).all():

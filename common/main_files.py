@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.checks import check_shape
+from common.checks import check_shape, implausible_measurements
 
 
 def work_root(script) -> Path:
@@ -86,11 +86,31 @@ def numpy_reason(error: Exception, path) -> str:
             else "it has no .npy header: not a file written by numpy.save")
 
 
-def check_rows(name: str, states: np.ndarray, measurements: np.ndarray) -> None:
-    """``ValueError`` unless ``states`` has a row for each of the N measurements (t = 1..N)."""
+def check_fly_data(script, prefix: str, states: np.ndarray, measurements: np.ndarray) -> None:
+    """``ValueError`` naming the file unless ``<prefix>_state.npy``'s states (N, 6) are finite
+    and one per measurement, and ``<prefix>_measurement.npy``'s measurements (N, m) are
+    finite (a whole row of NaN is a missing one) and such as a camera can make
+    (``common.checks.implausible_measurements``)."""
+    folder = data_folder(script)
+    state_file, measurement_file = (folder / f"{prefix}_{kind}.npy"
+                                    for kind in ("state", "measurement"))
     if len(states) != len(measurements):
-        raise ValueError(f"{name}: expected {len(measurements)} rows (one per measurement), "
-                         f"got {len(states)}")
+        raise ValueError(f"{state_file}: expected one state per measurement (rows t = 1..N), "
+                         f"got {len(states)} rows here and {len(measurements)} in "
+                         f"{measurement_file.name}")
+    for path, array, nan_rows in ((state_file, states, False),
+                                  (measurement_file, measurements, True)):
+        bad = ~np.isfinite(array)
+        if nan_rows:
+            bad &= ~np.isnan(array).all(axis=1, keepdims=True)
+        if bad.any():
+            row = int(np.argwhere(bad)[0][0])
+            raise ValueError(f"{path}: expected finite values"
+                             f"{' (or a whole row of NaN: missing)' if nan_rows else ''}, got "
+                             f"{np.round(array[row], 4).tolist()} in row {row}")
+    problem = implausible_measurements(measurements)
+    if problem is not None:
+        raise ValueError(f"{measurement_file}: {problem}")
 
 
 def write_main_figures(script, figures: dict) -> list[Path]:

@@ -32,6 +32,10 @@ def load_array(path: Path, expected: tuple, *, command: str, allow_nan_rows: boo
     path = Path(path)
     if not path.exists():
         raise MissingInputError(f"{what} is missing", path=path, command=command)
+    if not path.is_file():  # a pipe would block np.load forever, a folder fail obscurely
+        raise BadInputError(f"expected a regular .npy file, got a "
+                            f"{'folder' if path.is_dir() else 'pipe, socket or device'}",
+                            path=path, command=command)
     try:
         array = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as error:

@@ -16,6 +16,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from common import process
+from common.checks import implausible_measurements
 from common.consistency import consistency_summary, normalized_squared
 from common.filter_comparison import compare, plot_comparison
 from common.kalman import FilterDivergenceError, run_filter
@@ -98,12 +99,20 @@ class FlyDataSet:
         state_path, measurement_path = self.paths(directory)
         states = load_array(state_path, (None, 6), command=self.command,
                             what=f"{self.prefix} state file")
-        measurements = load_array(measurement_path, (len(states), self.width),
+        measurements = load_array(measurement_path, (None, self.width),
                                   command=self.command, allow_nan_rows=True,
                                   what=f"{self.prefix} measurement file")
         if len(states) == 0:
             raise BadInputError("expected at least one row (t = 1..N), got 0", path=state_path,
                                 command=self.command)
+        if len(states) != len(measurements):
+            raise BadInputError(f"expected one state per measurement (rows t = 1..N), got "
+                                f"{len(states)} rows here and {len(measurements)} in "
+                                f"{measurement_path.name}", path=state_path,
+                                command=self.command)
+        problem = implausible_measurements(measurements)
+        if problem is not None:
+            raise BadInputError(problem, path=measurement_path, command=self.command)
         return states, measurements
 
     def must_filter(self, directory=None):

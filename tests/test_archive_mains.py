@@ -221,3 +221,27 @@ def test_a_students_mistake_in_a_graded_function_is_named_in_one_line(archive, t
     assert result.returncode == 2
     [line] = result.stderr.strip().splitlines()
     assert function in line and "expected" in line, line
+
+
+@pytest.mark.parametrize("script, file, change, message", [
+    ("p2.py", "Q2E_measurement.npy", lambda a: a + [3000.0, 0.0],
+     "lie more than 5 sigma (11.2 px) outside the 640 x 480 image"),
+    ("p3.py", "Q3D_measurement.npy",  # five disparities with their sign flipped (and x 1.5)
+     lambda a: a * np.where(np.arange(len(a))[:, None] % 20 == 3, [1.0, 1.0, -1.5], 1.0),
+     "5 of 99 rows lie more than 5 sigma (11.2 px) outside the 640 x 480 image or have a "
+     "disparity below -15.8 px (a point behind the cameras), the first row 3:"),
+    ("p2.py", "Q2E_state.npy", lambda a: np.where(np.arange(len(a))[:, None] == 7, np.nan, a),
+     "expected finite values, got [nan"),
+    ("p2.py", "Q2E_state.npy", lambda a: a[:98], "got 98 rows here and 99 in Q2E_measurement.npy"),
+])
+def test_a_main_refuses_data_no_camera_could_make_in_one_line(archive, tmp_path, script, file,
+                                                              change, message):
+    code = tmp_path / "code"
+    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
+    write_data(code)
+    np.save(code / "data" / file, change(np.load(code / "data" / file)))
+    result = run_main(code, script)
+    assert result.returncode == 2
+    [line] = result.stderr.strip().splitlines()
+    assert message in line, line
+    assert not (code / "outputs").exists()  # nothing written

@@ -376,7 +376,8 @@ def filterpy_reference_with_gaps(model, observations, cov0, missing):
 @pytest.mark.parametrize("model", [Q2, Q3])
 def test_masked_rows_of_a_masked_array_are_missing_measurements(model):
     _, observations = model(np.random.default_rng(4)).simulation(25)
-    z = observations[1:].copy()
+    clean = observations[1:]
+    z = clean.copy()
     missing = np.zeros(len(z), bool)
     missing[[3, 10, 11, 20]] = True
     z[missing] = z[missing] + 400.0  # wild values under the mask: never to be used
@@ -385,8 +386,9 @@ def test_masked_rows_of_a_masked_array_are_missing_measurements(model):
     np.testing.assert_allclose(means, filterpy_reference_with_gaps(model, z, STARTER_P0, missing),
                                rtol=1e-9, atol=1e-9)
     # A masked array with nothing masked is its data.
-    np.testing.assert_allclose(model().EKF(np.ma.masked_array(z))[0],
-                               filterpy_reference(model, z, STARTER_P0)[0], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(model().EKF(np.ma.masked_array(clean))[0],
+                               filterpy_reference(model, clean, STARTER_P0)[0], rtol=1e-9,
+                               atol=1e-9)
 
 
 def test_masked_rows_are_missing_detections_of_the_q4_kf(monkeypatch):

@@ -309,7 +309,8 @@ def test_validate_inputs_checks_the_files_and_writes_nothing(tmp_path, monkeypat
     for states, measurements, message in (
             (np.zeros((99, 3)), np.zeros((99, 2)), r"expected shape \(N, 6\), got \(99, 3\)"),
             (np.zeros((99, 6)), np.full((99, 2), "x"), r"expected a real-valued"),
-            (np.zeros((99, 6)), np.zeros((98, 2)), r"expected shape \(99, 2\), got \(98, 2\)"),
+            (np.zeros((99, 6)), np.zeros((98, 2)), r"Q2E_state.npy: expected one state per "
+                                                   r"measurement .* got 99 rows here and 98"),
             (np.full((99, 6), np.nan), np.zeros((99, 2)), r"expected finite values")):
         np.save(state_path, states)
         np.save(measurement_path, measurements)
@@ -391,3 +392,35 @@ def test_pset4_data_refuses_a_kept_file_it_would_not_read_before_writing(tmp_pat
     assert not states_path.exists()  # nothing written before the refusal
     p2_stage.generate_data(force=True)  # what the message names works
     assert np.load(measurements_path).shape == (99, 2)
+
+
+def test_the_stage_refuses_implausible_measurements_and_names_the_file(tmp_path):
+    from pset4.errors import BadInputError
+
+    states, observations = p2.Q2_solution(402).simulation()
+    state_path, measurement_path = p2_stage.DATA.paths(tmp_path)
+    np.save(state_path, states[1:])
+    bad = observations[1:].copy()
+    bad[[4, 9]] = [1e12, 10.0]
+    np.save(measurement_path, bad)
+    with pytest.raises(BadInputError, match=r"2 of 99 rows lie more than 5 sigma") as caught:
+        p2_stage.DATA.load(tmp_path)
+    assert caught.value.path == measurement_path
+    assert caught.value.command == "pset4 data --force --only p2"
+    np.save(measurement_path, observations[1:])
+    np.save(state_path, states[1:-1])
+    with pytest.raises(BadInputError, match="got 98 rows here and 99 in") as caught:
+        p2_stage.DATA.load(tmp_path)
+    assert caught.value.path == state_path  # the short file is named, not the intact one
+
+
+def test_a_pipe_in_place_of_a_data_file_is_refused_without_blocking(tmp_path):
+    import os
+
+    from pset4.errors import BadInputError
+    from pset4.reads import load_array
+
+    pipe = tmp_path / "Q2E_state.npy"
+    os.mkfifo(pipe)
+    with pytest.raises(BadInputError, match="expected a regular .npy file, got a pipe"):
+        load_array(pipe, (None, 6), command="pset4 data --force --only p2")

@@ -277,7 +277,7 @@ def test_validate_inputs_checks_the_files_and_writes_nothing(tmp_path):
         p3_stage.validate_inputs(directory=tmp_path)
     np.save(tmp_path / "Q3D_state.npy", np.zeros((99, 6)))
     np.save(tmp_path / "Q3D_measurement.npy", np.zeros((99, 2)))
-    with pytest.raises(BadInputError, match=r"Q3D_measurement.npy: expected shape \(99, 3\), "
+    with pytest.raises(BadInputError, match=r"Q3D_measurement.npy: expected shape \(N, 3\), "
                                             r"got \(99, 2\) "
                                             r"\(run `pset4 data --force --only p3`\)"):
         p3_stage.validate_inputs(directory=tmp_path)

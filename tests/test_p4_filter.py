@@ -538,3 +538,14 @@ def test_normalized_errors_are_r_transpose_r_inverse_r_row_by_row():
     R = A @ A.T + 0.1 * np.eye(3)
     expected = [r @ np.linalg.inv(R) @ r for r in predictions - truth]
     assert np.allclose(normalized_errors(predictions, truth, R), expected, rtol=1e-10)
+
+
+def test_the_starter_prior_is_the_course_mains():
+    """The course's p4 main: state_0 = (the first ground-truth position, zero velocity),
+    sigma_0 = np.eye(6) * 0.01 with the velocity block set to 0."""
+    first = np.array([0.3, -0.2, 6.1])
+    mu_0, sigma_0 = p4.starter_prior(first)
+    course_sigma = np.eye(6) * 0.01
+    course_sigma[3:, 3:] = 0.0
+    np.testing.assert_array_equal(mu_0, np.concatenate([first, np.zeros(3)]))
+    np.testing.assert_array_equal(sigma_0, course_sigma)
