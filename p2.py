@@ -14,6 +14,7 @@ import numpy as np
 from common import process
 from common.camera import project, project_jacobian
 from common.checks import (
+    API_MARGIN,
     as_real_array,
     implausible_measurements,
     position_function,
@@ -86,14 +87,15 @@ class Q2_solution:
         Returns ``(state_means (N, 6), state_covs (N, 6, 6), predicted_obs_means (N, m),
         predicted_obs_covs (N, m, m))`` with the batch dimension in front when given; the
         initial state is not included. A row of NaN is a missing measurement (predict only).
-        Pixels no camera could measure (``common.checks.implausible_measurements``) are
+        Pixels no camera could measure (``common.checks.implausible_measurements`` with
+        ``API_MARGIN``: 100 image widths outside, or a disparity 5 sigma below 0) are
         refused with a ``ValueError``, and an estimate pushed behind the camera with a
         ``common.kalman.FilterDivergenceError``.
         """
         cov0 = process.DEFAULT_INITIAL_COV if sigma_0 is None else sigma_0
         z = as_real_array("observations", observations)
         if z.ndim in (2, 3) and z.shape[-1] in (2, 3):  # other shapes: run_filter's message
-            problem = implausible_measurements(z.reshape(-1, z.shape[-1]))
+            problem = implausible_measurements(z.reshape(-1, z.shape[-1]), margin=API_MARGIN)
             if problem is not None:
                 raise ValueError(f"observations: {problem}")
         result = run_filter(self, z, process.INITIAL_MEAN, cov0,
@@ -114,8 +116,14 @@ if __name__ == "__main__":  # the starter's main: 2c's simulation, 2e's filter o
         figure_mono_predicted_measurements,
         plot_simulation,
     )
-    from common.main_files import check_fly_data, read_main_inputs, write_main_figures
+    from common.main_files import (
+        check_fly_data,
+        read_main_inputs,
+        safe_console,
+        write_main_figures,
+    )
 
+    safe_console()
     np.random.seed(DATA_SEED)  # noqa: NPY002 (the starter seeds the global generator)
     sim_states, sim_observations = Q2_solution().simulation()
     figures = {"2c_simulation": plot_simulation(sim_states, sim_observations)}

@@ -55,7 +55,7 @@ from ball.render import DETECTOR_SIZE, downsample
 from common.camera import HEIGHT, WIDTH, PinholeCamera, fit_pinhole, robust_line
 from common.checks import check_shape
 from common.progress import progress_bar
-from pset4.atomic import atomic_path
+from pset4.atomic import save_torch
 from pset4.device import choose_device, free_cpu_threads
 from pset4.errors import BadInputError, MissingInputError
 from pset4.reads import load_array
@@ -775,9 +775,7 @@ def save_detector(path: Path, model: BallNet, config: DetectorConfig, history: d
                "config": asdict(config), "history": history, "camera": dict(model.camera),
                "locator": dict(model.locator),
                "input_size": list(model.input_size), **(extra or {})}
-    with atomic_path(path, force=True) as tmp:
-        torch.save(payload, tmp)
-    return Path(path)
+    return save_torch(payload, path, command="pset4 train")
 
 
 def read_checkpoint(path: Path) -> dict:

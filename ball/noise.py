@@ -36,7 +36,7 @@ def save_noise(R: np.ndarray, path: Path, note: str = "", model: str = "",
     text = json.dumps(payload, indent=2) + "\n"
     noise_file.parse_noise(text, path)  # never write what the reader would refuse
     with atomic_path(path, force=True) as tmp:
-        tmp.write_text(text)
+        tmp.write_text(text, encoding="utf-8")
     return Path(path)
 
 

@@ -167,28 +167,36 @@ def position_jacobian(x, jacobian) -> np.ndarray:
 #: A pixel measurement this many noise standard deviations outside the image, or a disparity
 #: this many below 0, cannot come from the cameras of problems 2 and 3: it is refused.
 IMPLAUSIBLE_SIGMAS = 5.0
+#: The filters' API refuses pixels this far outside the image (100 image widths: a ray at
+#: 89.6 degrees off the axis); closer ones the process model itself can make.
+API_MARGIN = 64_000.0
 
 
 def implausible_measurements(measurements, pixel_variance: float = 5.0,
-                             size: tuple[int, int] = (640, 480)) -> str | None:
+                             size: tuple[int, int] = (640, 480),
+                             margin: float | None = None) -> str | None:
     """Why the pixel measurements (N, 2) = (u, v) or (N, 3) = (u_L, v_L, d_L) cannot come
     from the cameras (one line), or None when they can.
 
     A camera measures inside its image (u in [0, W - 1], v in [0, H - 1], ``size`` = (W, H)),
-    so a measurement more than ``IMPLAUSIBLE_SIGMAS`` noise standard deviations outside it is
-    refused; so is a disparity more than that many standard deviations (the disparity's
-    variance is twice a pixel's) below 0, which no point in front of the cameras gives.
+    so a measurement more than ``margin`` pixels outside it is refused (default
+    ``IMPLAUSIBLE_SIGMAS`` noise standard deviations: a recorded data file; the filters'
+    API takes a wider one, ``API_MARGIN``, since the process model itself lets a simulated
+    fly leave the image); so is a disparity more than ``IMPLAUSIBLE_SIGMAS`` standard
+    deviations (its variance is twice a pixel's) below 0, which no point in front of the
+    cameras gives.
     Rows that are not finite are left to the filter's own check (a whole row of NaN is a
     missing measurement).
     """
     z = np.asarray(measurements, dtype=float)
     present = np.isfinite(z).all(axis=1)
-    margin = IMPLAUSIBLE_SIGMAS * np.sqrt(pixel_variance)
+    sigmas = margin is None
+    margin = IMPLAUSIBLE_SIGMAS * np.sqrt(pixel_variance) if sigmas else float(margin)
     (width, height) = size
     bad = present & ((z[:, 0] < -margin) | (z[:, 0] > width - 1 + margin)
                      | (z[:, 1] < -margin) | (z[:, 1] > height - 1 + margin))
-    what = f"lie more than {IMPLAUSIBLE_SIGMAS:g} sigma ({margin:.1f} px) outside the " \
-           f"{width} x {height} image"
+    what = (f"lie more than {IMPLAUSIBLE_SIGMAS:g} sigma ({margin:.1f} px)" if sigmas
+            else f"lie more than {margin:.0f} px") + f" outside the {width} x {height} image"
     if z.shape[1] == 3:
         disparity_margin = IMPLAUSIBLE_SIGMAS * np.sqrt(2 * pixel_variance)
         bad |= present & (z[:, 2] < -disparity_margin)

@@ -10,12 +10,21 @@ autograder's archive.
 from __future__ import annotations
 
 import os
+import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from common.checks import check_shape, implausible_measurements
+
+
+def safe_console() -> None:
+    """Let the mains print under an ASCII locale (``LC_ALL=C``): characters the console
+    cannot encode (the m² of a message) are written as escapes instead of raising."""
+    for stream in (sys.stdout, sys.stderr):
+        if hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="backslashreplace")
 
 
 def work_root(script) -> Path:

@@ -41,7 +41,7 @@ def shipped_rows() -> list:
     for path, lr_weight in ((SHIPPED_CHECKPOINT, 1.0), (ABLATION_CHECKPOINT, 0.0)):
         summary_file = summary_path(path)
         if summary_file.exists():
-            s = json.loads(summary_file.read_text())
+            s = json.loads(summary_file.read_text(encoding="utf-8"))
             rows.append(_row(s["config"]["seed"], lr_weight, s["train_seconds"],
                              s["evaluation"]))
     return rows
@@ -58,13 +58,13 @@ def run_study(seeds=(1,)) -> list:
             rows.append(_row(seed, lr_weight, info["train_seconds"],
                              evaluation_summary(model, rig)))
     with atomic_path(STUDY_PATH, force=True) as tmp:
-        tmp.write_text(json.dumps(rows, indent=1, sort_keys=True) + "\n")
+        tmp.write_text(json.dumps(rows, indent=1, sort_keys=True) + "\n", encoding="utf-8")
     return rows
 
 
 def load_study() -> list | None:
     """The rows of ``p1/depth_seed_study.json``, or None when the study was not run."""
-    return json.loads(STUDY_PATH.read_text()) if STUDY_PATH.exists() else None
+    return json.loads(STUDY_PATH.read_text(encoding="utf-8")) if STUDY_PATH.exists() else None
 
 
 if __name__ == "__main__":

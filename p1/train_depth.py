@@ -39,7 +39,7 @@ from p1.losses import ALPHA, APPEARANCE_WEIGHT, LR_WEIGHT, SMOOTHNESS_WEIGHT, mo
 from p1.problems import StereoRandomFlip
 from p1.synthetic import TEST_SEED, TRAIN_SEED, StereoRig, make_dataset
 from pset4 import paths
-from pset4.atomic import atomic_path, keep_existing
+from pset4.atomic import atomic_path, keep_existing, save_torch
 from pset4.device import choose_device, free_cpu_threads
 from pset4.errors import BadInputError, MissingInputError
 
@@ -181,9 +181,7 @@ def save_depth_checkpoint(path: Path, model: DepthNet, config: DepthTrainConfig,
     payload = {"state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
                "config": asdict(config) | {"channels": list(config.channels)},
                "rig": asdict(rig), "info": info}
-    with atomic_path(path, force=True) as tmp:
-        torch.save(payload, tmp)
-    return Path(path)
+    return save_torch(payload, path, command=checkpoint_command(path))
 
 
 def checkpoint_command(path: Path) -> str:
@@ -340,7 +338,7 @@ def train_and_save(checkpoint: Path, config: DepthTrainConfig, force: bool,
                "device": info["device"], "parameters": info["parameters"],
                "history": info["history"], "evaluation": summary}
     with atomic_path(summary_path(checkpoint), force=True) as tmp:
-        tmp.write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+        tmp.write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n", encoding="utf-8")
     plain = summary["evaluation"]["plain"]
     print(f"  {label}: {info['train_seconds']:.0f} s of training, held-out abs rel "
           f"{plain['abs_rel']:.3f}, a1 {plain['a1']:.3f}; wrote {checkpoint}", flush=True)

@@ -257,6 +257,23 @@ def save_npy(path: Path, array: np.ndarray, force: bool = False) -> Path:
     return Path(path)
 
 
+def save_torch(payload, path: Path, command: str) -> Path:
+    """``torch.save`` of ``payload`` to ``path`` atomically. torch reports a failed write (a
+    full disk, the file-size limit) as a bare ``RuntimeError``; it becomes an
+    ``UnwritableError`` naming ``path`` and ``command`` (the earlier file is kept)."""
+    import torch  # only the commands that save a network load torch
+
+    try:
+        with atomic_path(path, force=True) as tmp:
+            torch.save(payload, tmp)
+    except RuntimeError as error:
+        reason = " ".join(str(error).split())[:160]
+        raise UnwritableError(f"cannot be written ({reason}); free space or raise the file-size "
+                              "limit, the earlier file is kept", path=path,
+                              command=command) from None
+    return Path(path)
+
+
 def keep_existing(path: Path, force: bool) -> bool:
     """True, after saying so, when ``path`` exists and ``force`` is False: the caller keeps it."""
     if Path(path).exists() and not force:

@@ -375,12 +375,19 @@ def run(args) -> int:
     one line (exit status 2), a bug keeps its traceback. The progress bars draw only on a
     terminal or in a notebook (``common.progress.progress_bar``).
     """
+    for stream in (sys.stdout, sys.stderr):  # an ASCII locale (LC_ALL=C) prints m² as m\xb2
+        if hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="backslashreplace")
     try:
         matplotlib.use("Agg")
 
         check_environment()
         args.fast = args.fast or fast_mode()
         args.function(args)
+    except KeyboardInterrupt:
+        say("interrupted: every file is written whole or not at all, so what was written is "
+            "complete; rerun the command to finish")
+        return 130
     except Exception as error:
         text = user_error_text(error)
         if text is None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import fcntl
 import json
+import math
 import os
 from contextlib import contextmanager
 from pathlib import Path
@@ -38,7 +39,7 @@ def load_metrics(path: Path | None = None) -> dict:
     if not path.exists():
         return {}
     try:
-        metrics = json.loads(path.read_text())
+        metrics = json.loads(path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as error:
         raise BadInputError(f"not valid JSON ({error}); {_metrics_fix(path)}",
                             path=path) from None
@@ -96,12 +97,16 @@ def update_metrics(section: str, values: dict, path: Path | None = None) -> dict
         metrics = load_metrics(path)
         metrics.setdefault(section, {}).update(jsonable(values))
         with atomic_path(path, force=True) as tmp:
-            tmp.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+            # jsonable again: an earlier version's NaN in another section becomes null too
+            tmp.write_text(json.dumps(jsonable(metrics), indent=2, sort_keys=True,
+                                      allow_nan=False) + "\n", encoding="utf-8")
     return metrics
 
 
 def jsonable(value):
-    """``value`` with numpy arrays and scalars (also inside dicts and lists) as Python types."""
+    """``value`` with numpy arrays and scalars (also inside dicts and lists) as Python types,
+    and a NaN or infinite number as None: metrics.json is strict JSON, and null there means
+    "no such number" (a filter without finite NIS, say), which the report names."""
     if isinstance(value, dict):
         return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
@@ -109,5 +114,7 @@ def jsonable(value):
     if isinstance(value, np.ndarray):
         return jsonable(value.tolist())
     if isinstance(value, np.generic):
-        return value.item()
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
     return value

@@ -41,7 +41,7 @@ def sources() -> dict[str, str]:
 
 def figures_in_template(template: Path = TEMPLATE) -> list[str]:
     """The figure names (without .png) that the template shows."""
-    return sorted(set(re.findall(r'fig\("([^"]+)"', template.read_text())))
+    return sorted(set(re.findall(r'fig\("([^"]+)"', template.read_text(encoding="utf-8"))))
 
 
 def check_inputs(template: Path = TEMPLATE) -> None:
@@ -80,6 +80,54 @@ def check_inputs(template: Path = TEMPLATE) -> None:
                             command="pset4 figures [--fast]")
     for name in names:
         check_png(figure_dir / f"{name}.png", command="pset4 figures")
+    absent = missing_numbers(metrics, template)
+    if absent:
+        shown = ", ".join(absent[:4]) + (f" and {len(absent) - 4} more" if len(absent) > 4 else "")
+        sections_to_run = sorted({name.split(".")[0] for name in absent})
+        raise BadInputError(f"the report quotes numbers that are missing or empty (null): "
+                            f"{shown}; rerun the stages that write them",
+                            path=paths.metrics_path(),
+                            command=f"pset4 figures --only {','.join(sections_to_run)}")
+
+
+#: ``#let name = m.at("section")`` and ``#let name = other.path`` in the template.
+_NAME, _PATH = r"([A-Za-z][\w-]*)", r"((?:\.[A-Za-z_]\w*)*)"
+_SECTION_ALIAS = re.compile(rf'#let\s+{_NAME}\s*=\s*m\.at\("(\w+)"\){_PATH}')
+_PATH_ALIAS = re.compile(rf"#let\s+{_NAME}\s*=\s*{_NAME}{_PATH}\s*$", re.MULTILINE)
+
+
+def missing_numbers(metrics: dict, template: Path = TEMPLATE) -> list[str]:
+    """The dotted names (``p4.D_gate_only_precision``) that the template quotes but
+    ``metrics`` lacks or holds as null, so that the report says which number is missing
+    instead of failing inside Typst.
+
+    The template names a section through ``#let p4 = m.at("p4")`` (or a path below one,
+    ``#let d = p2.data_run``); each ``alias.a.b`` it uses is followed through the metrics
+    until a value that is not an object (``.map(...)`` and the like are Typst's methods).
+    """
+    text = Path(template).read_text(encoding="utf-8")
+    roots: dict[str, tuple[str, ...]] = {}
+    for name, section, rest in _SECTION_ALIAS.findall(text):
+        roots[name] = (section, *filter(None, rest.split(".")))
+    for name, base, rest in _PATH_ALIAS.findall(text):
+        if base in roots and name not in roots:
+            roots[name] = roots[base] + tuple(filter(None, rest.split(".")))
+    absent = []
+    if not roots:
+        return absent
+    uses = re.compile(r"(?<![\w.-])(" + "|".join(map(re.escape, roots)) + r")((?:\.[A-Za-z_]\w*)+)")
+    code = re.sub(r"`[^`\n]*`", "", text)  # `p4.py` in raw text names a file, not a number
+    for name, rest in uses.findall(code):
+        path, value = [], metrics
+        for key in roots[name] + tuple(filter(None, rest.split("."))):
+            if not isinstance(value, dict):
+                break  # a method of the value (.map, .at, .len ...)
+            path.append(key)
+            value = value.get(key)
+            if value is None:
+                absent.append(".".join(path))
+                break
+    return sorted(set(absent))
 
 
 def build_report(output: Path | None = None, template: Path = TEMPLATE) -> Path:

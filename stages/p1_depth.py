@@ -282,7 +282,7 @@ def validate_inputs(fast: bool = False) -> None:
             path=ABLATION_CHECKPOINT, command=CHECKPOINT_COMMANDS[ABLATION_CHECKPOINT]))
     if STUDY_PATH.exists():
         try:
-            check_study(json.loads(STUDY_PATH.read_text()), STUDY_PATH)
+            check_study(json.loads(STUDY_PATH.read_text(encoding="utf-8")), STUDY_PATH)
         except (UnicodeDecodeError, json.JSONDecodeError) as error:
             problems.append(BadInputError(f"not a readable JSON file ({error})",
                                           path=STUDY_PATH, command=STUDY_COMMAND))

@@ -218,7 +218,7 @@ def test_finite_but_absurd_measurements_stop_figures_before_anything_is_written(
     np.save(root / "data" / names[1], observations * scale)
     before = old_outputs(root)
     result = pset4(world, FAKE | {stage: STAGE_MODULES[stage]}, "figures")
-    assert_one_line_error(result, names[1], "EKF cannot follow",
+    assert_one_line_error(result, names[1], "expected measurements a camera can make",
                           f"pset4 data --force --only {stage}")
     assert snapshot(root) == before  # no figure, no metrics.json rewritten
     assert calls(world) == []  # the stage before it did not run either
@@ -668,7 +668,8 @@ def test_report_refuses_a_truncated_figure(tmp_path, monkeypatch):
     names = report.figures_in_template()
     for name in names:
         (tmp_path / "figures" / f"{name}.png").write_bytes(png)
-    report.check_inputs()
+    with pytest.raises(BadInputError, match="quotes numbers that are missing"):  # PNGs fine
+        report.check_inputs()
     (tmp_path / "figures" / f"{names[-1]}.png").write_bytes(png[: len(png) // 2])
     with pytest.raises(BadInputError, match=f"{names[-1]}.png.*not a complete PNG"):
         report.check_inputs()
@@ -802,3 +803,83 @@ def test_report_refuses_metrics_of_mixed_configurations(tmp_path, monkeypatch):
     (tmp_path / "metrics.json").write_text(json.dumps(sections))
     with pytest.raises(BadInputError, match="PNG"):  # past the configuration check
         report.check_inputs()
+
+
+def test_ctrl_c_is_one_line_and_exit_status_130(capsys):
+    from argparse import Namespace
+
+    from pset4 import cli
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    assert cli.run(Namespace(function=interrupted, fast=False)) == 130
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 1 and "interrupted" in out[0]
+
+
+def test_an_ascii_locale_prints_a_message_with_m2(tmp_path):
+    """LC_ALL=C gives Python an ASCII stdout: the message still prints (m² as m\\xb2)."""
+    script = ("from argparse import Namespace\n"
+              "from pset4 import cli\n"
+              "from pset4.errors import BadInputError\n"
+              "def fails(args):\n"
+              "    raise BadInputError('expected R in m\\u00b2 (3 variances)', path='/x/n.json')\n"
+              "raise SystemExit(cli.run(Namespace(function=fails, fast=False)))\n")
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("LC_", "LANG", "PYTHONIO"))}
+    env.update(LC_ALL="C", PYTHONUTF8="0", PSET4_ROOT=str(tmp_path))
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, env=env,
+                            timeout=120)
+    assert result.returncode == 2, result.stderr.decode(errors="replace")
+    assert b"expected R in m" in result.stdout and b"Traceback" not in result.stderr
+
+
+def test_metrics_are_strict_json_with_null_for_nan(tmp_path):
+    import json
+
+    from pset4.metrics import load_metrics, update_metrics
+
+    path = tmp_path / "metrics.json"
+    path.write_text('{"old": {"x": NaN}}')  # an earlier version's file
+    update_metrics("p4", {"B_max_nis": float("nan"), "R": np.array([1.0, np.inf]),
+                          "n": np.float64(2.0)}, path)
+    text = path.read_text()
+    json.loads(text, parse_constant=lambda name: pytest.fail(f"{name} in metrics.json"))
+    assert load_metrics(path) == {"old": {"x": None}, "p4": {"B_max_nis": None,
+                                                             "R": [1.0, None], "n": 2.0}}
+
+
+def test_the_report_names_a_missing_or_null_number_instead_of_failing_in_typst(tmp_path):
+
+    from pset4 import report
+
+    template = tmp_path / "t.typ"
+    template.write_text('#let m = json("/metrics.json")\n#let p4 = m.at("p4")\n'
+                        '#let g = p4.gate\n'
+                        'RMSE #p4.B_rmse m, gate #g.nis, R #p4.R.map(calc.sqrt), `p4.py`.\n')
+    metrics = {"p4": {"B_rmse": 0.1, "gate": {"nis": 30.0}, "R": [1.0]}}
+    assert report.missing_numbers(metrics, template) == []
+    metrics["p4"]["B_rmse"] = None
+    del metrics["p4"]["gate"]["nis"]
+    assert report.missing_numbers(metrics, template) == ["p4.B_rmse", "p4.gate.nis"]
+
+
+def test_a_checkpoint_write_torch_refuses_is_one_line_and_keeps_the_earlier_file(tmp_path,
+                                                                              monkeypatch):
+    import torch
+
+    from pset4.atomic import save_torch
+    from pset4.errors import UnwritableError
+
+    path = tmp_path / "Q4_detector.pt"
+    path.write_bytes(b"the earlier checkpoint")
+
+    def refuses(payload, target):
+        Path(target).write_bytes(b"half")
+        raise RuntimeError("[enforce fail at inline_container.cc:603] . unexpected pos 64 vs 0")
+
+    monkeypatch.setattr(torch, "save", refuses)
+    with pytest.raises(UnwritableError, match="cannot be written .* the earlier file is kept"):
+        save_torch({"w": 1}, path, command="pset4 train")
+    assert path.read_bytes() == b"the earlier checkpoint"
+    assert [p.name for p in tmp_path.iterdir()] == ["Q4_detector.pt"]

@@ -160,4 +160,3 @@ def test_the_unpacked_archive_reproduces_problem_4s_numbers(fast_root, tmp_path)
     report = json.loads((fast_root / "outputs" / "metrics.json").read_text())["p4"]
     for key, value in archive.items():
         assert value == pytest.approx(report[key], rel=1e-9, abs=1e-12), key
-    assert report["D_with_rejection_filtered_rmse"] < 0.5 * report["D_no_rejection_filtered_rmse"]

@@ -469,7 +469,9 @@ def test_occlusion_bound_is_filterpy_fed_exact_positions(known_noise):
     blank = np.zeros(120, bool)
     blank[30:44] = blank[80:83] = True
     kf = KalmanFilter(dim_x=6, dim_z=3)
-    kf.x, kf.P = process.INITIAL_MEAN.copy(), process.INITIAL_COV.copy()
+    # The course main's prior: the first true position at rest, 0.01 m² per axis.
+    kf.x = np.concatenate([truth[0], np.zeros(3)])
+    kf.P = np.diag([0.01, 0.01, 0.01, 0.0, 0.0, 0.0])
     kf.F, kf.Q = process.system_matrix(), process.process_noise_covariance()
     kf.H, kf.R = np.eye(3, 6), R_TEST
     estimates = []
