@@ -248,8 +248,11 @@ class _ShiftRows(torch.autograd.Function):
         scale = 2.0 * (width - 1) / padded_width
         centres = _centres(width, padded_width, img.dtype, img.device)
         planes = torch.empty((2, count, height, width), dtype=img.dtype, device=img.device)
-        torch.addcmul(centres, disp, centres.new_tensor((width - 1) / padded_width ** 2),
-                      value=2.0 * padded_width, out=planes[0])
+        if width == 1:  # no extent in 0-1 coordinates: a finite disparity reads the column
+            torch.mul(disp, 0.0, out=planes[0])  # (NaN for a non-finite one: outside)
+        else:
+            torch.addcmul(centres, disp, centres.new_tensor((width - 1) / padded_width ** 2),
+                          value=2.0 * padded_width, out=planes[0])
         planes[0].nan_to_num_(nan=-_OUTSIDE, posinf=_OUTSIDE, neginf=-_OUTSIDE)
         grid = planes.permute(1, 2, 3, 0)  # (N, H, W, 2), strides (H W, W, 1, N H W)
         if fold:  # an input of height 1: row 0 exactly
