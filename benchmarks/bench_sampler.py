@@ -145,7 +145,7 @@ def run(fast: bool = False, device: torch.device | None = None):
             missed = backward and median > GOAL
             numbers[f"goal_met_{key}{suffix}"] = not missed if backward else None
             lines.append(f"{count:7d} {name:20s} {1e3 * np.median(sampler):11.2f} "
-                         f"{1e3 * np.median(baseline):15.2f} {median:6.2f}x "
+                         f"{1e3 * np.median(baseline):15.2f} {median:6.3f}x "
                          f"({p10:.2f} - {p90:.2f})" + (f"  MISSED the goal {GOAL}" if missed
                                                        else ""))
     return "\n".join(lines), numbers
