@@ -158,17 +158,21 @@ def particle_filter_study(states, measurements, ekf_means: dict, particles: int,
     return curves, metrics
 
 
-def figure_mono_vs_stereo_std(times, mono_covs, stereo_covs, mono_mc=None, stereo_mc=None):
-    """Posterior std of x, y, z over time, mono vs stereo on the same trajectory, one scale."""
+def figure_mono_vs_stereo_std(times, mono_covs, stereo_covs, mono_mc=None, stereo_mc=None,
+                              mc_times=None):
+    """Posterior std of x, y, z over time, mono vs stereo on the same trajectory, one scale;
+    ``times`` (N,) s of the data run, ``mc_times`` (T,) s of the Monte Carlo means (default
+    ``times``: the data file may hold another number of rows than the simulated runs)."""
+    mc_times = times if mc_times is None else mc_times
     fig, axes = plt.subplots(1, 3, figsize=(13, 4.2), sharey=True, constrained_layout=True)
     mono_std, stereo_std = posterior_std(mono_covs), posterior_std(stereo_covs)
     for k, ax in enumerate(axes):
         ax.semilogy(times, mono_std[:, k], color="tab:orange", lw=1.5, label="mono EKF")
         ax.semilogy(times, stereo_std[:, k], color="tab:blue", lw=1.5, label="stereo EKF")
         if mono_mc is not None:
-            ax.semilogy(times, mono_mc[:, k], color="tab:orange", lw=1.0, ls=":",
+            ax.semilogy(mc_times, mono_mc[:, k], color="tab:orange", lw=1.0, ls=":",
                         label="mono, mean over Monte Carlo runs")
-            ax.semilogy(times, stereo_mc[:, k], color="tab:blue", lw=1.0, ls=":",
+            ax.semilogy(mc_times, stereo_mc[:, k], color="tab:blue", lw=1.0, ls=":",
                         label="stereo, mean over Monte Carlo runs")
         ax.set_title(f"posterior std of {STATE_NAMES[k]}")
         ax.set_xlabel("time (s)")
@@ -229,13 +233,14 @@ def make_figures(fast: bool = False, data_dir=None, figure_dir=None) -> dict:
 
     print(f"  p3: Monte Carlo, {runs} trajectories, mono and stereo EKF", flush=True)
     mc_states, mc_meas = simulate_runs(runs)
+    mc_times = process.DT * np.arange(1, mc_meas.shape[-2] + 1)  # the runs' own steps
     mc_mono, mc_stereo = run_ekfs(mc_meas)
     save_figure(figure_mono_vs_stereo_std(times, mono.covs, stereo.covs,
                                           posterior_std(mc_mono.covs).mean(axis=0),
-                                          posterior_std(mc_stereo.covs).mean(axis=0)),
+                                          posterior_std(mc_stereo.covs).mean(axis=0), mc_times),
                 "3_mono_vs_stereo_std", figure_dir)
     nees, nis = consistency(mc_states, mc_stereo)
-    save_figure(figure_consistency(nees, nis, times, f"Stereo EKF consistency over "
+    save_figure(figure_consistency(nees, nis, mc_times, f"Stereo EKF consistency over "
                                    f"{nees['runs']} Monte Carlo runs"),
                 "3_consistency", figure_dir)
 
@@ -251,7 +256,7 @@ def make_figures(fast: bool = False, data_dir=None, figure_dir=None) -> dict:
                                                {"mono": mc_mono.means[:pf_runs],
                                                 "stereo": mc_stereo.means[:pf_runs]},
                                                particles, check_runs)
-    save_figure(figure_pf_rmse(times, curves, pf_runs, particles), "3_pf_rmse", figure_dir)
+    save_figure(figure_pf_rmse(mc_times, curves, pf_runs, particles), "3_pf_rmse", figure_dir)
     comparison = compare_filters(Q3_solution(), fast, "3_filters",
                                  "Stereo: mean NEES of each filter over Monte Carlo runs",
                                  figure_dir)

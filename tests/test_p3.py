@@ -285,3 +285,16 @@ def test_validate_inputs_checks_the_files_and_writes_nothing(tmp_path):
     with pytest.raises(BadInputError, match="expected a real-valued"):
         p3_stage.make_figures(fast=True, data_dir=tmp_path, figure_dir=tmp_path / "figures")
     assert not (tmp_path / "figures").exists()
+
+
+@pytest.mark.parametrize("rows", [100, 50])
+def test_figures_take_data_files_of_another_length_than_the_simulated_runs(tmp_path, rows):
+    """Q3D files with t = 0 included (as simulation() returns them) or cut short: the data
+    run's figures use its own time axis, the Monte Carlo figures theirs."""
+    np.random.seed(315)  # noqa: NPY002
+    states, measurements = Q3_solution().simulation(max(rows, 2))
+    np.save(tmp_path / "Q3D_state.npy", states[:rows])
+    np.save(tmp_path / "Q3D_measurement.npy", measurements[:rows])
+    metrics = p3_stage.make_figures(fast=True, data_dir=tmp_path, figure_dir=tmp_path / "f")
+    assert (tmp_path / "f" / "3_mono_vs_stereo_std.png").stat().st_size > 10_000
+    assert metrics
