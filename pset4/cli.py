@@ -35,7 +35,7 @@ from pset4.atomic import check_writable, sweep_stale_temporaries
 from pset4.autograder import build_zip
 from pset4.errors import MissingInputError, UserError, UserErrors, raise_all
 from pset4.metrics import load_metrics, update_metrics
-from pset4.paths import check_environment, fast_mode
+from pset4.paths import CODE_ROOT, check_environment, fast_mode
 from pset4.report import build_report
 
 #: Benchmark modules run by ``pset4 bench``.
@@ -260,12 +260,34 @@ def commands() -> dict:
     }
 
 
-def add_run_options(parser: argparse.ArgumentParser) -> None:
-    """``--fast`` and ``--force``, the options of every command."""
-    parser.add_argument("--fast", action="store_true",
-                        help="small configuration (as PSET4_FAST=1), for CI and quick checks")
-    parser.add_argument("--force", action="store_true",
-                        help="regenerate or retrain even where results exist")
+#: What ``--fast`` and ``--force`` mean for each command that takes them (None: it has no
+#: such option; ``zip`` has neither, ``report`` and ``bench`` no ``--force``).
+RUN_OPTIONS = {
+    "data": ("the same data (the data sets are one size)",
+             "regenerate data files that exist (a file you made is replaced: name the stage "
+             "with --only)"),
+    "train": ("train the small configuration into its own checkpoint (as PSET4_FAST=1)",
+              "retrain even where a checkpoint of this configuration and data exists"),
+    "figures": ("the small configuration's filters and detector (as PSET4_FAST=1)", None),
+    "bench": ("small sizes and few repeats, for a quick look", None),
+    "report": ("build from the small configuration's metrics", None),
+    "zip": (None, None),
+}
+#: The options of the stages' own commands and of ``all``.
+DEFAULT_OPTIONS = ("the small configuration (as PSET4_FAST=1), for CI and quick checks",
+                   "regenerate or retrain even where results exist")
+
+
+def add_run_options(parser: argparse.ArgumentParser, name: str) -> None:
+    """``--fast`` and ``--force`` where command ``name`` takes them (``RUN_OPTIONS``), each
+    with what it means there; absent ones default to False."""
+    fast, force = RUN_OPTIONS.get(name, DEFAULT_OPTIONS)
+    if fast is not None:
+        parser.add_argument("--fast", action="store_true", help=fast)
+    if force is not None:
+        parser.add_argument("--force", action="store_true", help=force)
+    parser.set_defaults(**{option: False for option, text in (("fast", fast), ("force", force))
+                           if text is None})
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -273,8 +295,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      description=__doc__.splitlines()[0].replace("``", ""))
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (function, help_text) in commands().items():
-        p = sub.add_parser(name, help=help_text)
-        add_run_options(p)
+        p = sub.add_parser(name, help=help_text,
+                           description=f"pset4 {name}: {help_text}.")
+        add_run_options(p, name)
         if name in ("data", "train", "figures"):
             p.add_argument("--only", type=_stage_list, default=None, metavar="STAGE[,STAGE]",
                            help="only these stages: " + ", ".join(stages.names()))
@@ -367,6 +390,15 @@ def sweep(folders) -> list:
     return removed
 
 
+def other_checkout(folder: Path) -> Path | None:
+    """The checkout of this project that holds ``folder``, when it is not the one this
+    ``pset4`` runs from (a second clone tied to the first one's editable install); else None."""
+    for candidate in (folder, *folder.parents):
+        if (candidate / "pset4" / "cli.py").is_file() and (candidate / "p2.py").is_file():
+            return None if candidate.resolve() == CODE_ROOT.resolve() else candidate
+    return None
+
+
 def run(args) -> int:
     """Run the parsed command ``args.function(args)`` as ``pset4`` does; its exit status.
 
@@ -378,6 +410,11 @@ def run(args) -> int:
     for stream in (sys.stdout, sys.stderr):  # an ASCII locale (LC_ALL=C) prints m² as m\xb2
         if hasattr(stream, "reconfigure"):
             stream.reconfigure(errors="backslashreplace")
+    other = other_checkout(Path.cwd())
+    if other is not None:
+        say(f"note: this pset4 runs the code of {CODE_ROOT} (where it was installed with pip "
+            f"install -e), not of {other} where you are: data/ and outputs/ are {CODE_ROOT}'s "
+            "unless PSET4_ROOT is set; run `pip install -e .` in this clone to use it")
     try:
         matplotlib.use("Agg")
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from argparse import Namespace
 
 import stages
@@ -28,19 +27,33 @@ def show(*names: str) -> None:
         display(Image(filename=str(check_png(path, command="pset4 figures"))))
 
 
-def print_metrics(metrics: dict, digits: int = 4) -> None:
-    """Print a metrics dict as indented JSON, floats rounded to ``digits`` significant digits."""
+def print_metrics(metrics: dict, digits: int = 4, items: int = 6) -> None:
+    """Print a metrics dict one number per line, ``section.name: value``: floats to
+    ``digits`` significant digits, a list inline (its first ``items`` entries and its
+    length when longer), a multi-line text as its lines."""
 
-    def rounded(value):
+    def shown(value) -> str:
         if isinstance(value, float):
-            return float(f"{value:.{digits}g}")
-        if isinstance(value, dict):
-            return {k: rounded(v) for k, v in value.items()}
+            return f"{value:.{digits}g}"
         if isinstance(value, list):
-            return [rounded(v) for v in value]
-        return value
+            head = ", ".join(shown(v) for v in value[:items])
+            return f"[{head}{f', ... ({len(value)} values)' if len(value) > items else ''}]"
+        if isinstance(value, dict):
+            return "{" + ", ".join(f"{k}: {shown(v)}" for k, v in value.items()) + "}"
+        return str(value)
 
-    print(json.dumps(rounded(jsonable(metrics)), indent=2))
+    def lines(value, prefix: str):
+        if isinstance(value, dict) and not (prefix and all(
+                not isinstance(v, (dict, list)) for v in value.values()) and len(value) <= 3):
+            for key, item in value.items():
+                yield from lines(item, f"{prefix}.{key}" if prefix else str(key))
+        elif isinstance(value, str) and "\n" in value:
+            yield f"{prefix}:"
+            yield from (f"    {line}" for line in value.splitlines())
+        else:
+            yield f"{prefix}: {shown(value)}"
+
+    print("\n".join(lines(jsonable(metrics), "")))
 
 
 def run_step(step: str, stage: str, fast: bool, force: bool = False) -> dict:

@@ -883,3 +883,30 @@ def test_a_checkpoint_write_torch_refuses_is_one_line_and_keeps_the_earlier_file
         save_torch({"w": 1}, path, command="pset4 train")
     assert path.read_bytes() == b"the earlier checkpoint"
     assert [p.name for p in tmp_path.iterdir()] == ["Q4_detector.pt"]
+
+
+def test_a_second_clone_is_told_it_runs_the_first_ones_code(tmp_path):
+    from pset4 import cli
+
+    clone = tmp_path / "clone2"
+    (clone / "pset4").mkdir(parents=True)
+    (clone / "pset4" / "cli.py").write_text("")
+    (clone / "p2.py").write_text("")
+    (clone / "notebooks").mkdir()
+    assert cli.other_checkout(clone / "notebooks") == clone
+    assert cli.other_checkout(cli.CODE_ROOT / "notebooks") is None
+    assert cli.other_checkout(tmp_path) is None
+
+
+def test_every_subcommand_has_a_description_and_only_the_options_it_uses():
+    from pset4 import cli
+
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    for name, command in sub.choices.items():
+        assert command.description and command.description.startswith(f"pset4 {name}: ")
+        options = {o for action in command._actions for o in action.option_strings}
+        assert ("--force" in options) == (name not in ("figures", "bench", "report", "zip")), name
+        assert ("--fast" in options) == (name != "zip"), name
+    args = parser.parse_args(["zip"])
+    assert args.fast is False and args.force is False
