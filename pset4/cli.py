@@ -33,7 +33,7 @@ from common.noise_file import NoiseFileError
 from pset4 import paths
 from pset4.atomic import check_writable, sweep_stale_temporaries
 from pset4.autograder import build_zip
-from pset4.errors import MissingInputError, UserError, UserErrors, raise_all
+from pset4.errors import BadInputError, MissingInputError, UserError, UserErrors, raise_all
 from pset4.metrics import load_metrics, update_metrics
 from pset4.paths import CODE_ROOT, check_environment, fast_mode
 from pset4.report import build_report
@@ -179,6 +179,26 @@ def cmd_train(args) -> None:
         update_metrics(name, train(args.force, args.fast))
 
 
+def fast_over_full_problems(args) -> list[UserError]:
+    """A fast run never replaces a full run's results: with ``--fast``, each selected stage
+    whose numbers in metrics.json are the full configuration's is a problem naming the way
+    (a root of its own for fast runs). A corrupt metrics.json is left to the other checks."""
+    if not args.fast:
+        return []
+    try:
+        metrics = load_metrics()
+    except UserError:
+        return []
+    full = [name for name in (args.only or stages.names())
+            if metrics.get(name, {}).get("configuration") == "full"]
+    if not full:
+        return []
+    return [BadInputError(
+        f"holds the full run's numbers of {', '.join(full)}; a fast run would replace them and "
+        "their figures: run the fast configuration in a folder of its own (PSET4_ROOT=/tmp/fast "
+        "pset4 ... --fast), or move outputs/ aside", path=paths.metrics_path())]
+
+
 def configuration(fast: bool) -> str:
     """The name stored with every stage's figure metrics: "fast" or "full" (the report
     refuses to mix them)."""
@@ -189,7 +209,7 @@ def cmd_figures(args) -> None:
     # Read and check every stage's inputs first: a problem stops before anything is written.
     writes = [paths.output_dir(), *_writes("figures", args)]
     sweep(writes)
-    problems = preflight_problems(writes)
+    problems = preflight_problems(writes) + fast_over_full_problems(args)
     missing = missing_problem("pset4 figures", args.fast, args.only)
     if missing is not None:
         problems.append(missing)

@@ -269,6 +269,23 @@ def write_detections(model, force: bool = False, images: dict | None = None) -> 
     return written
 
 
+def check_fast_keeps_full(fast: bool) -> None:
+    """A fast ``train`` never replaces the full detector's derived files: when the noise file
+    is the full checkpoint's (its predictions and R are the report's), ``BadInputError``
+    naming the way (a root of its own for fast runs)."""
+    if not fast:
+        return
+    try:
+        noise = read_noise_file(noise_path())
+    except NoiseFileError:
+        return  # a corrupt file is replaced, as any derived file
+    if noise is not None and noise["model"] == CHECKPOINT_FILES[False]:
+        raise BadInputError(
+            f"holds the full detector's R ({CHECKPOINT_FILES[False]}), like the predictions "
+            "beside it; a fast run would replace them: run the fast configuration in a folder "
+            "of its own (PSET4_ROOT=/tmp/fast pset4 train --fast)", path=noise_path())
+
+
 def validate_training_inputs(fast: bool = False) -> None:
     """Check what ``train`` needs before it trains (minutes) or writes anything: the outputs
     can be written (``UnwritableError``), every positions file (Q4A, Q4B, Q4D) is (N, 3)
@@ -278,6 +295,7 @@ def validate_training_inputs(fast: bool = False) -> None:
     a bad one a ``BadInputError`` naming ``pset4 data --force --only p4``. ``pset4 train``
     calls it first."""
     check_files_writable(train_outputs(fast))
+    check_fast_keeps_full(fast)
     layout = dataset_layout(data_dir())
     for name in ("train", "test", *TRAJECTORIES):  # every positions file train reads
         paths, positions_path, _ = layout[name]

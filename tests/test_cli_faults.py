@@ -910,3 +910,28 @@ def test_every_subcommand_has_a_description_and_only_the_options_it_uses():
         assert ("--fast" in options) == (name != "zip"), name
     args = parser.parse_args(["zip"])
     assert args.fast is False and args.force is False
+
+
+def test_a_fast_run_never_replaces_a_full_runs_results(tmp_path, monkeypatch):
+    from ball.noise import save_noise
+    from pset4.errors import BadInputError
+    from stages import p4_ball
+
+    (tmp_path / "outputs").mkdir()
+    metrics = tmp_path / "outputs" / "metrics.json"
+    metrics.write_text('{"p2": {"configuration": "full", "x": 1.0}}')
+    env = {**os.environ, "PSET4_ROOT": str(tmp_path), "MPLBACKEND": "Agg"}
+    result = subprocess.run([sys.executable, "-m", "pset4.cli", "figures", "--fast", "--only",
+                             "p2"], capture_output=True, text=True, env=env, timeout=300)
+    assert result.returncode == 2
+    assert "holds the full run's numbers of p2" in result.stdout and "PSET4_ROOT" in result.stdout
+    assert metrics.read_text() == '{"p2": {"configuration": "full", "x": 1.0}}'
+    # The full detector's predictions and R are not replaced by a fast train either.
+    monkeypatch.setattr("pset4.paths.DATA_DIR", tmp_path / "data")
+    (tmp_path / "data").mkdir()
+    save_noise(np.eye(3) * 0.01, p4_ball.noise_path(), model="Q4_detector.pt", gate={"nis": 40.0})
+    with pytest.raises(BadInputError, match="holds the full detector's R"):
+        p4_ball.check_fast_keeps_full(fast=True)
+    p4_ball.check_fast_keeps_full(fast=False)  # a full run replaces its own
+    save_noise(np.eye(3) * 0.01, p4_ball.noise_path(), model="Q4_detector_fast.pt")
+    p4_ball.check_fast_keeps_full(fast=True)  # a fast run replaces a fast one
