@@ -477,3 +477,27 @@ def test_atomic_write_gets_the_usual_permissions(tmp_path):
     os.umask(mask)
     assert path.stat().st_mode & 0o777 == 0o666 & ~mask
 
+
+
+def test_a_log_gets_a_progress_line_every_interval_with_the_remaining_time(monkeypatch, capsys):
+    """Outside a terminal (CI, a file) a long step prints a plain line every LOG_INTERVAL
+    seconds: what, how far, elapsed and remaining, and the latest postfix; no \\r redraws."""
+    from common import progress
+
+    now = [0.0]
+    monkeypatch.setattr(progress.time, "monotonic", lambda: now[0])
+    monkeypatch.setattr(progress, "bars_wanted", lambda stream=None: False)
+    bar = progress.progress_bar(range(4), desc="training the ball detector")
+    assert isinstance(bar, progress.LogProgress)
+    for epoch in bar:  # each epoch takes 16 s
+        bar.set_postfix(train_mse=f"{0.1 / (epoch + 1):.2e}")
+        now[0] += 16.0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == [
+        "  training the ball detector: 2/4 (50 %), 32 s elapsed, about 32 s left "
+        "(train_mse=5.00e-02)",
+        "  training the ball detector: 4/4 (100 %), 1 min 04 s elapsed (train_mse=2.50e-02)",
+        "  training the ball detector: 4/4 (100 %), 1 min 04 s done (train_mse=2.50e-02)"]
+    short = progress.progress_bar(range(3), desc="quick")
+    list(short)  # no time passes: nothing printed for a step under the interval
+    assert capsys.readouterr().out == ""
