@@ -126,11 +126,8 @@ if __name__ == "__main__":  # the starter's main: 2c's simulation, 2e's filter o
     safe_console()
     np.random.seed(DATA_SEED)  # noqa: NPY002 (the starter seeds the global generator)
     sim_states, sim_observations = Q2_solution().simulation()
-    figures = {}
-    try:  # 2c needs no data: it is written even when data/ is missing
-        for path in write_main_figures(__file__, {
-                "2c_simulation": plot_simulation(sim_states, sim_observations)}):
-            print(f"wrote {path}")
+    figures = {"2c_simulation": plot_simulation(sim_states, sim_observations)}
+    try:
         measurements, states = read_main_inputs(
             __file__, {"Q2E_measurement.npy": (None, 2), "Q2E_state.npy": (None, 6)})
         check_fly_data(__file__, "Q2E", states, measurements)

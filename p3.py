@@ -109,11 +109,8 @@ if __name__ == "__main__":  # the starter's main: 3d's stereo filter on data/Q3D
     safe_console()
     np.random.seed(DATA_SEED)  # noqa: NPY002 (the starter seeds the global generator)
     sim_states, sim_observations = Q3_solution().simulation()
-    figures = {}
-    try:  # the simulation needs no data: it is written even when data/ is missing
-        for path in write_main_figures(__file__, {
-                "3_simulation": simulation_figure(sim_states, sim_observations)}):
-            print(f"wrote {path}")
+    figures = {"3_simulation": simulation_figure(sim_states, sim_observations)}
+    try:
         measurements, states = read_main_inputs(
             __file__, {MEASUREMENT_FILE: (None, 3), STATE_FILE: (None, 6)})
         check_fly_data(__file__, "Q3D", states, measurements)

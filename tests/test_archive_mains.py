@@ -5,7 +5,6 @@ and site-packages only: the editable install's finder, which maps ``pset4`` and 
 to the repository, is removed, so an import of either fails as it would for a student.
 """
 
-import shutil
 import subprocess
 import sys
 import zipfile
@@ -110,11 +109,7 @@ def test_each_main_without_its_data_says_so_in_one_line_and_exits_2(archive, scr
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and missing in lines[0] and "error" in lines[0], result.stderr
-    outputs = archive / Path(script).parent / "outputs"
-    needs_no_data = WRITES[script][:1] if script in ("p2.py", "p3.py") else []  # 2c, 3's sim
-    written = sorted(p.name for p in outputs.iterdir()) if outputs.exists() else []
-    assert written == [f"{name}.png" for name in needs_no_data]
-    shutil.rmtree(outputs, ignore_errors=True)
+    assert not (archive / Path(script).parent / "outputs").exists()
 
 
 @pytest.mark.parametrize("name, command", [("Q4B_predictions.npy", "`pset4 train`"),
@@ -249,5 +244,4 @@ def test_a_main_refuses_data_no_camera_could_make_in_one_line(archive, tmp_path,
     assert result.returncode == 2
     [line] = result.stderr.strip().splitlines()
     assert message in line, line
-    needs_no_data = {f"{WRITES[script][0]}.png"}  # the simulation figure needs no data
-    assert {p.name for p in (code / "outputs").iterdir()} == needs_no_data
+    assert not (code / "outputs").exists()  # nothing written
