@@ -140,3 +140,6 @@ if __name__ == "__main__":  # the starter's main: 2c's simulation, 2e's filter o
     except (OSError, ValueError, np.linalg.LinAlgError) as error:
         print(f"p2.py: error: {' '.join(str(error).split())}", file=sys.stderr)
         sys.exit(2)
+    except KeyboardInterrupt:
+        print("p2.py: interrupted; the PNGs written so far are whole", file=sys.stderr)
+        sys.exit(130)

@@ -123,3 +123,6 @@ if __name__ == "__main__":  # the starter's main: 3d's stereo filter on data/Q3D
     except (OSError, ValueError, np.linalg.LinAlgError) as error:
         print(f"p3.py: error: {' '.join(str(error).split())}", file=sys.stderr)
         sys.exit(2)
+    except KeyboardInterrupt:
+        print("p3.py: interrupted; the PNGs written so far are whole", file=sys.stderr)
+        sys.exit(130)

@@ -57,6 +57,10 @@ class Q4_solution:
     """
 
     def __init__(self, data_dir=None):
+        if data_dir is not None and not Path(data_dir).is_dir():
+            what = "a file" if Path(data_dir).exists() else "missing"
+            raise ValueError(f"data_dir: expected the folder of the predictions and the noise "
+                             f"file, got {data_dir} ({what})")
         self.data_dir = Path(data_folder(__file__) if data_dir is None else data_dir)
 
     #: A (6, 6) = [[I3, dt I3], [0, 0.8 I3]], dt = 0.1 s.
@@ -102,7 +106,7 @@ class Q4_solution:
                              f"{type(remove_outliers).__name__} {remove_outliers!r}")
         z, gate = as_real_array("observations", observations), None
         if remove_outliers:
-            if z.ndim in (2, 3):  # other shapes: run_filter's own message
+            if z.ndim in (2, 3) and z.size:  # other shapes: run_filter's own message
                 repeated = np.stack([observation_noise.repeated_rows(run)
                                      for run in z.reshape((-1,) + z.shape[-2:])])
                 z = np.where(repeated.reshape(z.shape[:-1])[..., None], np.nan, z)
@@ -206,3 +210,6 @@ if __name__ == "__main__":  # the starter's main: 4b, 4c and 4d on data/Q4B_*, d
     except (OSError, ValueError, np.linalg.LinAlgError) as error:
         print(f"p4.py: error: {' '.join(str(error).split())}", file=sys.stderr)
         sys.exit(2)
+    except KeyboardInterrupt:
+        print("p4.py: interrupted; the PNGs written so far are whole", file=sys.stderr)
+        sys.exit(130)

@@ -58,10 +58,13 @@ def read_main_inputs(script, files: dict, made_by: str = "pset4 data") -> list[n
     order; only numpy and ``common``, as in the autograder's archive.
 
     Raises ``FileNotFoundError`` (a missing file, naming ``made_by``, the command that
-    makes it) or ``ValueError`` (an unreadable one, or one of another shape), each with a
-    one-line message naming the file.
+    makes it) or ``ValueError`` (an unreadable or empty one, one of another shape, or one
+    with a non-finite value other than a whole row of NaN), each with a one-line message
+    naming the file.
     """
     folder = data_folder(script)
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"{folder}: expected the data folder, got a file")
     arrays = []
     for name, shape in files.items():
         path = folder / name
@@ -73,10 +76,18 @@ def read_main_inputs(script, files: dict, made_by: str = "pset4 data") -> list[n
                              "device")
         try:
             array = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as error:
+        except (OSError, ValueError, EOFError) as error:  # EOFError: an empty file
             raise ValueError(f"{path}: not a readable .npy file ({numpy_reason(error, path)})") \
                 from None
-        arrays.append(check_shape(str(path), array, shape))
+        array = check_shape(str(path), array, shape)
+        bad = ~np.isfinite(array)
+        if array.ndim == 2:  # a whole row of NaN is a missing value (measurements)
+            bad &= ~np.isnan(array).all(axis=1, keepdims=True)
+        if bad.any():
+            row = int(np.argwhere(bad)[0][0])
+            raise ValueError(f"{path}: expected finite values (or a whole row of NaN: "
+                             f"missing), got {np.round(array[row], 4).tolist()} in row {row}")
+        arrays.append(array)
     return arrays
 
 

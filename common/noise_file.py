@@ -6,8 +6,8 @@ NIS gate here, also in the autograder's archive, which holds ``common/`` but nei
 
 The file is one JSON object. Every field it may hold is checked when it is read:
 
-- ``R_diagonal_m2`` (required): 3 finite positive variances, m²;
-- ``gate`` (optional): an object whose ``nis`` is a finite NIS threshold >= 1 and whose
+- ``R_diagonal_m2`` (required): 3 variances in ``R_RANGE`` (1e-12 to 1e4 m²);
+- ``gate`` (optional): an object whose ``nis`` is an NIS threshold in [1, 1e9] and whose
   other entries are finite numbers (``ball.evaluation.calibrate_gate``'s record);
 - ``model``, ``note`` (optional): strings (the checkpoint's file name, a remark);
 - ``predictions_sha256`` (optional): an object mapping a trajectory name to the sha256
@@ -28,6 +28,12 @@ import numpy as np
 #: The command that writes the file afresh.
 REWRITE = "pset4 train --force"
 _SHA256 = re.compile(r"[0-9a-f]{64}")
+#: The largest noise file read (``pset4 train`` writes about 1 kB).
+MAX_BYTES = 1_000_000
+#: Plausible variances of a detector's residuals (m²): from a micrometre to 100 m.
+R_RANGE = (1e-12, 1e4)
+#: The largest plausible NIS gate (a gate above it rejects nothing).
+MAX_GATE = 1e9
 
 
 class NoiseFileError(ValueError):
@@ -56,15 +62,16 @@ def _field_problem(key: str, value) -> str | None:
         return f"{name}: expected {what}, got {_shown(got)}"
 
     if key == "R_diagonal_m2":
+        low, high = R_RANGE
         ok = (isinstance(value, list) and len(value) == 3
-              and all(_is_number(v) and v > 0 for v in value))
-        return None if ok else wrong("3 finite positive variances (m²)")
+              and all(_is_number(v) and low <= v <= high for v in value))
+        return None if ok else wrong(f"3 variances in [{low:g}, {high:g}] m²")
     if key == "gate":
         if not isinstance(value, dict):
             return wrong("an object holding the NIS threshold 'nis'")
         nis = value.get("nis")
-        if not (_is_number(nis) and nis >= 1):
-            return wrong("a finite NIS threshold >= 1", "gate.nis", nis)
+        if not (_is_number(nis) and 1 <= nis <= MAX_GATE):
+            return wrong(f"an NIS threshold in [1, {MAX_GATE:g}]", "gate.nis", nis)
         bad = next((k for k, v in value.items() if not _is_number(v)), None)
         return None if bad is None else wrong("a finite number", f"gate.{bad}", value[bad])
     if key in ("model", "note"):
@@ -88,8 +95,9 @@ def parse_noise(text: str, path) -> dict:
     """
     try:
         value = json.loads(text)
-    except json.JSONDecodeError as error:
-        raise NoiseFileError(f"not a readable JSON file ({error})", path) from None
+    except (ValueError, RecursionError) as error:  # also too deep a nesting, too long a number
+        reason = " ".join(str(error).split())[:120]
+        raise NoiseFileError(f"not a readable JSON file ({reason})", path) from None
     if not isinstance(value, dict):
         raise NoiseFileError(f"expected a JSON object, got {type(value).__name__}", path)
     if "R_diagonal_m2" not in value:
@@ -115,6 +123,13 @@ def read_noise_file(path) -> dict | None:
     field, is a ``NoiseFileError``. ``R`` is a fresh copy each call.
     """
     path = Path(path)
+    if not path.exists():
+        return None
+    if not path.is_file():  # a pipe would block the read forever, /dev/zero never end it
+        raise NoiseFileError("expected a regular JSON file, got a folder, pipe or device", path)
+    if path.stat().st_size > MAX_BYTES:
+        raise NoiseFileError(f"expected a small JSON file (at most {MAX_BYTES} bytes), got "
+                             f"{path.stat().st_size} bytes", path)
     try:
         data = path.read_bytes()
     except FileNotFoundError:

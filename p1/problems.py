@@ -183,7 +183,7 @@ def _check_sampler_inputs(img: torch.Tensor, disp: torch.Tensor) -> None:
     """ValueError unless img is (B, C, H, W) and disp (B or 1, 1 or C, H, W) (or img batch 1
     and any disp batch), both of one floating dtype and one device."""
     _check_tensor_shape("img", img, ("B", "C", "H", "W"))
-    _check_tensor_shape("disp", disp, (None, None, None, None))
+    _check_tensor_shape("disp", disp, ("B", "1 or C", "H", "W"))
     batch, channels, height, width = img.shape
     if tuple(disp.shape[2:]) != (height, width) or disp.shape[1] not in (1, channels):
         either = f" or (B, {channels}, {height}, {width})" if channels != 1 else ""
@@ -407,6 +407,7 @@ def _save_pngs(folder, images: dict) -> list:
 
 if __name__ == "__main__":  # the starter's main: its 15 PNGs of 1a, 1c, 1d from data.npz
     import sys
+    import zipfile
     from pathlib import Path
 
     import matplotlib.pyplot as plt
@@ -442,9 +443,10 @@ if __name__ == "__main__":  # the starter's main: its 15 PNGs of 1a, 1c, 1d from
                 "c_input_disp_left": disp_l[0, 0], "c_input_disp_right": disp_r[0, 0],
                 "c_shift_disp_left": generate_image_left(disp_r, disp_l)[0, 0],
                 "c_shift_disp_right": generate_image_right(disp_l, disp_r)[0, 0]}
-    except (OSError, KeyError, ValueError) as error:
-        message = " ".join(str(error).split())
-        print(f"problems.py: error: {here / 'data.npz'}: {message}", file=sys.stderr)
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as error:
+        message = " ".join(str(error).split()) or type(error).__name__
+        print(f"problems.py: error: {here / 'data.npz'}: {message} (`pset4 data --force "
+              "--only p1` remakes it)", file=sys.stderr)
         sys.exit(2)
     pngs = {name: (image_png, image) for name, image in images.items()}
     pngs.update({name: (disparity_png, d) for name, d in disparity_maps.items()})

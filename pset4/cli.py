@@ -30,6 +30,7 @@ import matplotlib
 import stages
 from common.checks import GradedFunctionError
 from common.noise_file import NoiseFileError
+from common.observation_noise import NOISE_FILE
 from pset4 import paths
 from pset4.atomic import check_writable, sweep_stale_temporaries
 from pset4.autograder import build_zip
@@ -236,6 +237,10 @@ def cmd_zip(args) -> None:
     sweep([paths.output_dir()])
     _raise_all("pset4 zip", preflight_problems([paths.output_dir()], metrics=False))
     say(f"autograder archive: {build_zip()}")
+    noise = paths.data_dir() / NOISE_FILE
+    if not noise.is_file():
+        say(f"note: without {noise} (run `pset4 train`) the archive holds no R: its p4.py "
+            "refits R from data/Q4B_predictions.npy or uses the default")
 
 
 def cmd_report(args) -> None:

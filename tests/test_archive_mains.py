@@ -5,6 +5,7 @@ and site-packages only: the editable install's finder, which maps ``pset4`` and 
 to the repository, is removed, so an import of either fails as it would for a student.
 """
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -245,3 +246,52 @@ def test_a_main_refuses_data_no_camera_could_make_in_one_line(archive, tmp_path,
     [line] = result.stderr.strip().splitlines()
     assert message in line, line
     assert not (code / "outputs").exists()  # nothing written
+
+
+@pytest.mark.parametrize("script, file, damage, message", [
+    ("p2.py", "Q2E_measurement.npy", "empty", "not a readable .npy file"),
+    ("p4.py", "Q4D_predictions.npy", "inf", "expected finite values (or a whole row of NaN"),
+    ("p4.py", "Q4_observation_noise.json", "fifo", "expected a regular JSON file"),
+    ("p4.py", "Q4_observation_noise.json", "nested", "not a readable JSON file"),
+    ("p2.py", None, "data_is_a_file", "expected the data folder, got a file"),
+])
+def test_the_outside_probes_findings_are_one_line(archive, tmp_path, script, file, damage,
+                                                  message):
+    """Found by an outside probe: an empty .npy, inf in a predictions file, a pipe or a
+    50,000-deep nesting in place of the noise file, a file named data: one line, no hang."""
+    import os
+
+    code = tmp_path / "code"
+    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
+    write_data(code)
+    if damage == "empty":
+        (code / "data" / file).write_bytes(b"")
+    elif damage == "inf":
+        array = np.load(code / "data" / file)
+        array[9] = np.inf
+        np.save(code / "data" / file, array)
+    elif damage == "fifo":
+        os.mkfifo(code / "data" / file)
+    elif damage == "nested":
+        (code / "data" / file).write_text("[" * 50_000 + "]" * 50_000)
+    else:
+        shutil.rmtree(code / "data")
+        (code / "data").write_text("not a folder")
+    result = run_main(code, script)  # run_main's timeout fails the test on a hang
+    assert result.returncode == 2, result.stderr
+    [line] = result.stderr.strip().splitlines()
+    assert message in line, line
+    if file and damage != "fifo":
+        assert file in line
+
+
+def test_a_truncated_data_npz_is_one_line_naming_the_fix(archive, tmp_path):
+    code = tmp_path / "code"
+    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
+    write_data(code)
+    npz = code / "p1" / "data.npz"
+    npz.write_bytes(npz.read_bytes()[:200])
+    result = run_main(code, "p1/problems.py")
+    assert result.returncode == 2
+    [line] = result.stderr.strip().splitlines()
+    assert "data.npz" in line and "pset4 data --force --only p1" in line

@@ -97,6 +97,7 @@ def test_numerically_hard_runs_succeed_or_diverge_clearly():
     assert counts[probe.SUCCESS] and counts[probe.DIVERGENCE]  # both kinds are exercised
 
 
+@pytest.mark.slow
 def test_cli_user_errors_are_one_line_and_write_nothing():
     chosen = probe.run_scenarios(workers=3,
                                  select=lambda s: any(k in s.label for k in QUICK_CLI))

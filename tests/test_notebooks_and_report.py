@@ -14,6 +14,9 @@ from archive_only import ARCHIVE_ONLY
 from nbclient import NotebookClient
 from pypdf import PdfReader
 
+#: Minutes of end-to-end runs: `python -m pytest -m slow` (and CI) runs them.
+pytestmark = pytest.mark.slow
+
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 #: In the order a user runs them: the detector notebook writes the predictions PSET4 uses.
 ORDER = ["LearnedObservationModel.ipynb", "PSET4.ipynb"]

@@ -244,12 +244,14 @@ def test_residual_covariance_is_the_per_axis_mean_square():
 
 
 @pytest.mark.parametrize("diagonal, gate, match", [
-    ([0.01, 0.01], 40.0, "R_diagonal_m2: expected 3 finite positive"),
+    ([0.01, 0.01], 40.0, r"R_diagonal_m2: expected 3 variances in \[1e-12, 10000\] m²"),
+    ([1e300, 0.01, 0.01], 40.0, "R_diagonal_m2"),  # hand-edited: no detection ever used
+    ([0.01, 0.01, 0.01], 1e308, "gate.nis"),
     ([0.01, float("nan"), 0.01], 40.0, "R_diagonal_m2"),
     ([0.01, -0.01, 0.01], 40.0, "R_diagonal_m2"),
     ([0.01, 0.0, 0.01], 40.0, "R_diagonal_m2"),
     ("abc", 40.0, "R_diagonal_m2"),
-    ([0.01, 0.01, 0.01], 0.5, r"gate.nis: expected a finite NIS threshold >= 1"),
+    ([0.01, 0.01, 0.01], 0.5, r"gate.nis: expected an NIS threshold in \[1, 1e\+09\]"),
     ([0.01, 0.01, 0.01], float("inf"), "gate.nis"),
     ([0.01, 0.01, 0.01], "40", "gate.nis"),
 ])

@@ -407,7 +407,7 @@ def data_root(tmp_path, monkeypatch):
     ("ten_rows", "BadInputError", r"expected shape \(1000, 3\), got \(10, 3\)"),
     ("strings", "BadInputError", "expected a real-valued detections"),
     ("inf", "BadInputError", "expected finite values"),
-    ("R_two", "BadInputError", "R_diagonal_m2: expected 3 finite positive"),
+    ("R_two", "BadInputError", "R_diagonal_m2: expected 3 variances in"),
     ("R_nan", "BadInputError", "R_diagonal_m2"),
     ("R_negative", "BadInputError", "R_diagonal_m2"),
     ("gate_low", "BadInputError", "gate.nis"),
@@ -551,3 +551,11 @@ def test_the_starter_prior_is_the_course_mains():
     course_sigma[3:, 3:] = 0.0
     np.testing.assert_array_equal(mu_0, np.concatenate([first, np.zeros(3)]))
     np.testing.assert_array_equal(sigma_0, course_sigma)
+
+
+def test_kf_of_no_steps_and_an_explicit_folder_that_does_not_exist(tmp_path):
+    means, covs, obs_means, obs_covs = FixedR().KF(np.zeros((0, 3)), np.r_[0, 0, 5.0, 0, 0, 0],
+                                                   np.eye(6) * 0.01, True)
+    assert means.shape == (1, 6) and obs_means.shape == (0, 3)
+    with pytest.raises(ValueError, match=r"data_dir: expected the folder .* \(missing\)"):
+        p4.Q4_solution(tmp_path / "nowhere")
