@@ -108,9 +108,12 @@ rotations, which all break the same-row (epipolar) geometry of the rectified pai
 
 == 1c. The horizontal bilinear sampler
 
-`bilinear_sampler(img, disp)` returns `img[..., y, x + disp·W]`, linear in $x$ only, zeros
-outside. Shifting by $plus.minus 0.5 W$ moves the image by half its width; the half that
-comes from outside the image is zero (black).
+`bilinear_sampler(img, disp)` returns `img[..., y, x + disp·(W − 1)]`, linear in $x$ only, zeros
+outside. The disparity is in the starter's 0–1 image coordinates ($x = 0$ and $x = 1$ are the
+centres of the first and last pixel): its recipe, `grid_sample` on `linspace(0, 1, W) + disp`
+with `align_corners=True`, which ours equals to $10^(-12)$ in double precision, without the
+rounding that moves its rows. Shifting by $plus.minus 0.5$ moves the image by half of that range,
+$(W - 1) \/ 2$ pixels; the half that comes from outside the image is zero (black).
 
 #fig("1c_shift", caption: [1c: the left view sampled with a constant disparity of $+0.5$ and $-0.5$.])
 

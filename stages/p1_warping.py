@@ -179,8 +179,10 @@ def figure_flip(pair: dict[str, torch.Tensor]):
 
 
 def figure_shift(pair: dict[str, torch.Tensor]):
-    """Figure 1c: ``bilinear_sampler`` with a constant disparity of 0, +0.5 and -0.5 (x W)."""
+    """Figure 1c: ``bilinear_sampler`` with a constant disparity of 0, +0.5 and -0.5 (the
+    starter's 0-1 coordinates: x (W - 1) pixels)."""
     image = pair["img_l"]
+    pixels = pixels_per_unit(image.shape[-1])
     fig, axes = plt.subplots(1, 3, figsize=(15, 3.9), constrained_layout=True)
     for ax, value in zip(axes, (0.0, 0.5, -0.5)):
         shifted = bilinear_sampler(image, torch.full_like(image[:, :1], value))
@@ -188,11 +190,11 @@ def figure_shift(pair: dict[str, torch.Tensor]):
             title = "disp = 0: the input"
         else:
             title = (f"disp = {value:+.1f}: out[x] = img[x {'+' if value > 0 else '-'} "
-                     f"{abs(value):.1f} W]\n(image moves {'left' if value > 0 else 'right'}, "
-                     "zeros enter)")
+                     f"{abs(value) * pixels:g} px]\n(image moves "
+                     f"{'left' if value > 0 else 'right'}, zeros enter)")
         _show_image(ax, shifted, title)
-    fig.suptitle("1c  bilinear_sampler(img, disp): a constant disparity of half the width",
-                 fontsize=11)
+    fig.suptitle(f"1c  bilinear_sampler(img, disp): a constant disparity of half the 0-1 range "
+                 f"((W - 1) / 2 = {pixels / 2:g} px, W = {image.shape[-1]})", fontsize=11)
     return fig
 
 
