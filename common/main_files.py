@@ -10,6 +10,7 @@ autograder's archive.
 from __future__ import annotations
 
 import os
+import re
 import sys
 import tempfile
 from pathlib import Path
@@ -152,15 +153,41 @@ def write_main_figures(script, figures: dict) -> list[Path]:
             raise ValueError(f"{path}: expected a PNG file or nothing there, got a "
                              f"{'link' if path.is_symlink() else 'folder or device'}")
     folder.mkdir(parents=True, exist_ok=True)
+    sweep_stale_temporaries(folder)
     for path, fig in zip(paths, figures.values()):
         save_atomically(path, lambda tmp, fig=fig: fig.savefig(tmp, dpi=120, format="png"))
     return paths
 
 
+#: A temporary of :func:`save_atomically`: ``.<name>.main-<pid>.<random>.tmp``.
+_TEMPORARY = re.compile(r"^\..+\.main-(?P<pid>\d+)\.[^.]+\.tmp$")
+
+
+def sweep_stale_temporaries(folder: Path) -> list[Path]:
+    """Remove the temporaries that killed mains left in ``folder`` (those of a writer that
+    is gone; never another's file, nor one of a main still running). Returns them."""
+    removed = []
+    for path in folder.iterdir():
+        match = _TEMPORARY.match(path.name)
+        if match is None or not path.is_file() or path.is_symlink():
+            continue
+        try:
+            os.kill(int(match["pid"]), 0)
+            continue  # its writer runs
+        except ProcessLookupError:
+            pass
+        except (PermissionError, OverflowError, ValueError):
+            continue
+        path.unlink(missing_ok=True)
+        removed.append(path)
+    return removed
+
+
 def save_atomically(path: Path, write) -> None:
     """Call ``write(temporary path)`` and rename the file over ``path``; on any failure the
     temporary file is removed and ``path`` is untouched. ``OSError`` names ``path``."""
-    handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.main-{os.getpid()}.", suffix=".tmp",
+                                   dir=path.parent)
     os.close(handle)
     try:
         write(tmp)

@@ -5,6 +5,7 @@ and site-packages only: the editable install's finder, which maps ``pset4`` and 
 to the repository, is removed, so an import of either fails as it would for a student.
 """
 
+import os
 import shutil
 import subprocess
 import sys
@@ -295,3 +296,20 @@ def test_a_truncated_data_npz_is_one_line_naming_the_fix(archive, tmp_path):
     assert result.returncode == 2
     [line] = result.stderr.strip().splitlines()
     assert "data.npz" in line and "pset4 data --force --only p1" in line
+
+
+def test_a_killed_mains_temporary_is_swept_by_the_next_run(archive, tmp_path):
+    code = tmp_path / "code"
+    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
+    write_data(code)
+    (code / "outputs").mkdir()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True).stdout.strip()  # a pid now gone
+    stale = code / "outputs" / f".2c_simulation.png.main-{dead}.abcd1234.tmp"
+    stale.write_bytes(b"half a png")
+    live = code / "outputs" / f".2c_simulation.png.main-{os.getpid()}.abcd1234.tmp"
+    live.write_bytes(b"a running main's")
+    users = code / "outputs" / ".my_notes.tmp"
+    users.write_text("mine")
+    assert run_main(code, "p2.py").returncode == 0
+    assert not stale.exists() and live.exists() and users.read_text() == "mine"
