@@ -17,6 +17,7 @@ from ball.detector import (
     locate,
     mse_breakdown,
     project_labels,
+    view_parts,
 )
 from common.consistency import normalized_squared
 from common.kalman import gate_threshold
@@ -48,7 +49,10 @@ def detector_metrics(model, test_set: BallImageDataset, train_set: BallImageData
         truth = data.positions.numpy().astype(float)
         blobs = blob_measurements(data.images)
         predicted, visibility = locate(model, data.images, blobs=blobs)
-        in_view, visible = label_masks(data.images, truth, camera, blobs)
+        visible = label_masks(data.images, truth, camera, blobs)[1]
+        # One definition of "wholly in view" for every number of part a (the breakdown's,
+        # R's, the gate's and the baseline's): view_parts', the labels' disc in the image.
+        in_view = view_parts(data.images, truth, camera)["in_view"]
         located[name] = predicted, truth, in_view, blobs
         out.update(mse_breakdown(name, predicted, truth, data.images, camera, guess))
         out[f"{name}_visibility_accuracy"] = float(np.mean((visibility > VISIBLE_THRESHOLD)

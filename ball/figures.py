@@ -22,7 +22,8 @@ def plot_learning_curve(ax, history: dict, baseline_mse: float | None = None):
     epochs = history["epoch"]
     lines = [ax.plot(epochs, history["train_mse"], "o-", ms=3, label="train (mini-batch mean)")[0],
              ax.plot(epochs, history["test_mse"], "s-", ms=3,
-                     label=f"test ({history.get('test_in_view', '?')} images, ball in view)")[0]]
+                     label=f"test ({history.get('test_in_view', '?')} images: the CNN's, a "
+                           "ball in view with its whole blob)")[0]]
     if baseline_mse is not None:
         lines.append(ax.axhline(baseline_mse, color="gray", ls="--",
                                 label=f"classical baseline, test ({baseline_mse:.2g})"))
