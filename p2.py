@@ -111,19 +111,21 @@ DATA_SEED = 402
 if __name__ == "__main__":  # the starter's main: 2c's simulation, 2e's filter on data/Q2E_*
     import sys
 
-    from common.fly_figures import (
-        figure_mono_estimated_positions,
-        figure_mono_predicted_measurements,
-        plot_simulation,
-    )
     from common.main_files import (
         check_fly_data,
         read_main_inputs,
+        require_matplotlib,
         safe_console,
         write_main_figures,
     )
 
     safe_console()
+    require_matplotlib(__file__)
+    from common.fly_figures import (
+        figure_mono_estimated_positions,
+        figure_mono_predicted_measurements,
+        plot_simulation,
+    )
     np.random.seed(DATA_SEED)  # noqa: NPY002 (the starter seeds the global generator)
     sim_states, sim_observations = Q2_solution().simulation()
     figures = {"2c_simulation": plot_simulation(sim_states, sim_observations)}

@@ -81,16 +81,20 @@ class Q3_solution(Q2_solution):
 if __name__ == "__main__":  # the starter's main: 3d's stereo filter on data/Q3D_*
     import sys
 
+    from common.main_files import (
+        check_fly_data,
+        read_main_inputs,
+        require_matplotlib,
+        safe_console,
+        write_main_figures,
+    )
+
+    safe_console()
+    require_matplotlib(__file__)
     import matplotlib.pyplot as plt
 
     from common import plotting
     from common.fly_figures import figure_estimated_positions, figure_predicted_measurements
-    from common.main_files import (
-        check_fly_data,
-        read_main_inputs,
-        safe_console,
-        write_main_figures,
-    )
 
     def simulation_figure(states, observations):
         """The simulated trajectory in 3D and its measurements in the left and right images."""
@@ -106,7 +110,6 @@ if __name__ == "__main__":  # the starter's main: 3d's stereo filter on data/Q3D
         fig.subplots_adjust(wspace=0.4)
         return fig
 
-    safe_console()
     np.random.seed(DATA_SEED)  # noqa: NPY002 (the starter seeds the global generator)
     sim_states, sim_observations = Q3_solution().simulation()
     figures = {"3_simulation": simulation_figure(sim_states, sim_observations)}

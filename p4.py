@@ -144,9 +144,16 @@ def with_initial_state(result, mu_0, sigma_0):
 if __name__ == "__main__":  # the starter's main: 4b, 4c and 4d on data/Q4B_*, data/Q4D_*
     import sys
 
-    import matplotlib.pyplot as plt
+    from common.main_files import (
+        read_main_inputs,
+        require_matplotlib,
+        safe_console,
+        write_main_figures,
+    )
 
-    from common.main_files import read_main_inputs, safe_console, write_main_figures
+    safe_console()
+    require_matplotlib(__file__)
+    import matplotlib.pyplot as plt
 
     def tracks_figure(truth, detections, means, title):
         """3D, x-z and y-z views of the truth, the detections and the estimates (N, 3) m."""
@@ -184,7 +191,6 @@ if __name__ == "__main__":  # the starter's main: 4b, 4c and 4d on data/Q4B_*, d
         return means, (f"RMSE {rmse:.3f} m; rejected {rejected} of {len(result.accepted)} "
                        f"detections ({repeated} repeated, {rejected - repeated} over the gate)")
 
-    safe_console()
     try:
         frames = (TRAJECTORY_FRAMES, 3)
         b_truth, d_truth = read_main_inputs(__file__, {

@@ -28,6 +28,18 @@ def safe_console() -> None:
             stream.reconfigure(errors="backslashreplace")
 
 
+def require_matplotlib(script) -> None:
+    """Import matplotlib for ``script``'s main, or stop with one line when it cannot start
+    (``MPLBACKEND`` naming no backend raises inside matplotlib's own import)."""
+    try:
+        import matplotlib  # noqa: F401 (the check is the import)
+    except (ValueError, ImportError) as error:
+        text = " ".join(str(error).split())[:200]
+        print(f"{Path(script).name}: error: matplotlib cannot start ({text}); unset "
+              "MPLBACKEND or name one of its backends (Agg writes files)", file=sys.stderr)
+        sys.exit(2)
+
+
 def work_root(script) -> Path:
     """The folder of data/ and outputs/ for ``script``: ``PSET4_ROOT`` (a leading ``~``
     expanded, a relative path made absolute) when set, else the folder of ``script``.

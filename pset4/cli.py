@@ -25,8 +25,6 @@ import sys
 import time
 from pathlib import Path
 
-import matplotlib
-
 import stages
 from common.checks import GradedFunctionError
 from common.noise_file import NoiseFileError
@@ -440,6 +438,12 @@ def run(args) -> int:
         say(f"note: this pset4 runs the code of {CODE_ROOT} (where it was installed with pip "
             f"install -e), not of {other} where you are: data/ and outputs/ are {CODE_ROOT}'s "
             "unless PSET4_ROOT is set; run `pip install -e .` in this clone to use it")
+    try:
+        import matplotlib  # here, not at the top: MPLBACKEND naming no backend raises in it
+    except (ValueError, ImportError) as error:
+        say(f"error: matplotlib cannot start ({' '.join(str(error).split())[:200]}); unset "
+            "MPLBACKEND or name one of its backends")
+        return 2
     try:
         matplotlib.use("Agg")
 

@@ -313,3 +313,14 @@ def test_a_killed_mains_temporary_is_swept_by_the_next_run(archive, tmp_path):
     users.write_text("mine")
     assert run_main(code, "p2.py").returncode == 0
     assert not stale.exists() and live.exists() and users.read_text() == "mine"
+
+
+@pytest.mark.parametrize("script", ["p2.py", "p3.py", "p4.py"])
+def test_a_backend_matplotlib_does_not_know_is_one_line(archive, tmp_path, script):
+    code = tmp_path / "code"
+    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
+    write_data(code)
+    result = run_main(code, script, MPLBACKEND="bogus")
+    assert result.returncode == 2
+    [line] = result.stderr.strip().splitlines()
+    assert "matplotlib cannot start" in line and "MPLBACKEND" in line

@@ -935,3 +935,11 @@ def test_a_fast_run_never_replaces_a_full_runs_results(tmp_path, monkeypatch):
     p4_ball.check_fast_keeps_full(fast=False)  # a full run replaces its own
     save_noise(np.eye(3) * 0.01, p4_ball.noise_path(), model="Q4_detector_fast.pt")
     p4_ball.check_fast_keeps_full(fast=True)  # a fast run replaces a fast one
+
+
+def test_a_backend_matplotlib_does_not_know_is_one_line_from_the_command(tmp_path):
+    env = {**os.environ, "PSET4_ROOT": str(tmp_path), "MPLBACKEND": "bogus"}
+    result = subprocess.run([sys.executable, "-m", "pset4.cli", "zip"], capture_output=True,
+                            text=True, env=env, timeout=120)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "matplotlib cannot start" in result.stdout
