@@ -52,8 +52,8 @@ def run_main(folder: Path, script: str, **environment):
 
 def write_data(folder: Path) -> None:
     """data/ as the course hands it out: Q2E/Q3D from the course's seeds, Q4 files of the
-    course's shapes (a straight track with detections 0.1 m off, one frame in ten wild and
-    marked invisible), and a small p1/data.npz."""
+    course's shapes (a straight track with detections 0.1 m off, one frame in ten blank: the
+    detector's one fixed answer there), and a small p1/data.npz."""
     data = folder / "data"
     (data / "Q4B_data").mkdir(parents=True)
     (data / "Q4D_data").mkdir()
@@ -64,12 +64,10 @@ def write_data(folder: Path) -> None:
     rng = np.random.default_rng(0)
     truth = np.c_[np.linspace(-1, 2, 1000), np.linspace(-2, 0, 1000), np.linspace(5, 8, 1000)]
     detections = (truth + rng.normal(scale=0.1, size=truth.shape)).astype(np.float32)
-    visible = np.ones(1000, np.float32)
-    detections[::10], visible[::10] = (0.0, 0.0, 0.2), 0.0
+    detections[::10] = (0.0, 0.0, 0.2)
     for name in ("B", "D"):
         np.save(data / f"Q4{name}_data" / f"Q4{name}_positions_gt.npy", truth)
         np.save(data / f"Q4{name}_predictions.npy", detections)
-    np.save(data / "Q4D_visible.npy", visible)
     image = rng.random((1, 3, 12, 16), dtype=np.float32)
     disparities = np.full((1, 2, 12, 16), 0.1, np.float32)
     np.savez(folder / "p1" / "data.npz", left_image=image, right_image=image[..., ::-1],
