@@ -120,9 +120,9 @@ def numpy_reason(error: Exception, path) -> str:
 
 
 def check_fly_data(script, prefix: str, states: np.ndarray, measurements: np.ndarray) -> None:
-    """``ValueError`` naming the file unless ``<prefix>_state.npy``'s states (N, 6) are finite
-    and one per measurement, and ``<prefix>_measurement.npy``'s measurements (N, m) are
-    finite (a whole row of NaN is a missing one) and such as a camera can make
+    """``ValueError`` naming the file unless ``<prefix>_state.npy``'s states (N, 6) are one
+    per measurement and finite (no missing rows: :func:`read_main_inputs` checked the rest),
+    and ``<prefix>_measurement.npy``'s measurements (N, m) are such as a camera can make
     (``common.checks.implausible_measurements``)."""
     folder = data_folder(script)
     state_file, measurement_file = (folder / f"{prefix}_{kind}.npy"
@@ -131,16 +131,11 @@ def check_fly_data(script, prefix: str, states: np.ndarray, measurements: np.nda
         raise ValueError(f"{state_file}: expected one state per measurement (rows t = 1..N), "
                          f"got {len(states)} rows here and {len(measurements)} in "
                          f"{measurement_file.name}")
-    for path, array, nan_rows in ((state_file, states, False),
-                                  (measurement_file, measurements, True)):
-        bad = ~np.isfinite(array)
-        if nan_rows:
-            bad &= ~np.isnan(array).all(axis=1, keepdims=True)
-        if bad.any():
-            row = int(np.argwhere(bad)[0][0])
-            raise ValueError(f"{path}: expected finite values"
-                             f"{' (or a whole row of NaN: missing)' if nan_rows else ''}, got "
-                             f"{np.round(array[row], 4).tolist()} in row {row}")
+    bad = ~np.isfinite(states).all(axis=1)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{state_file}: expected finite values, got "
+                         f"{np.round(states[row], 4).tolist()} in row {row}")
     problem = implausible_measurements(measurements)
     if problem is not None:
         raise ValueError(f"{measurement_file}: {problem}")

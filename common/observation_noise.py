@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from common.checks import check_shape
+from common.consistency import normalized_squared
 from common.kalman import gate_threshold
 from common.noise_file import read_noise_file
 
@@ -91,7 +92,7 @@ def normalized_errors(predictions, truth, R) -> np.ndarray:
     """rᵀ R⁻¹ r (N,) of the residuals r = predictions - truth (N, 3) m; R (3, 3) m²
     (NaN rows give NaN)."""
     r = np.asarray(predictions, dtype=float) - np.asarray(truth, dtype=float)
-    return np.einsum("ni,ni->n", r, np.linalg.solve(np.asarray(R, dtype=float), r.T).T)
+    return normalized_squared(r, np.broadcast_to(np.asarray(R, dtype=float), (len(r), 3, 3)))
 
 
 def calibrate_gate(predictions, truth, R) -> dict:
@@ -144,7 +145,7 @@ def _load(path: Path, shape: tuple) -> np.ndarray:
     return check_shape(str(path), array, shape)
 
 
-def fitted_on_these(noise: dict, data_dir: Path) -> list[str]:
+def not_fitted_on(noise: dict, data_dir: Path) -> list[str]:
     """The predictions files in ``data_dir`` that the noise file was not fitted on: those
     its ``predictions_sha256`` does not record with their present sha256. [] when all match,
     or when it records none (a file of an earlier version, which recorded nothing)."""
@@ -164,7 +165,7 @@ def resolve(data_dir) -> ObservationNoise:
     data_dir = Path(data_dir)
     noise = read_noise_file(data_dir / NOISE_FILE)
     if noise is not None:
-        other = fitted_on_these(noise, data_dir)
+        other = not_fitted_on(noise, data_dir)
         if not other:
             gate = noise["gate"]
             if gate is None:

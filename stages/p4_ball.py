@@ -232,14 +232,11 @@ def foreign_predictions(name: str) -> bool:
     is someone else's (e.g. the course's own predictions dropped into data/). A noise
     file of an older version (no record) counts as ours.
     """
-    path = prediction_path(name)
-    if not path.exists():
+    if not prediction_path(name).exists():
         return False
     noise = read_noise()
-    if noise is None:
-        return True
-    recorded = noise["raw"].get("predictions_sha256")
-    return recorded is not None and recorded.get(name) != observation_noise.sha256(path)
+    return noise is None or (observation_noise.PREDICTIONS[name]
+                             in observation_noise.not_fitted_on(noise, data_dir()))
 
 
 def write_detections(model, force: bool = False, images: dict | None = None) -> dict:

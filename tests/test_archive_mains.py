@@ -74,6 +74,15 @@ def write_data(folder: Path) -> None:
              disparities=disparities, disparities_known=disparities > 0)
 
 
+def course_copy(archive: Path, tmp_path: Path) -> Path:
+    """A copy of the unpacked archive in ``tmp_path / "code"`` with the course's data
+    (``write_data``), for a test to run or damage."""
+    code = tmp_path / "code"
+    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
+    write_data(code)
+    return code
+
+
 @pytest.fixture(scope="module")
 def archive(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("archive")
@@ -85,9 +94,7 @@ def archive(tmp_path_factory) -> Path:
 
 @pytest.mark.parametrize("script", list(WRITES))
 def test_each_main_writes_its_figures_from_the_archive(archive, script, tmp_path):
-    code = tmp_path / "code"
-    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
-    write_data(code)
+    code = course_copy(archive, tmp_path)
     result = run_main(code, script)
     assert result.returncode == 0, result.stderr
     outputs = code / Path(script).parent / "outputs"
@@ -115,9 +122,7 @@ def test_each_main_without_its_data_says_so_in_one_line_and_exits_2(archive, scr
 @pytest.mark.parametrize("name, command", [("Q4B_predictions.npy", "`pset4 train`"),
                                            ("Q4B_data/Q4B_positions_gt.npy", "`pset4 data`")])
 def test_a_missing_file_of_p4_names_the_command_that_makes_it(archive, tmp_path, name, command):
-    code = tmp_path / "code"
-    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
-    write_data(code)
+    code = course_copy(archive, tmp_path)
     (code / "data" / name).unlink()
     result = run_main(code, "p4.py")
     assert result.returncode == 2
@@ -126,9 +131,7 @@ def test_a_missing_file_of_p4_names_the_command_that_makes_it(archive, tmp_path,
 
 
 def test_a_text_file_named_npy_is_said_to_be_no_npy_file(archive, tmp_path):
-    code = tmp_path / "code"
-    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
-    write_data(code)
+    code = course_copy(archive, tmp_path)
     (code / "data" / "Q2E_state.npy").write_text("0.1 0.2 0.3\n")
     result = run_main(code, "p2.py")
     assert result.returncode == 2
@@ -137,9 +140,7 @@ def test_a_text_file_named_npy_is_said_to_be_no_npy_file(archive, tmp_path):
 
 
 def test_a_state_file_of_another_shape_is_one_line_naming_it(archive, tmp_path):
-    code = tmp_path / "code"
-    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
-    write_data(code)
+    code = course_copy(archive, tmp_path)
     np.save(code / "data" / "Q2E_state.npy", np.zeros((99, 3)))
     result = run_main(code, "p2.py")
     assert result.returncode == 2
@@ -154,9 +155,7 @@ def test_with_pset4_root_the_mains_read_its_data_and_write_its_outputs(archive, 
                                                                        script, outputs):
     """One rule with the commands: PSET4_ROOT's data/ and outputs/ (p1/data.npz stays
     beside the code, where the course keeps it)."""
-    code, root = tmp_path / "code", tmp_path / "root"
-    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
-    write_data(code)
+    code, root = course_copy(archive, tmp_path), tmp_path / "root"
     root.mkdir()
     (code / "data").rename(root / "data")
     result = run_main(code, script, PSET4_ROOT=str(root))
@@ -169,9 +168,7 @@ def test_with_pset4_root_the_mains_read_its_data_and_write_its_outputs(archive, 
 @pytest.mark.parametrize("script, png", [("p2.py", "outputs/2c_simulation.png"),
                                          ("p1/problems.py", "p1/outputs/a_flipped_left.png")])
 def test_a_main_never_writes_through_a_link(archive, tmp_path, script, png):
-    code = tmp_path / "code"
-    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
-    write_data(code)
+    code = course_copy(archive, tmp_path)
     users = tmp_path / "users_file.txt"
     users.write_text("mine")
     (code / png).parent.mkdir(parents=True, exist_ok=True)
@@ -211,9 +208,7 @@ def test_a_students_mistake_in_a_graded_function_is_named_in_one_line(archive, t
                                                                       old, new, function):
     """The graded files are what students edit: a wrong shape names the function, what it
     returned and what was expected, instead of a broadcasting error deep in the filter."""
-    code = tmp_path / "code"
-    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
-    write_data(code)
+    code = course_copy(archive, tmp_path)
     source = (code / script).read_text()
     assert old in source
     (code / script).write_text(source.replace(old, new))
@@ -236,9 +231,7 @@ def test_a_students_mistake_in_a_graded_function_is_named_in_one_line(archive, t
 ])
 def test_a_main_refuses_data_no_camera_could_make_in_one_line(archive, tmp_path, script, file,
                                                               change, message):
-    code = tmp_path / "code"
-    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
-    write_data(code)
+    code = course_copy(archive, tmp_path)
     np.save(code / "data" / file, change(np.load(code / "data" / file)))
     result = run_main(code, script)
     assert result.returncode == 2
@@ -260,9 +253,7 @@ def test_the_outside_probes_findings_are_one_line(archive, tmp_path, script, fil
     50,000-deep nesting in place of the noise file, a file named data: one line, no hang."""
     import os
 
-    code = tmp_path / "code"
-    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
-    write_data(code)
+    code = course_copy(archive, tmp_path)
     if damage == "empty":
         (code / "data" / file).write_bytes(b"")
     elif damage == "inf":
@@ -285,9 +276,7 @@ def test_the_outside_probes_findings_are_one_line(archive, tmp_path, script, fil
 
 
 def test_a_truncated_data_npz_is_one_line_naming_the_fix(archive, tmp_path):
-    code = tmp_path / "code"
-    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
-    write_data(code)
+    code = course_copy(archive, tmp_path)
     npz = code / "p1" / "data.npz"
     npz.write_bytes(npz.read_bytes()[:200])
     result = run_main(code, "p1/problems.py")
@@ -297,9 +286,7 @@ def test_a_truncated_data_npz_is_one_line_naming_the_fix(archive, tmp_path):
 
 
 def test_a_killed_mains_temporary_is_swept_by_the_next_run(archive, tmp_path):
-    code = tmp_path / "code"
-    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
-    write_data(code)
+    code = course_copy(archive, tmp_path)
     (code / "outputs").mkdir()
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
                           capture_output=True, text=True).stdout.strip()  # a pid now gone
@@ -315,9 +302,7 @@ def test_a_killed_mains_temporary_is_swept_by_the_next_run(archive, tmp_path):
 
 @pytest.mark.parametrize("script", ["p2.py", "p3.py", "p4.py"])
 def test_a_backend_matplotlib_does_not_know_is_one_line(archive, tmp_path, script):
-    code = tmp_path / "code"
-    subprocess.run(["cp", "-r", str(archive), str(code)], check=True)
-    write_data(code)
+    code = course_copy(archive, tmp_path)
     result = run_main(code, script, MPLBACKEND="bogus")
     assert result.returncode == 2
     [line] = result.stderr.strip().splitlines()
